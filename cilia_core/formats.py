@@ -1,0 +1,846 @@
+"""Read a digitised cilium trace in any supported layout and return N-rod angles.
+
+:func:`load_trace` looks at the file's shape and header and picks one of:
+
+``long-csv``
+    Header with ``time`` (seconds) or ``frame`` (with ``fps``), ``point`` (0 = base),
+    ``x``, ``y``; other columns are ignored. Coordinates are y-up (the wall frame if
+    the file says ``# wall_angle: 0``, as the shipped sample does).
+``poon-4col``
+    No header, four columns: point index, x, y, time; the first point of each time
+    is the base (the layout of Poon et al. 2022's hand-traced *Acropora* cilia). The
+    time column holds frame numbers if all its values are integers (then ``fps``
+    applies), otherwise seconds. Coordinates are image pixels, y down.
+``angle-table``
+    ``time, phi_1 … phi_N`` in radians (see :func:`cilia_core.trace.read_angle_table`).
+    If ``n_rods`` differs from N the shape is rebuilt from the angles and resampled.
+``imagej-xy``
+    A folder or ``.zip`` of ImageJ/Fiji "XY coordinates" exports of a segmented-line
+    ROI, one file per frame (columns ``X``, ``Y``, maybe a leading index column, tab or
+    comma separated, or headerless x/y). Frames are in natural filename order
+    (``f2`` before ``f10``) and time = frame index / ``fps``. Image y points down.
+
+Image y axes point down, so those coordinates are flipped (y → −y) first: everything
+after that, including ``wall_angle``, is in a y-up frame, i.e. angles are
+counterclockwise **as seen on screen**, as ImageJ's angle tool reports them. The wall
+normal is the wall direction turned 90° counterclockwise; a ``wall_angle`` that puts
+the cilium below the wall is turned by π (with a warning). Without ``wall_angle`` it
+is estimated by :func:`cilia_core.polyline.estimate_wall_angle` (bisector of the
+sector the cilium sweeps).
+
+Lines starting with ``#`` are comments. Comment lines ``# units: um``,
+``# wall_angle: <rad>``, ``# y_axis: up|down`` and ``# fps: <Hz>`` set the matching
+option when the keyword is not given.
+
+``trace.meta`` records what the app shows: ``format``, ``units``, ``pixel_size_um``,
+``fps``, ``time_unit``, ``y_axis``, ``wall_angle`` (+ ``wall_angle_source``),
+``length`` (median traced length, in ``units``), ``length_um``, ``rod_length_um``,
+``length_policy``, ``frame_length``, ``frame_length_ratio``, ``frame_points``,
+``off_length_frames``, ``base_spread`` and, for ImageJ, ``files``.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import warnings as _warnings
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .errors import CiliaInputError, CiliaWarning
+from .period import FoldReport, PeriodEstimate, estimate_period, fold_beats
+from .polyline import (
+    LENGTH_TOLERANCE,
+    chain_positions,
+    clean_polyline,
+    estimate_wall_angle,
+    polyline_length,
+    polylines_to_rods,
+    resample_polyline,
+    rotation_to_wall,
+    segment_angles,
+    unwrap_angles,
+)
+from .trace import Trace, angle_table_from_frame, make_trace
+
+__all__ = [
+    "DEFAULT_N_RODS",
+    "FoldReport",
+    "PeriodEstimate",
+    "estimate_period",
+    "fold_beats",
+    "load_trace",
+]
+
+#: Rods per frame when a polyline trace is loaded without ``n_rods``.
+DEFAULT_N_RODS = 20
+#: Coordinates beyond this are taken as a unit mistake (nm, or a corrupt file).
+MAX_COORDINATE = 1e6
+#: Fps assumed (with a warning) when frame numbers come without a frame rate.
+DEFAULT_FPS = 1.0
+#: Per-frame length warnings also sent through ``warnings.warn`` (the rest go to a summary).
+MAX_RAISED_WARNINGS = 10
+
+_XY_SUFFIXES = {".txt", ".csv", ".tsv", ".xy", ".xls", ".dat", ""}
+_DECIMAL_COMMA = re.compile(r"^[+-]?\d+,\d+(?:[eE][+-]?\d+)?$")
+_DIRECTIVE = re.compile(r"^#\s*(units|wall_angle|y_axis|fps)\s*[:=]\s*(\S+)", re.IGNORECASE)
+
+
+# --------------------------------------------------------------------------- text tables
+
+
+@dataclass
+class _Table:
+    """A text table with the file line of every data row, ready for numeric columns."""
+
+    source: str
+    df: object  # pandas DataFrame of str
+    lines: np.ndarray  # file line number (1-based) of each row
+    header: bool
+    directives: dict
+
+
+def _natural_key(name: str) -> list:
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+
+
+def _decode(raw: bytes, source: str) -> str:
+    """Bytes → text, refusing binary files with a message that says what was given."""
+    if not raw.strip():
+        raise CiliaInputError(f"{source}: the file is empty")
+    head = raw[:65536]
+    kinds = {
+        b"\x89PNG": "a PNG image",
+        b"II*\x00": "a TIFF image",
+        b"MM\x00*": "a TIFF image",
+        b"%PDF": "a PDF document",
+        b"\xd0\xcf\x11\xe0": "an old Excel/Office file",
+        b"\xff\xd8\xff": "a JPEG image",
+    }
+    for magic, kind in kinds.items():
+        if head.startswith(magic):
+            raise CiliaInputError(
+                f"{source}: this is {kind}, not a text table; export the trace as CSV"
+            )
+    if b"\x00" in head:
+        raise CiliaInputError(
+            f"{source}: binary file (contains NUL bytes), not a text table; export it as CSV"
+        )
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        ctrl = sum(1 for b in head if b < 32 and b not in (9, 10, 13))
+        if ctrl > 0.01 * len(head):
+            raise CiliaInputError(
+                f"{source}: binary file (not text), not a text table; export it as CSV"
+            ) from None
+        return raw.decode("latin-1")  # e.g. an ImageJ export with "µm" in cp1252
+
+
+def _split(line: str, sep: str | None) -> list[str]:
+    fields = line.split() if sep is None else line.rstrip(sep + " \r").split(sep)
+    return [f.strip().strip('"').strip("'").strip() for f in fields]
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _parse_table(text: str, source: str) -> _Table:
+    """Split off comments, detect separator and header, check the field counts."""
+    import pandas as pd
+
+    rows: list[tuple[int, str]] = []
+    directives: dict[str, str] = {}
+    for k, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if stripped.startswith("#"):
+            m = _DIRECTIVE.match(stripped)
+            if m:
+                directives[m.group(1).lower()] = m.group(2)
+            continue
+        rows.append((k, line))
+    if not rows:
+        raise CiliaInputError(f"{source}: the file is empty (no data rows, only comments)")
+
+    first_line, first = rows[0]
+    sample = " ".join(r[1] for r in rows[:20])
+    if "\t" in first:
+        sep: str | None = "\t"
+    elif "," in first:
+        sep = ","
+    elif ";" in first:
+        extra = (
+            " and numbers use decimal commas"
+            if re.search(r"\d,\d", sample)
+            else ""
+        )
+        raise CiliaInputError(
+            f"{source}, line {first_line}: fields are separated by semicolons{extra} "
+            "(a spreadsheet in a European locale?); save it as comma-separated with "
+            "decimal points"
+        )
+    else:
+        sep = None  # runs of spaces
+    header_fields = _split(first, sep)
+    header = any(f and not _is_number(f) for f in header_fields)
+    width = len(header_fields)
+    if width < 2:
+        raise CiliaInputError(
+            f"{source}, line {first_line}: found a single column ({first.strip()[:60]!r}); "
+            "separate fields with commas or tabs"
+        )
+    for k, line in rows[1 if header else 0 :]:
+        fields = _split(line, sep)
+        if sep != ",":
+            for f in fields:
+                if _DECIMAL_COMMA.match(f):
+                    raise CiliaInputError(
+                        f"{source}, line {k}: {f!r} uses a decimal comma; "
+                        "use a decimal point (e.g. 1.5)"
+                    )
+        if len(fields) != width:
+            what = "the header" if header else f"line {first_line}"
+            hint = (
+                " (decimal commas, e.g. 1,5, split numbers in two in a comma-separated file)"
+                if sep == "," and len(fields) > width
+                else ""
+            )
+            raise CiliaInputError(
+                f"{source}, line {k}: {len(fields)} fields but {what} has {width}{hint}"
+            )
+    body_rows = rows[1:] if header else rows
+    if not body_rows:
+        raise CiliaInputError(f"{source}: the file has a header but no data rows")
+    body = "\n".join(line for _, line in body_rows)
+    try:
+        df = pd.read_csv(
+            io.StringIO(body),
+            sep=r"\s+" if sep is None else sep,
+            header=None,
+            dtype=str,
+            keep_default_na=False,
+            na_filter=False,
+            skipinitialspace=True,
+            index_col=False,
+        )
+    except Exception as exc:  # pandas raises many types; name the file
+        raise CiliaInputError(f"{source}: cannot be read as a table ({exc})") from None
+    df = df.iloc[:, :width]
+    names = (
+        [f.strip().lower() for f in header_fields]
+        if header
+        else [str(i) for i in range(df.shape[1])]
+    )
+    df.columns = names[: df.shape[1]]
+    lines = np.array([k for k, _ in body_rows])
+    return _Table(source, df, lines, header, directives)
+
+
+def _numeric(table: _Table, col: str, label: str | None = None) -> np.ndarray:
+    """A column as floats; the first empty, non-numeric or non-finite cell is an error."""
+    import pandas as pd
+
+    label = label or col
+    raw = table.df[col].astype(str).str.strip()
+    values = pd.to_numeric(raw, errors="coerce").to_numpy(float)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i = int(np.argmax(bad))
+        text = raw.iloc[i]
+        where = f"{table.source}, line {table.lines[i]}, column {label!r}"
+        if text == "":
+            raise CiliaInputError(f"{where}: empty value")
+        if _DECIMAL_COMMA.match(text):
+            raise CiliaInputError(f"{where}: {text!r} uses a decimal comma; use a decimal point")
+        if _is_number(text):
+            raise CiliaInputError(f"{where}: NaN or infinite value {text!r}")
+        raise CiliaInputError(f"{where}: {text!r} is not a number")
+    return values
+
+
+def _check_coordinates(table: _Table, cols: dict[str, np.ndarray]) -> None:
+    for label, v in cols.items():
+        big = np.abs(v) > MAX_COORDINATE
+        if big.any():
+            i = int(np.argmax(big))
+            raise CiliaInputError(
+                f"{table.source}, line {table.lines[i]}: {label} = {v[i]:g} is far too large "
+                f"for a cilium trace (|{label}| > {MAX_COORDINATE:g}); likely wrong units "
+                "(nm or m?) or a corrupt file"
+            )
+
+
+def _integer_column(table: _Table, col: str, label: str) -> np.ndarray:
+    v = _numeric(table, col, label)
+    frac = np.abs(v - np.round(v)) > 1e-9
+    if frac.any():
+        i = int(np.argmax(frac))
+        raise CiliaInputError(
+            f"{table.source}, line {table.lines[i]}: {label} must be a whole number, "
+            f"got {v[i]:g}"
+        )
+    return np.round(v).astype(np.int64)
+
+
+# --------------------------------------------------------------------------- layouts
+
+
+@dataclass
+class _Frames:
+    """Frames of one trace as polylines (file units, file axes), base first."""
+
+    time: np.ndarray
+    polylines: list[np.ndarray]
+    fmt: str
+    y_down: bool
+    time_unit: str
+    fps: float | None
+    fps_source: str
+    first_lines: list[str]  # where each frame starts, for messages
+    files: list[str] | None = None
+
+
+def _frame_time(
+    frames: np.ndarray, fps: float | None, source: str, warn: list[str]
+) -> tuple[np.ndarray, float, str, str]:
+    if fps is None:
+        warn.append(
+            f"{source}: frame numbers but no fps given; assuming {DEFAULT_FPS:g} frame per "
+            "second, so times and the period are in frames (pass fps=…)"
+        )
+        return frames / DEFAULT_FPS, DEFAULT_FPS, "frame", "default"
+    return frames / fps, fps, "s", "given"
+
+
+def _check_points(source: str, where: str, n: int) -> None:
+    if n < 3:
+        raise CiliaInputError(
+            f"{source}, {where}: only {n} point(s); a frame needs at least 3 (base and two more)"
+        )
+
+
+def _long_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
+    cols = list(table.df.columns)
+    src = table.source
+    x = _numeric(table, "x")
+    y = _numeric(table, "y")
+    _check_coordinates(table, {"x": x, "y": y})
+    point = _integer_column(table, "point", "point")
+    if "time" in cols:
+        t = _numeric(table, "time")
+        time_unit, fps_used, fps_source = "s", fps, "given" if fps else "from time"
+    else:
+        fr = _integer_column(table, "frame", "frame").astype(float)
+        t, fps_used, time_unit, fps_source = _frame_time(fr, fps, src, warn)
+    neg = point < 0
+    if neg.any():
+        i = int(np.argmax(neg))
+        raise CiliaInputError(f"{src}, line {table.lines[i]}: point {point[i]} is negative")
+    order = np.lexsort((point, t))
+    times, starts = np.unique(t[order], return_index=True)
+    bounds = [*starts, len(order)]
+    polylines, first_lines = [], []
+    for f, ti in enumerate(times):
+        idx = order[bounds[f] : bounds[f + 1]]
+        pts = point[idx]
+        first = int(table.lines[idx].min())
+        dup = np.flatnonzero(np.diff(pts) == 0)
+        if dup.size:
+            a, b = sorted((int(table.lines[idx[dup[0]]]), int(table.lines[idx[dup[0] + 1]])))
+            raise CiliaInputError(
+                f"{src}, line {b}: time {ti:g} has point {pts[dup[0]]} twice (also line {a}); "
+                "duplicate time or frame?"
+            )
+        if pts[0] != 0:
+            raise CiliaInputError(
+                f"{src}, line {first}: time {ti:g} has no point 0 (the base); "
+                f"its points start at {pts[0]}"
+            )
+        _check_points(src, f"time {ti:g} (line {first})", len(idx))
+        polylines.append(np.column_stack([x[idx], y[idx]]))
+        first_lines.append(f"line {first}")
+    return _Frames(
+        times, polylines, "long-csv", False, time_unit, fps_used, fps_source, first_lines
+    )
+
+
+def _poon_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
+    src = table.source
+    x = _numeric(table, "1", "x (column 2)")
+    y = _numeric(table, "2", "y (column 3)")
+    _numeric(table, "0", "point (column 1)")
+    t_raw = _numeric(table, "3", "time (column 4)")
+    _check_coordinates(table, {"x": x, "y": y})
+    # Frames are contiguous blocks of equal time, in file order.
+    change = np.flatnonzero(np.diff(t_raw) != 0) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [len(t_raw)]])
+    block_t = t_raw[starts]
+    seen: dict[float, int] = {}
+    for s, tv in zip(starts, block_t, strict=True):
+        if tv in seen:
+            raise CiliaInputError(
+                f"{src}, line {table.lines[s]}: time {tv:g} appears again (first at line "
+                f"{table.lines[seen[tv]]}); duplicate frame?"
+            )
+        seen[tv] = int(s)
+    integer = bool(np.all(np.abs(t_raw - np.round(t_raw)) < 1e-9))
+    if integer:
+        t, fps_used, time_unit, fps_source = _frame_time(block_t, fps, src, warn)
+    else:
+        t, fps_used, time_unit, fps_source = block_t, fps, "s", "given" if fps else "from time"
+    order = np.argsort(t, kind="stable")
+    polylines, first_lines = [], []
+    for k in order:
+        s, e = int(starts[k]), int(ends[k])
+        _check_points(src, f"time {block_t[k]:g} (line {table.lines[s]})", e - s)
+        polylines.append(np.column_stack([x[s:e], y[s:e]]))
+        first_lines.append(f"line {table.lines[s]}")
+    return _Frames(
+        t[order], polylines, "poon-4col", True, time_unit, fps_used, fps_source, first_lines
+    )
+
+
+def _imagej_polyline(text: str, source: str) -> np.ndarray:
+    table = _parse_table(text, source)
+    cols = list(table.df.columns)
+    if table.header:
+        if "x" not in cols or "y" not in cols:
+            raise CiliaInputError(
+                f"{source}: no X and Y columns (found: {', '.join(cols)}); expected an "
+                "ImageJ 'XY coordinates' export"
+            )
+        cx, cy = "x", "y"
+    elif len(cols) == 2:
+        cx, cy = "0", "1"
+    elif len(cols) == 3:
+        idx = _numeric(table, "0", "index")
+        if not np.all(np.diff(idx) == 1):
+            raise CiliaInputError(
+                f"{source}: three unnamed columns and the first is not a running index; "
+                "expected X, Y (or index, X, Y)"
+            )
+        cx, cy = "1", "2"
+    else:
+        raise CiliaInputError(
+            f"{source}: {len(cols)} unnamed columns; an ImageJ XY file has X, Y "
+            "(or index, X, Y)"
+        )
+    x, y = _numeric(table, cx, "X"), _numeric(table, cy, "Y")
+    _check_coordinates(table, {"X": x, "Y": y})
+    _check_points(source, f"line {table.lines[0]}", len(x))
+    return np.column_stack([x, y])
+
+
+def _xy_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
+    """(display name, bytes) of the per-frame files in a folder or zip, natural order."""
+
+    def wanted(name: str) -> bool:
+        base = name.rsplit("/", 1)[-1]
+        return (
+            bool(base)
+            and not base.startswith(".")
+            and "__MACOSX" not in name
+            and not base.lower().startswith("readme")
+            and Path(base).suffix.lower() in _XY_SUFFIXES
+        )
+
+    out: list[tuple[str, bytes]] = []
+    if path.is_dir():
+        files = sorted(
+            (p for p in path.iterdir() if p.is_file() and wanted(p.name)),
+            key=lambda p: _natural_key(p.name),
+        )
+        total = sum(p.stat().st_size for p in files)
+        if total > max_bytes:
+            raise CiliaInputError(
+                f"{path}: {total / 1e6:.1f} MB of coordinate files, over the limit of "
+                f"{max_bytes / 1e6:g} MB (max_bytes)"
+            )
+        out = [(str(p), p.read_bytes()) for p in files]
+    else:
+        try:
+            with zipfile.ZipFile(path) as zf:
+                names = zf.namelist()
+                if "[Content_Types].xml" in names:
+                    raise CiliaInputError(
+                        f"{path}: this is an Excel/Office workbook, not a zip of ImageJ "
+                        "XY files; export the sheet as CSV"
+                    )
+                infos = sorted(
+                    (i for i in zf.infolist() if not i.is_dir() and wanted(i.filename)),
+                    key=lambda i: _natural_key(i.filename),
+                )
+                total = sum(i.file_size for i in infos)
+                if total > max_bytes:
+                    raise CiliaInputError(
+                        f"{path}: unpacks to {total / 1e6:.1f} MB, over the limit of "
+                        f"{max_bytes / 1e6:g} MB (max_bytes)"
+                    )
+                out = [(f"{path}:{i.filename}", zf.read(i)) for i in infos]
+        except zipfile.BadZipFile as exc:
+            raise CiliaInputError(f"{path}: damaged zip archive ({exc})") from None
+    if not out:
+        raise CiliaInputError(
+            f"{path}: no coordinate files (.txt, .csv, .xy, …) found; expected one ImageJ "
+            "XY-coordinates export per frame"
+        )
+    return out
+
+
+def _imagej_frames(path: Path, fps: float | None, max_bytes: int, warn: list[str]) -> _Frames:
+    members = _xy_members(path, max_bytes)
+    polylines = [_imagej_polyline(_decode(raw, name), name) for name, raw in members]
+    if len(polylines) < 3:
+        raise CiliaInputError(
+            f"{path}: only {len(polylines)} frame file(s); a beat needs at least 3 frames"
+        )
+    frames = np.arange(len(polylines), dtype=float)
+    if fps is None:
+        warn.append(
+            f"{path}: no fps given for ImageJ frames; assuming {DEFAULT_FPS:g} frame per "
+            "second, so times and the period are in frames (pass fps=…)"
+        )
+        t, fps_used, unit, fps_source = frames / DEFAULT_FPS, DEFAULT_FPS, "frame", "default"
+    else:
+        t, fps_used, unit, fps_source = frames / fps, fps, "s", "given"
+    names = [n for n, _ in members]
+    return _Frames(
+        t, polylines, "imagej-xy", True, unit, fps_used, fps_source,
+        [n.rsplit("/", 1)[-1] for n in names], files=names,
+    )
+
+
+# --------------------------------------------------------------------------- polylines → trace
+
+
+def _frames_to_trace(
+    fr: _Frames,
+    *,
+    source: str,
+    n_rods: int,
+    pixel_size: float | None,
+    units: str,
+    wall_angle: float | None,
+    wall_source: str,
+    length_policy: str,
+    period: float | None,
+    warn: list[str],
+) -> Trace:
+    raw = []
+    for k, p in enumerate(fr.polylines):
+        q = clean_polyline(p)
+        if len(q) < 2 or polyline_length(q) <= 0:
+            raise CiliaInputError(
+                f"{source}, frame {k} ({fr.first_lines[k]}): all points coincide; "
+                "the trace has no length"
+            )
+        raw.append(q)
+    bases = np.array([p[0] for p in raw])
+    lengths_file = np.array([polyline_length(p) for p in raw])
+    spread = float(np.max(np.hypot(*(bases - np.median(bases, axis=0)).T)))
+    if spread > 0.25 * np.median(lengths_file):
+        warn.append(
+            f"{source}: the base (first point) moves by up to {spread:.3g} across frames, "
+            f"{100 * spread / np.median(lengths_file):.0f}% of the cilium length; check that "
+            "every frame is traced from the base"
+        )
+    flip = np.array([1.0, -1.0]) if fr.y_down else np.array([1.0, 1.0])
+    scale = pixel_size if pixel_size is not None else 1.0
+    polys = [(p - p[0]) * flip * scale for p in raw]
+    if wall_angle is None:
+        wall = estimate_wall_angle(polys)
+        wall_source = "estimated"
+    else:
+        wall = float(wall_angle)
+    rot = rotation_to_wall(wall)
+    polys = [p @ rot.T for p in polys]
+    heights = np.concatenate([p[1:, 1] for p in polys])
+    if np.mean(heights) < 0:
+        warn.append(
+            f"{source}: wall_angle {wall:.3f} rad puts the cilium below the wall; using "
+            f"{wall + np.pi:.3f} rad (the wall normal points to the cilium's side)"
+        )
+        wall += np.pi
+        polys = [-p for p in polys]
+    rods = polylines_to_rods(polys, n_rods, length_policy=length_policy)  # type: ignore[arg-type]
+    action = {
+        "scale": "rescaled to the median length",
+        "truncate": "cut at the tip or extended along its tip direction to the median length",
+    }[length_policy]
+    unit_label = {"um": "µm", "px": "px"}.get(units, units)
+    for k in rods.off_frames:
+        warn.append(
+            f"{source}: frame {k} (t = {fr.time[k]:.6g} {fr.time_unit}, {fr.first_lines[k]}) "
+            f"is traced {rods.ratio[k]:.2f}× the median length ({rods.lengths[k]:.4g} vs "
+            f"{rods.length:.4g} {unit_label}, tolerance ±{LENGTH_TOLERANCE:.0%}); {action}"
+        )
+    length_um = rods.length if units == "um" else None
+    fps_used = fr.fps if fr.fps is not None else float(1.0 / np.median(np.diff(fr.time)))
+    meta = {
+        "format": fr.fmt,
+        "n_rods": n_rods,
+        "units": units,
+        "pixel_size_um": pixel_size,
+        "fps": fps_used,
+        "fps_source": fr.fps_source,
+        "time_unit": fr.time_unit,
+        "y_axis": "down (flipped to up)" if fr.y_down else "up",
+        "wall_angle": float(np.angle(np.exp(1j * wall))),
+        "wall_angle_source": wall_source,
+        "length": rods.length,
+        "length_um": length_um,
+        "rod_length_um": None if length_um is None else length_um / n_rods,
+        "length_policy": length_policy,
+        "frame_length": rods.lengths.tolist(),
+        "frame_length_ratio": rods.ratio.tolist(),
+        "frame_points": [int(len(p)) for p in fr.polylines],
+        "off_length_frames": list(rods.off_frames),
+        "base_spread": spread * scale,
+    }
+    if fr.files is not None:
+        meta["files"] = fr.files
+    return _finish(fr.time, rods.phi, source=source, period=period, meta=meta, warn=warn)
+
+
+def _finish(
+    time: np.ndarray,
+    phi: np.ndarray,
+    *,
+    source: str,
+    period: float | None,
+    meta: dict,
+    warn: list[str],
+) -> Trace:
+    trace = make_trace(time, phi, period=period, source=source, meta=meta, warnings=tuple(warn))
+    if period is not None:
+        estimate_period(trace.time, trace.phi, period=period)  # ≥ 3 frames per beat
+    # Raise only once everything loaded: a failed load emits nothing half-done.
+    for msg in warn[:MAX_RAISED_WARNINGS]:
+        _warnings.warn(msg, CiliaWarning, stacklevel=3)
+    if len(warn) > MAX_RAISED_WARNINGS:
+        _warnings.warn(
+            f"{source}: {len(warn) - MAX_RAISED_WARNINGS} more warnings (see trace.warnings)",
+            CiliaWarning,
+            stacklevel=3,
+        )
+    return trace
+
+
+def _angle_trace(
+    table: _Table,
+    *,
+    n_rods: int | None,
+    period: float | None,
+    ignored: list[str],
+    warn: list[str],
+) -> Trace:
+    import pandas as pd
+
+    src = table.source
+    cols = list(table.df.columns)
+    phi_cols = [c for c in cols if c.startswith("phi_") and c[4:].isdigit()]
+    data = {c: _numeric(table, c) for c in ["time", *phi_cols] if c in cols}
+    if "time" in data:
+        t = data["time"]
+        dup = np.flatnonzero(np.diff(t) == 0)
+        if dup.size:
+            i = int(dup[0])
+            raise CiliaInputError(
+                f"{src}, line {table.lines[i + 1]}: time {t[i]:g} repeats line "
+                f"{table.lines[i]}; duplicate frame?"
+            )
+        back = np.flatnonzero(np.diff(t) < 0)
+        if back.size:
+            i = int(back[0])
+            raise CiliaInputError(
+                f"{src}, line {table.lines[i + 1]}: time goes back from {t[i]:g} to "
+                f"{t[i + 1]:g}; rows must be in time order"
+            )
+    df = pd.DataFrame(data)
+    base = angle_table_from_frame(df, source=src, period=None)
+    if np.abs(base.phi).max() > 4 * np.pi:
+        raise CiliaInputError(
+            f"{src}: angles reach {np.abs(base.phi).max():.3g}; they must be radians "
+            "(degrees?)"
+        )
+    for name in ignored:
+        warn.append(f"{src}: {name} is ignored for an angle table (angles are already in rad "
+                    "from the wall normal)")
+    n_file = base.n_rods
+    phi = base.phi
+    if n_rods is not None and n_rods != n_file:
+        pos = chain_positions(phi)
+        phi = np.array(
+            [segment_angles(resample_polyline(p, n_rods, policy="scale")) for p in pos]
+        )
+    phi = unwrap_angles(phi)
+    n = phi.shape[1]
+    meta = {
+        "format": "angle-table",
+        "n_rods": n,
+        "n_rods_file": n_file,
+        "units": "rod lengths",
+        "pixel_size_um": None,
+        "fps": float(1.0 / np.median(np.diff(base.time))),
+        "fps_source": "from time",
+        "time_unit": "s",
+        "y_axis": "up",
+        "wall_angle": 0.0,
+        "wall_angle_source": "file",
+        "length": float(n_file),
+        "length_um": None,
+        "rod_length_um": None,
+    }
+    return _finish(base.time, phi, source=src, period=period, meta=meta, warn=warn)
+
+
+# --------------------------------------------------------------------------- public entry
+
+
+def _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, max_bytes) -> None:
+    if n_rods is not None and (
+        isinstance(n_rods, bool) or int(n_rods) != n_rods or n_rods < 1
+    ):
+        raise CiliaInputError(f"n_rods must be a whole number ≥ 1, got {n_rods!r}")
+    for name, v in (("fps", fps), ("pixel_size", pixel_size), ("period", period)):
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise CiliaInputError(f"{name} must be a positive number, got {v!r}")
+    if wall_angle is not None and not np.isfinite(wall_angle):
+        raise CiliaInputError(f"wall_angle must be a finite angle in radians, got {wall_angle!r}")
+    if length_policy not in ("scale", "truncate"):
+        raise CiliaInputError(
+            f"length_policy must be 'scale' or 'truncate', got {length_policy!r}"
+        )
+    if not max_bytes > 0:
+        raise CiliaInputError(f"max_bytes must be positive, got {max_bytes!r}")
+
+
+def load_trace(
+    path: str | Path,
+    *,
+    n_rods: int | None = None,
+    fps: float | None = None,
+    pixel_size: float | None = None,
+    wall_angle: float | None = None,
+    length_policy: Literal["scale", "truncate"] = "scale",
+    period: float | None = None,
+    max_bytes: int = 50_000_000,
+) -> Trace:
+    """Load a trace in any supported layout (see the module docstring) as N rods.
+
+    Polylines are resampled at equal arc length into ``n_rods`` rods (default
+    :data:`DEFAULT_N_RODS`; an angle table keeps its own N). ``pixel_size`` is µm per
+    pixel, ``fps`` frames per second, ``wall_angle`` the wall direction in radians;
+    all three are recorded in ``trace.meta``. Frames traced more than 10% off the
+    median length are warned about (``trace.warnings`` and :class:`CiliaWarning`) and
+    handled by ``length_policy``. Either a complete :class:`Trace` comes back or a
+    :class:`CiliaInputError` naming the file, line and problem is raised.
+    """
+    _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, max_bytes)
+    path = Path(path)
+    source = str(path)
+    warn: list[str] = []
+    if not path.exists():
+        raise CiliaInputError(f"{source}: no such file or folder")
+    if path.is_dir() or (path.is_file() and zipfile.is_zipfile(path)):
+        if path.is_file() and path.stat().st_size > max_bytes:
+            raise CiliaInputError(
+                f"{source}: {path.stat().st_size / 1e6:.1f} MB, over the limit of "
+                f"{max_bytes / 1e6:g} MB (max_bytes)"
+            )
+        fr = _imagej_frames(path, fps, max_bytes, warn)
+        units = "um" if pixel_size is not None else "px"
+        return _frames_to_trace(
+            fr, source=source, n_rods=n_rods or DEFAULT_N_RODS, pixel_size=pixel_size,
+            units=units, wall_angle=wall_angle, wall_source="given",
+            length_policy=length_policy, period=period, warn=warn,
+        )
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise CiliaInputError(
+            f"{source}: {size / 1e6:.1f} MB, over the limit of {max_bytes / 1e6:g} MB "
+            "(max_bytes); is this really a trace?"
+        )
+    table = _parse_table(_decode(path.read_bytes(), source), source)
+    cols = list(table.df.columns)
+    d = table.directives
+    try:
+        if wall_angle is None and "wall_angle" in d:
+            wall_angle, wall_source = float(d["wall_angle"]), "file"
+        else:
+            wall_source = "given"
+        if fps is None and "fps" in d:
+            fps = float(d["fps"])
+    except ValueError:
+        raise CiliaInputError(f"{source}: comment directive is not a number ({d})") from None
+    file_units = d.get("units", "").lower().replace("µ", "u")
+    if file_units in ("um", "micron", "microns", "micrometre", "micrometer"):
+        if pixel_size is not None:
+            warn.append(f"{source}: the file states µm coordinates; pixel_size is ignored")
+            pixel_size = None
+        units = "um"
+    elif pixel_size is not None:
+        units = "um"
+    elif file_units in ("px", "pixel", "pixels"):
+        units = "px"
+    else:
+        units = file_units or None  # decided per layout below
+    opts = dict(
+        source=source, pixel_size=pixel_size, wall_angle=wall_angle,
+        wall_source=wall_source, length_policy=length_policy, period=period, warn=warn,
+    )
+
+    if table.header:
+        if "phi_1" in cols:
+            ignored = [
+                name for name, v in (("pixel_size", pixel_size), ("wall_angle", wall_angle))
+                if v is not None
+            ]
+            return _angle_trace(table, n_rods=n_rods, period=period, ignored=ignored, warn=warn)
+        if {"x", "y"} <= set(cols) and "point" in cols and ({"time", "frame"} & set(cols)):
+            fr = _long_frames(table, fps, warn)
+            if d.get("y_axis", "").lower() == "down":
+                fr.y_down = True
+            return _frames_to_trace(
+                fr, n_rods=n_rods or DEFAULT_N_RODS, units=units or "file units", **opts
+            )
+        if {"x", "y"} <= set(cols):
+            missing = [c for c in ("point",) if c not in cols]
+            if "time" not in cols and "frame" not in cols:
+                raise CiliaInputError(
+                    f"{source}: X/Y columns but no time, frame or point column: this looks "
+                    "like one ImageJ XY-coordinates file (one frame); load the folder or "
+                    ".zip holding one such file per frame"
+                )
+            raise CiliaInputError(f"{source}: missing column {missing[0]!r} (0 = base)")
+        raise CiliaInputError(
+            f"{source}: unknown columns ({', '.join(cols)}); expected time (or frame), "
+            "point, x, y — or time, phi_1 … phi_N"
+        )
+    width = table.df.shape[1]
+    if width == 4:
+        fr = _poon_frames(table, fps, warn)
+        if d.get("y_axis", "").lower() == "up":
+            fr.y_down = False
+        return _frames_to_trace(fr, n_rods=n_rods or DEFAULT_N_RODS, units=units or "px", **opts)
+    if width in (2, 3):
+        raise CiliaInputError(
+            f"{source}: {width} unnamed columns: this looks like one ImageJ XY-coordinates "
+            "file (one frame); load the folder or .zip holding one such file per frame"
+        )
+    raise CiliaInputError(
+        f"{source}: {width} unnamed columns; a headerless trace has 4 (point, x, y, time). "
+        "Decimal commas in a comma-separated file would double the column count"
+    )

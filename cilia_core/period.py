@@ -1,0 +1,281 @@
+"""Beat period from the trace itself, and how well several beats fold onto one.
+
+Folding three beats with a 1% period error already smears the mean beat, and real
+traces can have as few as 13 frames per beat, so the autocorrelation peak (resolution:
+one frame) is only the starting point. It is refined by parabolic interpolation and
+then by a bounded 1-D minimisation of a folded-roughness criterion: the residual of a
+least-squares periodic (Fourier) fit with that period, which is smooth in the period
+and least when all beats line up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from .errors import CiliaInputError
+
+PeriodMethod = Literal["autocorrelation", "span", "given"]
+
+#: Confidence reported when the trace is shorter than ~1.5 beats and the period is a guess.
+SPAN_CONFIDENCE = 0.1
+#: Minimum number of beats the autocorrelation must see to locate a peak.
+MIN_BEATS = 1.25
+
+
+@dataclass(frozen=True)
+class PeriodEstimate:
+    """A beat period (seconds) and how far to trust it.
+
+    ``confidence`` in [0, 1] is the autocorrelation peak height times the fraction of
+    variance a periodic fit with this period explains, times a penalty below two
+    beats; it is 1 for a given period and low (0.1) for the one-beat "span" guess.
+    """
+
+    period: float
+    confidence: float
+    method: PeriodMethod
+    n_beats: float
+    frames_per_beat: float
+    explained: float = float("nan")  # R² of the periodic fit at this period
+    autocorrelation_peak: float = float("nan")
+
+
+@dataclass(frozen=True)
+class FoldReport:
+    """Several beats folded onto one phase axis, and each beat's deviation from the mean.
+
+    ``beat_rms[b]`` (rad) is the RMS over beat b's frames and all rods of φ minus the mean
+    beat (a periodic least-squares fit). ``relative_rms`` divides the total by the
+    standard deviation of φ over the trace, so 0.05 means the beats agree to 5% of the
+    motion.
+    """
+
+    period: float
+    phase: np.ndarray  # (frames,) in [0, 1)
+    beat: np.ndarray  # (frames,) beat index, 0 = first
+    n_beats: int
+    beat_rms: np.ndarray  # (n_beats,) rad
+    beat_frames: np.ndarray  # (n_beats,) frames in each beat
+    beat_complete: np.ndarray  # (n_beats,) bool: the beat is covered from start to end
+    rms: float
+    relative_rms: float
+    worst_beat: int
+    phase_grid: np.ndarray  # (G,)
+    mean_phi: np.ndarray  # (G, N) mean beat on the grid
+    n_harmonics: int
+
+
+def _as_arrays(time, phi) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(time, dtype=float)
+    x = np.asarray(phi, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    if t.ndim != 1 or x.ndim != 2 or x.shape[0] != t.shape[0]:
+        raise CiliaInputError(
+            f"time has shape {t.shape} but angles have shape {x.shape}; "
+            "expected (frames,) and (frames, rods)"
+        )
+    if len(t) < 3:
+        raise CiliaInputError(f"only {len(t)} frame(s); a period needs at least 3 frames")
+    if not (np.isfinite(t).all() and np.isfinite(x).all()):
+        raise CiliaInputError("time or angles contain NaN or infinite values")
+    if (np.diff(t) <= 0).any():
+        raise CiliaInputError("time must be strictly increasing")
+    return t, x
+
+
+def _n_harmonics(frames_per_beat: float, n_frames: int) -> int:
+    """Harmonics a periodic fit can carry without aliasing or overfitting."""
+    return int(max(1, min(10, (int(frames_per_beat) - 1) // 2, (n_frames - 1) // 4)))
+
+
+def _design(t: np.ndarray, period: float, m: int) -> np.ndarray:
+    w = 2 * np.pi * np.outer(t, np.arange(1, m + 1)) / period
+    return np.concatenate([np.ones((len(t), 1)), np.cos(w), np.sin(w)], axis=1)
+
+
+def _fold_residual(t: np.ndarray, x: np.ndarray, period: float, m: int) -> float:
+    """Sum of squared residuals of the best ``period``-periodic fit (folded roughness)."""
+    d = _design(t, period, m)
+    coef, *_ = np.linalg.lstsq(d, x, rcond=None)
+    return float(np.sum((x - d @ coef) ** 2))
+
+
+def _autocorrelation(x: np.ndarray) -> np.ndarray:
+    """Unbiased autocorrelation summed over rods, normalised to 1 at lag 0."""
+    n = x.shape[0]
+    f = np.fft.rfft(x, n=2 * n, axis=0)
+    r = np.fft.irfft(np.abs(f) ** 2, axis=0)[:n].sum(axis=1)
+    r = r / (n - np.arange(n))
+    return r / r[0]
+
+
+def _span_estimate(t: np.ndarray, dt: float) -> PeriodEstimate:
+    n = len(t)
+    if n < 3:
+        raise CiliaInputError(f"only {n} frames in the beat; a beat needs at least 3 frames")
+    return PeriodEstimate(
+        period=float(t[-1] - t[0] + dt),
+        confidence=SPAN_CONFIDENCE,
+        method="span",
+        n_beats=1.0,
+        frames_per_beat=float(n),
+    )
+
+
+def estimate_period(
+    time: np.ndarray, phi: np.ndarray, *, period: float | None = None
+) -> PeriodEstimate:
+    """Beat period from the autocorrelation of φ, refined on the folded beats.
+
+    ``period`` overrides the estimate (still checked for ≥ 3 frames per beat). A trace
+    shorter than ~1.5 beats is taken to cover exactly one beat (period = span + one
+    frame interval, method "span", low confidence). Fewer than 3 frames per beat is a
+    :class:`CiliaInputError`: such a beat cannot be folded or smoothed.
+    """
+    t, x = _as_arrays(time, phi)
+    n = len(t)
+    dt = float(np.median(np.diff(t)))
+    total = float(t[-1] - t[0] + dt)
+    if period is not None:
+        if not (np.isfinite(period) and period > 0):
+            raise CiliaInputError(f"period must be a positive number of seconds, got {period}")
+        fpb = period / dt
+        if fpb < 3:
+            raise CiliaInputError(
+                f"period {period:g} s is only {fpb:.1f} frames (frame interval {dt:g} s); "
+                "a beat needs at least 3 frames"
+            )
+        return PeriodEstimate(float(period), 1.0, "given", total / period, fpb)
+
+    x = x - x.mean(axis=0)
+    if not np.any(np.abs(x) > 1e-12):
+        raise CiliaInputError("the angles do not change over time; there is no beat to time")
+    # The autocorrelation needs a uniform grid; hand-picked frame times may jitter.
+    if np.ptp(np.diff(t)) > 1e-3 * dt:
+        tu = t[0] + dt * np.arange(int(round((t[-1] - t[0]) / dt)) + 1)
+        xu = np.stack([np.interp(tu, t, col) for col in x.T], axis=1)
+    else:
+        xu = x
+    r = _autocorrelation(xu)
+    max_lag = int(np.floor((len(r) - 1) / MIN_BEATS))
+    # First local minimum, then local maxima beyond it (interior points only).
+    lags = np.arange(1, max_lag)
+    peaks = [k for k in lags if r[k] >= r[k - 1] and r[k] > r[k + 1]]
+    dips = [k for k in lags if r[k] <= r[k - 1] and r[k] < r[k + 1]]
+    first_dip = dips[0] if dips else None
+    cand = [k for k in peaks if first_dip is not None and k > first_dip and r[k] > 0]
+    if not cand:
+        return _span_estimate(t, dt)
+    best = max(r[k] for k in cand)
+    k0 = next(k for k in cand if r[k] >= 0.7 * best)  # the first strong peak, not 2P
+    if k0 < 3:
+        raise CiliaInputError(
+            f"the beat repeats every {k0} frame(s); a beat needs at least 3 frames "
+            "(record at a higher frame rate)"
+        )
+    a, b, c = r[k0 - 1], r[k0], r[k0 + 1]
+    denom = a - 2 * b + c
+    shift = 0.5 * (a - c) / denom if denom < 0 else 0.0
+    p0 = (k0 + float(np.clip(shift, -0.5, 0.5))) * dt
+    peak = float(np.clip(b, 0.0, 1.0))
+
+    # Refine on the folded beats: coarse grid (within the main lobe), then Brent.
+    nb = total / p0
+    m = _n_harmonics(p0 / dt, n)
+    half = min(0.2 * p0, max(dt, 0.5 * p0 / nb))
+    grid = np.linspace(p0 - half, p0 + half, int(min(401, max(41, 40 * nb))))
+    res = np.array([_fold_residual(t, x, p, m) for p in grid])
+    i = int(np.argmin(res))
+    step = grid[1] - grid[0]
+    lo, hi = max(grid[0], grid[i] - step), min(grid[-1], grid[i] + step)
+    opt = minimize_scalar(
+        lambda p: _fold_residual(t, x, p, m),
+        bounds=(lo, hi),
+        method="bounded",
+        options={"xatol": 1e-9 * p0},
+    )
+    p = float(opt.x) if opt.fun <= res[i] else float(grid[i])
+    if p / dt < 3:
+        raise CiliaInputError(
+            f"the beat lasts only {p / dt:.1f} frames; a beat needs at least 3 frames"
+        )
+    explained = float(np.clip(1.0 - min(opt.fun, res[i]) / np.sum(x**2), 0.0, 1.0))
+    nb = total / p
+    confidence = peak * explained * min(1.0, nb - 1.0)
+    return PeriodEstimate(
+        period=p,
+        confidence=float(np.clip(confidence, 0.0, 1.0)),
+        method="autocorrelation",
+        n_beats=float(nb),
+        frames_per_beat=float(p / dt),
+        explained=explained,
+        autocorrelation_peak=peak,
+    )
+
+
+def fold_beats(
+    time: np.ndarray,
+    phi: np.ndarray,
+    period: float,
+    *,
+    n_harmonics: int | None = None,
+    grid: int = 100,
+) -> FoldReport:
+    """Fold the trace onto one beat and report each beat's RMS deviation from the mean.
+
+    The mean beat is a least-squares Fourier series in phase (``n_harmonics`` defaults
+    to what the frames per beat support), so sparse beats that sample different
+    phases still average into one smooth cycle. A beat that stands out (a skipped
+    frame, a different beat mode, a wrong period) has a large ``beat_rms``.
+    """
+    t, x = _as_arrays(time, phi)
+    if not (np.isfinite(period) and period > 0):
+        raise CiliaInputError(f"period must be a positive number of seconds, got {period}")
+    dt = float(np.median(np.diff(t)))
+    if period / dt < 3:
+        raise CiliaInputError(
+            f"period {period:g} s is only {period / dt:.1f} frames; a beat needs at least 3"
+        )
+    m = n_harmonics or _n_harmonics(period / dt, len(t))
+    cycles = (t - t[0]) / period
+    beat = np.floor(cycles + 1e-9).astype(int)
+    phase = cycles - beat
+    phase = np.where(phase < 0, 0.0, phase)
+    d = _design(t - t[0], period, m)
+    coef, *_ = np.linalg.lstsq(d, x, rcond=None)
+    dev = x - d @ coef
+    n_beats = int(beat.max()) + 1
+    beat_rms = np.full(n_beats, np.nan)
+    beat_frames = np.zeros(n_beats, dtype=int)
+    complete = np.zeros(n_beats, dtype=bool)
+    for b in range(n_beats):
+        sel = beat == b
+        beat_frames[b] = int(sel.sum())
+        if sel.any():
+            beat_rms[b] = float(np.sqrt(np.mean(dev[sel] ** 2)))
+        start, end = t[0] + b * period, t[0] + (b + 1) * period
+        complete[b] = t[0] <= start + 0.5 * dt and t[-1] >= end - 1.5 * dt
+    rms = float(np.sqrt(np.mean(dev**2)))
+    spread = float(np.sqrt(np.mean((x - x.mean(axis=0)) ** 2)))
+    g = np.arange(grid) / grid
+    mean_phi = _design(g * period, period, m) @ coef
+    return FoldReport(
+        period=float(period),
+        phase=phase,
+        beat=beat,
+        n_beats=n_beats,
+        beat_rms=beat_rms,
+        beat_frames=beat_frames,
+        beat_complete=complete,
+        rms=rms,
+        relative_rms=rms / spread if spread > 0 else 0.0,
+        worst_beat=int(np.nanargmax(beat_rms)),
+        phase_grid=g,
+        mean_phi=mean_phi,
+        n_harmonics=int(m),
+    )
