@@ -112,6 +112,11 @@ def _decode(raw: bytes, source: str) -> str:
     """Bytes → text, refusing binary files with a message that says what was given."""
     if not raw.strip():
         raise CiliaInputError(f"{source}: the file is empty")
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):  # "Unicode text" from Excel/Windows
+        try:
+            return raw.decode("utf-16")
+        except UnicodeDecodeError:
+            raise CiliaInputError(f"{source}: damaged UTF-16 text") from None
     head = raw[:65536]
     kinds = {
         b"\x89PNG": "a PNG image",
@@ -749,6 +754,7 @@ def load_trace(
     :class:`CiliaInputError` naming the file, line and problem is raised.
     """
     _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, max_bytes)
+    n_rods = None if n_rods is None else int(n_rods)
     path = Path(path)
     source = str(path)
     warn: list[str] = []

@@ -512,3 +512,11 @@ def test_one_percent_period_error_smears_the_beat():
     good = fold_beats(t, phi, period).rms
     bad = fold_beats(t, phi, 1.01 * period).rms
     assert bad > 1.5 * good
+
+
+def test_utf16_and_float_n_rods(tmp_path):
+    t, phi = beat(6)
+    text = long_text(6)
+    path = write(tmp_path, text.encode("utf-16"))
+    tr = load_trace(path, n_rods=20.0, wall_angle=0.0)
+    assert tr.phi.shape == (6, 20)
