@@ -1,0 +1,344 @@
+"""The forward (Cauchy) problem of eq. 2 under a piecewise-constant control (paper section 3).
+
+The right-hand side jumps at interval boundaries, so the integration restarts at each
+one. The system is stiff (b = 5000 against inertia of order N), so it uses an implicit
+method (Radau IIA, order 5, or BDF) with the analytic Jacobian below.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from .chain import forces_from_relative, inertia_matrices, lever, relative_matrix, to_relative
+from .errors import CiliaInputError
+
+
+class ExtraForce(Protocol):
+    """An extra generalised relative force Q^rel(φ, φ̇) with its Jacobians (effects use this)."""
+
+    def q_rel(self, phi: np.ndarray, dphi: np.ndarray) -> np.ndarray: ...
+
+    def jacobians(self, phi: np.ndarray, dphi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(∂Q^rel/∂φ, ∂Q^rel/∂φ̇), each (N, N), at one state."""
+        ...
+
+
+@dataclass(frozen=True)
+class Control:
+    """Piecewise-constant stiffness and equilibria on L equal intervals of the cycle."""
+
+    c: np.ndarray  # (L, N)
+    psi0: np.ndarray  # (L, N)
+
+    @property
+    def n_intervals(self) -> int:
+        return int(self.c.shape[0])
+
+    def interval(self, t: np.ndarray) -> np.ndarray:
+        """Index of the interval holding each phase t (periodic)."""
+        s = np.mod(np.asarray(t, dtype=float), 1.0)
+        return np.minimum((s * self.n_intervals).astype(int), self.n_intervals - 1)
+
+
+@dataclass
+class ForwardResult:
+    """Motion φ(t), φ̇(t) at t_eval, plus solver statistics."""
+
+    t: np.ndarray
+    phi: np.ndarray  # (len(t), N)
+    dphi: np.ndarray
+    nfev: int
+    njev: int
+    nlu: int
+    n_steps: int
+    success: bool
+    message: str = ""
+    final_state: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+class ChainDynamics:
+    """Right-hand side and analytic Jacobian of eq. 2 for the base force model plus extras."""
+
+    def _ab(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A and B at one state via cos(φi−φj) = cicj + sisj (no N×N trig calls)."""
+        cs, sn = np.cos(phi), np.sin(phi)
+        a = self.m * (np.outer(cs, cs) + np.outer(sn, sn))
+        a[self._diag] = self._adiag
+        b = self.m * (np.outer(sn, cs) - np.outer(cs, sn))
+        return a, b
+
+    def __init__(self, n_rods: int, damping: float, extras: Sequence[ExtraForce] = ()):
+        self.n = n_rods
+        self.b = float(damping)
+        self.p = relative_matrix(n_rods)
+        self.ptp = self.p.T @ self.p
+        self.m = lever(n_rods)
+        self.extras = tuple(extras)
+        self.c = np.zeros(n_rods)
+        self.psi0 = np.zeros(n_rods)
+        self._k_phi = np.zeros((n_rods, n_rods))
+        self._diag = np.diag_indices(n_rods)
+        self._adiag = inertia_matrices(np.zeros(n_rods))[0].diagonal().copy()
+
+    def set_control(self, c: np.ndarray, psi0: np.ndarray) -> None:
+        self.c = np.asarray(c, dtype=float)
+        self.psi0 = np.asarray(psi0, dtype=float)
+        self._k_phi = -self.p.T @ (self.c[:, None] * self.p)  # ∂Q/∂φ of the elastic part
+
+    def q_rel(self, phi: np.ndarray, dphi: np.ndarray) -> np.ndarray:
+        q = -self.c * (to_relative(phi) - self.psi0) - self.b * to_relative(dphi)
+        for e in self.extras:
+            q = q + e.q_rel(phi, dphi)
+        return q
+
+    def accel(self, phi: np.ndarray, dphi: np.ndarray) -> np.ndarray:
+        a, b = self._ab(phi)
+        rhs = forces_from_relative(self.q_rel(phi, dphi)) - b @ dphi**2
+        return np.linalg.solve(a, rhs)
+
+    def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
+        n = self.n
+        phi, w = y[:n], y[n:]
+        return np.concatenate([w, self.accel(phi, w)])
+
+    def jac(self, t: float, y: np.ndarray) -> np.ndarray:
+        n = self.n
+        phi, w = y[:n], y[n:]
+        a, b = self._ab(phi)
+        rhs = forces_from_relative(self.q_rel(phi, w)) - b @ w**2
+        alpha = np.linalg.solve(a, rhs)
+        c0 = a.copy()
+        np.fill_diagonal(c0, 0.0)  # M∘cos(Δ) off the diagonal
+        v = w**2
+        dq_dphi = self._k_phi.copy()
+        dq_dw = -self.b * self.ptp
+        for e in self.extras:
+            jp, jw = e.jacobians(phi, w)
+            dq_dphi += self.p.T @ jp
+            dq_dw += self.p.T @ jw
+        # ∂/∂φ of (Q − Bφ̇² − Aα) at fixed α: see MODEL.md §1 and tests/test_forward.py
+        d_phi = dq_dphi - (np.diag(c0 @ v) - c0 * v[None, :]) + (np.diag(b @ alpha) - b * alpha)
+        d_w = dq_dw - 2.0 * b * w[None, :]
+        jac = np.zeros((2 * n, 2 * n))
+        jac[:n, n:] = np.eye(n)
+        jac[n:, :] = np.linalg.solve(a, np.hstack([d_phi, d_w]))
+        return jac
+
+
+def simulate(
+    control: Control,
+    *,
+    damping: float,
+    phi0: np.ndarray,
+    dphi0: np.ndarray,
+    t_span: tuple[float, float] = (0.0, 1.0),
+    t_eval: np.ndarray | None = None,
+    extras: Sequence[ExtraForce] = (),
+    method: Literal["Rodas3", "Radau", "BDF", "LSODA"] = "Rodas3",
+    rtol: float = 1e-5,
+    atol: float = 1e-7,
+) -> ForwardResult:
+    """Integrate eq. 2 from (φ0, φ̇0) over t_span (phases; periodic control), by interval."""
+    n = control.c.shape[1]
+    phi0 = np.asarray(phi0, dtype=float)
+    dphi0 = np.asarray(dphi0, dtype=float)
+    if phi0.shape != (n,) or dphi0.shape != (n,):
+        raise CiliaInputError(f"initial state must have {n} angles and {n} rates")
+    if damping <= 0:
+        raise CiliaInputError(f"damping b must be > 0, got {damping}")
+    t0, t1 = map(float, t_span)
+    if t_eval is None:
+        t_eval = np.linspace(t0, t1, 201)
+    t_eval = np.asarray(t_eval, dtype=float)
+    dyn = ChainDynamics(n, damping, extras)
+    lsteps = control.n_intervals
+    # interval boundaries inside the span
+    k0, k1 = int(np.floor(t0 * lsteps + 1e-12)), int(np.ceil(t1 * lsteps - 1e-12))
+    edges = np.clip(np.arange(k0, k1 + 1) / lsteps, t0, t1)
+    edges[0], edges[-1] = t0, t1
+    y = np.concatenate([phi0, dphi0])
+    out = np.full((t_eval.size, 2 * n), np.nan)
+    nfev = njev = nlu = steps = 0
+    ok, msg = True, ""
+    for k in range(len(edges) - 1):
+        a, b = edges[k], edges[k + 1]
+        if b <= a:
+            continue
+        idx = int(np.floor(0.5 * (a + b) * lsteps)) % lsteps
+        dyn.set_control(control.c[idx], control.psi0[idx])
+        last = k == len(edges) - 2
+        sel = (t_eval >= a) & ((t_eval < b) if not last else (t_eval <= b))
+        if method == "Rodas3":
+            at_start = sel & (t_eval <= a)
+            out[at_start] = y
+            inner = sel & ~at_start
+            try:
+                y_end, vals, st = rodas3(
+                    dyn.rhs, dyn.jac, y, a, b, t_eval=t_eval[inner], rtol=rtol, atol=atol
+                )
+            except RuntimeError as exc:
+                ok, msg = False, f"interval {idx + 1}: {exc}"
+                break
+            out[inner] = vals
+            nfev += st["nfev"]
+            njev += st["njev"]
+            nlu += st["nlu"]
+            steps += st["n_steps"]
+            y = y_end
+            continue
+        sol = solve_ivp(
+            dyn.rhs, (a, b), y, method=method, jac=dyn.jac, rtol=rtol, atol=atol,
+            dense_output=bool(sel.any()),
+        )
+        nfev += sol.nfev
+        njev += sol.njev
+        nlu += sol.nlu
+        steps += sol.t.size - 1
+        if not sol.success:
+            ok, msg = False, f"interval {idx + 1}: {sol.message}"
+            break
+        if sel.any():
+            out[sel] = sol.sol(t_eval[sel]).T
+        y = sol.y[:, -1]
+    return ForwardResult(
+        t=t_eval,
+        phi=out[:, :n],
+        dphi=out[:, n:],
+        nfev=nfev,
+        njev=njev,
+        nlu=nlu,
+        n_steps=steps,
+        success=ok,
+        message=msg,
+        final_state=y,
+    )
+
+
+def simulate_periodic(
+    control: Control,
+    *,
+    damping: float,
+    phi0: np.ndarray,
+    dphi0: np.ndarray | None = None,
+    extras: Sequence[ExtraForce] = (),
+    tol: float = 1e-5,
+    max_cycles: int = 400,
+    n_eval: int = 200,
+    method: Literal["Rodas3", "Radau", "BDF", "LSODA"] = "Radau",
+    rtol: float = 1e-7,
+    atol: float = 1e-9,
+) -> tuple[ForwardResult, int]:
+    """Run whole cycles until two successive cycles differ by less than ``tol`` rad.
+
+    Returns the last cycle (phases in [0, 1)) and the number of cycles run. The base
+    model's whole-chain swing is lightly damped, so this can take tens of cycles.
+    """
+    n = control.c.shape[1]
+    dphi0 = np.zeros(n) if dphi0 is None else dphi0
+    t_eval = np.arange(n_eval) / n_eval
+    prev = None
+    phi, dphi = np.asarray(phi0, float), np.asarray(dphi0, float)
+    for cycle in range(1, max_cycles + 1):
+        res = simulate(
+            control, damping=damping, phi0=phi, dphi0=dphi, t_eval=t_eval, extras=extras,
+            method=method, rtol=rtol, atol=atol,
+        )
+        if not res.success:
+            raise RuntimeError(f"forward simulation failed in cycle {cycle}: {res.message}")
+        if prev is not None and np.max(np.abs(res.phi - prev)) < tol:
+            return res, cycle
+        prev = res.phi
+        phi, dphi = res.final_state[:n], res.final_state[n:]
+    raise RuntimeError(f"no periodic beat after {max_cycles} cycles (tolerance {tol} rad)")
+
+
+# Rodas3 (Sandu et al. 1997): 4-stage, order-3, L-stable, stiffly accurate Rosenbrock method
+# with an embedded order-2 error estimate. Written in the KPP form
+#   (I/(hγ) − J) K_i = f(y + Σ_j a_ij K_j) + Σ_j (c_ij / h) K_j,   y_new = y + Σ m_i K_i.
+_R3_GAMMA = 0.5
+_R3_A = {2: (0.0,), 3: (2.0, 0.0), 4: (2.0, 0.0, 1.0)}
+_R3_C = {2: (4.0,), 3: (1.0, -1.0), 4: (1.0, -1.0, -8.0 / 3.0)}
+_R3_M = (2.0, 0.0, 1.0, 1.0)
+
+
+def rodas3(
+    rhs,
+    jac,
+    y0: np.ndarray,
+    t0: float,
+    t1: float,
+    *,
+    t_eval: np.ndarray,
+    rtol: float,
+    atol: float,
+    h0: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Adaptive Rodas3 over [t0, t1] with an exact Jacobian; cubic Hermite output at t_eval.
+
+    One LU and three right-hand sides per step, so a step costs a few right-hand-side
+    evaluations, which is what makes verification fast.
+    """
+    from scipy.linalg import lu_factor, lu_solve
+
+    y = np.asarray(y0, dtype=float).copy()
+    t = float(t0)
+    span = t1 - t0
+    f0 = rhs(t, y)
+    out = np.empty((t_eval.size, y.size))
+    k_out = 0
+    stats = {"nfev": 1, "njev": 0, "nlu": 0, "n_steps": 0, "n_rejected": 0}
+    if h0 is None:
+        scale = atol + rtol * np.abs(y)
+        d0 = np.sqrt(np.mean((y / scale) ** 2))
+        d1 = np.sqrt(np.mean((f0 / scale) ** 2))
+        h0 = 0.01 * d0 / d1 if d0 > 1e-5 and d1 > 1e-5 else 1e-6
+        h0 = min(h0, 1e-3 * span)
+    h = min(float(h0), span)
+    eye = np.eye(y.size)
+    while t < t1:
+        if t + h > t1 or t1 - (t + h) < 1e-12 * span:
+            h = t1 - t
+        jm = jac(t, y)
+        stats["njev"] += 1
+        while True:
+            lu = lu_factor(eye / (h * _R3_GAMMA) - jm, check_finite=False)
+            stats["nlu"] += 1
+            k1 = lu_solve(lu, f0, check_finite=False)
+            k2 = lu_solve(lu, f0 + (4.0 / h) * k1, check_finite=False)
+            f3 = rhs(t, y + 2.0 * k1)
+            k3 = lu_solve(lu, f3 + (k1 - k2) / h, check_finite=False)
+            y4 = y + 2.0 * k1 + k3
+            f4 = rhs(t, y4)
+            k4 = lu_solve(lu, f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h, check_finite=False)
+            y_new = y4 + k4
+            stats["nfev"] += 2
+            scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))
+            err = np.sqrt(np.mean((k4 / scale) ** 2))
+            if np.isfinite(err) and err <= 1.0:
+                break
+            stats["n_rejected"] += 1
+            h *= max(0.2, 0.9 * err ** (-1 / 3)) if np.isfinite(err) else 0.2
+            if h < 1e-14 * max(1.0, abs(t)):
+                raise RuntimeError(f"step size underflow at t = {t:.6g}")
+        f_new = rhs(t + h, y_new)
+        stats["nfev"] += 1
+        stats["n_steps"] += 1
+        t_new = t + h
+        # cubic Hermite output on (t, t_new]
+        while k_out < t_eval.size and t_eval[k_out] <= t_new + 1e-14 * span:
+            th = (t_eval[k_out] - t) / h
+            h00 = (1 + 2 * th) * (1 - th) ** 2
+            h10 = th * (1 - th) ** 2
+            h01 = th**2 * (3 - 2 * th)
+            h11 = th**2 * (th - 1)
+            out[k_out] = h00 * y + h10 * h * f0 + h01 * y_new + h11 * h * f_new
+            k_out += 1
+        t, y, f0 = t_new, y_new, f_new
+        h *= min(5.0, max(0.2, 0.9 * max(err, 1e-10) ** (-1 / 3)))
+    stats["h_last"] = h
+    return y, out[:k_out], stats

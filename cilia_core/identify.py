@@ -1,0 +1,216 @@
+"""Identification of piecewise-constant stiffness c and equilibria ψ⁰ (paper eqs. 5–8).
+
+For each rod i the force model is  Q^rel_i + bψ̇_i = −c_{i,l} ψ_i + d_{i,l}  on interval l,
+with d = cψ⁰. The least-squares problem in (c, d) is convex. With d profiled out
+interval by interval, what remains is a weighted isotonic regression of per-interval
+slopes in the rod's own reset order (its chain starts at the interval holding the ψ_i
+maximum and wraps round the cycle), clipped to [0, C]. That is exact. Where a ψ⁰ bound
+(eq. 8) binds, the profiled cost of an interval becomes a convex piecewise quadratic in
+c, and a generalised pool-adjacent-violators pass solves that exactly too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import isotonic_regression
+
+_TINY = 1e-300
+
+
+def psi0_bounds(n_rods: int) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 8: |ψ⁰_1| ≤ π/2 at the base, |ψ⁰_i| ≤ π elsewhere."""
+    hi = np.full(n_rods, np.pi)
+    hi[0] = np.pi / 2
+    return -hi, hi
+
+
+@dataclass(frozen=True)
+class IntervalStats:
+    """Sufficient statistics of each (interval, rod) least-squares problem, shape (L, N)."""
+
+    n: np.ndarray  # quadrature weight of the interval
+    mean_psi: np.ndarray
+    mean_y: np.ndarray
+    s_pp: np.ndarray  # Σ w ψ̃²  (centred)
+    s_py: np.ndarray  # Σ w ψ̃ỹ
+    s_yy: np.ndarray  # Σ w ỹ²
+
+
+def interval_stats(psi: np.ndarray, y: np.ndarray, n_intervals: int, w: float) -> IntervalStats:
+    """Stats from samples (L·m, N) laid out interval by interval, each sample of weight w."""
+    g, n_rods = psi.shape
+    m = g // n_intervals
+    p = psi.reshape(n_intervals, m, n_rods)
+    q = y.reshape(n_intervals, m, n_rods)
+    mp, mq = p.mean(axis=1), q.mean(axis=1)
+    pc, qc = p - mp[:, None], q - mq[:, None]
+    return IntervalStats(
+        n=np.full((n_intervals, n_rods), w * m),
+        mean_psi=mp,
+        mean_y=mq,
+        s_pp=w * np.einsum("lmi,lmi->li", pc, pc),
+        s_py=w * np.einsum("lmi,lmi->li", pc, qc),
+        s_yy=w * np.einsum("lmi,lmi->li", qc, qc),
+    )
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Identified control: c and ψ⁰ (L, N), each rod's reset interval, and the LS cost."""
+
+    c: np.ndarray
+    psi0: np.ndarray
+    d: np.ndarray  # c·ψ⁰
+    reset_interval: np.ndarray  # (N,)
+    cost: np.ndarray  # (N,) Σ ∫ (model − target)² per rod
+    bound_active: np.ndarray  # (L, N) bool: a ψ⁰ bound binds
+
+
+def _cost(st: IntervalStats, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    e = st.mean_y + c * st.mean_psi - d
+    return (st.s_pp * c**2 + 2 * st.s_py * c + st.s_yy + st.n * e**2).sum(axis=0)
+
+
+def _block_argmin(base2: float, base1: float, terms: np.ndarray, c_max: float) -> float:
+    """argmin over [0, c_max] of base2·c² + 2·base1·c + Σ n·relu(s(a + b c))².
+
+    ``terms`` rows are (n, s, a, b). The derivative is piecewise linear and non-decreasing,
+    so its root is found exactly from its values at the kinks.
+    """
+
+    def deriv(c: np.ndarray) -> np.ndarray:
+        c = np.atleast_1d(c)
+        val = 2 * base2 * c + 2 * base1
+        if terms.size:
+            n, s, a, b = terms.T
+            arg = s[None, :] * (a[None, :] + b[None, :] * c[:, None])
+            val = val + (np.maximum(arg, 0.0) * (2 * n * s * b)[None, :]).sum(axis=1)
+        return val
+
+    if deriv(0.0)[0] >= 0:
+        return 0.0
+    top = c_max if np.isfinite(c_max) else np.inf
+    if np.isfinite(top) and deriv(top)[0] <= 0:
+        return float(top)
+    kinks = np.array([], dtype=float)
+    if terms.size:
+        b = terms[:, 3]
+        ok = np.abs(b) > 0
+        kinks = -terms[ok, 2] / b[ok]
+        kinks = np.sort(kinks[(kinks > 0) & (kinks < top)])
+    pts = np.concatenate([[0.0], kinks])
+    dv = deriv(pts)
+    j = int(np.searchsorted(dv >= 0, True))  # first kink with derivative ≥ 0
+    if j < len(pts):
+        c0, c1, d0, d1 = pts[j - 1], pts[j], dv[j - 1], dv[j]
+        return float(c0 - d0 * (c1 - c0) / (d1 - d0)) if d1 != d0 else float(c1)
+    # root lies beyond the last kink, where the derivative is linear
+    c0 = pts[-1]
+    c1 = c0 + 1.0 + abs(c0)
+    d0, d1 = deriv(np.array([c0, c1]))
+    if d1 <= d0:
+        return float(top if np.isfinite(top) else c0)
+    root = c0 - d0 * (c1 - c0) / (d1 - d0)
+    return float(min(root, top))
+
+
+def _rod_bounded(
+    st: IntervalStats, i: int, order: np.ndarray, lo: float, hi: float, c_max: float
+) -> np.ndarray:
+    """Exact c for one rod with ψ⁰ bounds, by generalised PAVA along ``order``."""
+    # per interval: s_pp c² + 2 s_py c + n·relu(my + c(mp − hi))² + n·relu(−(my + c(mp − lo)))²
+    terms_of = []
+    for l in order:
+        n, mp, my = st.n[l, i], st.mean_psi[l, i], st.mean_y[l, i]
+        terms_of.append(np.array([[n, 1.0, my, mp - hi], [n, -1.0, my, mp - lo]]))
+    blocks: list[tuple[float, float, np.ndarray, int, float]] = []  # (b2, b1, terms, count, value)
+    for k, l in enumerate(order):
+        b2, b1, tm, cnt = st.s_pp[l, i], st.s_py[l, i], terms_of[k], 1
+        val = _block_argmin(b2, b1, tm, c_max)
+        while blocks and blocks[-1][4] > val:
+            pb2, pb1, ptm, pcnt, _ = blocks.pop()
+            b2, b1, tm, cnt = b2 + pb2, b1 + pb1, np.vstack([ptm, tm]), cnt + pcnt
+            val = _block_argmin(b2, b1, tm, c_max)
+        blocks.append((b2, b1, tm, cnt, val))
+    c_ord = np.concatenate([np.full(b[3], b[4]) for b in blocks])
+    c = np.empty(len(order))
+    c[order] = c_ord
+    return c
+
+
+def _rod_chain(
+    st: IntervalStats, i: int, reset: int, slope: np.ndarray, wts: np.ndarray,
+    lo: float, hi: float, c_max: float,
+) -> np.ndarray:
+    """Exact c for one rod whose monotone chain starts at interval ``reset``."""
+    n_intervals = slope.shape[0]
+    order = np.roll(np.arange(n_intervals), -reset)
+    c = np.empty(n_intervals)
+    c[order] = np.clip(isotonic_regression(slope[order], weights=wts[order]).x, 0.0, c_max)
+    mean_psi, mean_y = st.mean_psi[:, i], st.mean_y[:, i]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        psi0 = np.where(c > 0, (mean_y + c * mean_psi) / c, mean_psi)
+    if ((c > 0) & ((psi0 < lo) | (psi0 > hi))).any():
+        c = _rod_bounded(st, i, order, lo, hi, c_max)
+    return c
+
+
+def _cost_rod(st: IntervalStats, i: int, c: np.ndarray, lo: float, hi: float) -> float:
+    d = np.clip(st.mean_y[:, i] + c * st.mean_psi[:, i], c * lo, c * hi)
+    e = st.mean_y[:, i] + c * st.mean_psi[:, i] - d
+    return float(np.sum(st.s_pp[:, i] * c**2 + 2 * st.s_py[:, i] * c + st.s_yy[:, i]
+                        + st.n[:, i] * e**2))
+
+
+def identify_free(
+    psi: np.ndarray,
+    target: np.ndarray,
+    n_intervals: int,
+    *,
+    stiffness_max: float = np.inf,
+    weight: float | None = None,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Identification:
+    """Exact constrained least squares for the paper's free equilibria (eqs. 5–8).
+
+    ``psi`` and ``target`` are (L·m, N) samples on a uniform phase grid laid out interval
+    by interval; ``target`` is the positional force Q^rel + bψ̇ from the inverse dynamics.
+    """
+    g, n_rods = psi.shape
+    if g % n_intervals:
+        raise ValueError("the sample grid must hold the same number of samples in every interval")
+    w = 1.0 / g if weight is None else weight
+    st = interval_stats(psi, target, n_intervals, w)
+    lo, hi = psi0_bounds(n_rods) if bounds is None else bounds
+    m = g // n_intervals
+    # c can only drop at an interval boundary: try the two boundaries around each ψ_i peak
+    peak = np.argmax(psi, axis=0)
+    cand = np.stack([peak // m, (peak // m + 1) % n_intervals])
+    slope = -st.s_py / np.maximum(st.s_pp, _TINY)
+    wts = np.maximum(st.s_pp, 1e-15 * (st.s_pp.max() + _TINY))
+    c = np.empty((n_intervals, n_rods))
+    reset = np.empty(n_rods, dtype=int)
+    for i in range(n_rods):
+        best = None
+        for r in (cand[0, i], cand[1, i]) if n_intervals > 1 else (cand[0, i],):
+            ci = _rod_chain(st, i, int(r), slope[:, i], wts[:, i], lo[i], hi[i], stiffness_max)
+            cost_i = _cost_rod(st, i, ci, lo[i], hi[i])
+            if best is None or cost_i < best[0] - 1e-12 * abs(best[0]):
+                best = (cost_i, r, ci)
+        c[:, i], reset[i] = best[2], best[1]
+    d = np.clip(st.mean_y + c * st.mean_psi, c * lo[None, :], c * hi[None, :])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        psi0 = np.where(c > 0, d / c, np.clip(st.mean_psi, lo[None, :], hi[None, :]))
+    bound_active = (c > 0) & (
+        np.isclose(psi0, lo[None, :], atol=1e-12) | np.isclose(psi0, hi[None, :], atol=1e-12)
+    )
+    return Identification(
+        c=c,
+        psi0=psi0,
+        d=d,
+        reset_interval=reset.astype(int),
+        cost=_cost(st, c, d),
+        bound_active=bound_active,
+    )

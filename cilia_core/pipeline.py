@@ -1,0 +1,236 @@
+"""The five stages composed: trace → smoothing → inverse dynamics → identification → verification.
+
+Each stage is a function of its own module; ``fit`` only wires them together and times
+them, and returns everything the app and the reports need in one :class:`FitResult`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from .chain import resample_chain, to_relative
+from .errors import CiliaInputError
+from .forward import Control, simulate
+from .identify import identify_free
+from .inverse import inverse_dynamics
+from .smoothing import SmoothBeat, fold_phase, smooth_periodic
+from .trace import Trace
+
+ControlLaw = Literal["free"]
+MAX_RODS = 200
+MAX_INTERVALS = 2000
+
+
+@dataclass
+class FitResult:
+    """Everything one fit produced. Arrays on the phase grid ``t`` have shape (G, N)."""
+
+    params: dict[str, Any]
+    period: float  # seconds
+    t: np.ndarray  # (G,) phase grid (interval midpoints), in [0, 1)
+    phi_smooth: np.ndarray
+    dphi_smooth: np.ndarray
+    ddphi_smooth: np.ndarray
+    psi_smooth: np.ndarray
+    q_rel: np.ndarray  # inverse dynamics
+    q_model: np.ndarray  # identified force model
+    residual: np.ndarray  # q_model − q_rel
+    c: np.ndarray  # (L, N)
+    psi0: np.ndarray  # (L, N)
+    reset_interval: np.ndarray  # (N,)
+    bound_active: np.ndarray  # (L, N)
+    phi_sim: np.ndarray  # forward motion (NaN when not verified)
+    K: np.ndarray  # (N,) ∫(φ − φ̃)² dt per rod
+    K_mean: float
+    residual_rms_rel: float
+    frames_phase: np.ndarray  # (frames,) phase of each input frame
+    phi_frames: np.ndarray  # (frames, N) input angles at this N
+    smooth: SmoothBeat
+    timings: dict[str, float] = field(default_factory=dict)
+    verified: bool = True
+    solver_stats: dict[str, Any] = field(default_factory=dict)
+    effects: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    @property
+    def n_rods(self) -> int:
+        return int(self.c.shape[1])
+
+    @property
+    def n_intervals(self) -> int:
+        return int(self.c.shape[0])
+
+    def interval_of(self, t: np.ndarray) -> np.ndarray:
+        """Index of the control interval holding each phase."""
+        s = np.mod(np.asarray(t, dtype=float), 1.0)
+        return np.minimum((s * self.n_intervals).astype(int), self.n_intervals - 1)
+
+    def residual_map(self) -> np.ndarray:
+        """RMS force residual per (interval, rod), (L, N): where the model fails, by phase."""
+        g = self.t.size // self.n_intervals
+        r = self.residual.reshape(self.n_intervals, g, self.n_rods)
+        return np.sqrt(np.mean(r**2, axis=1))
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-safe summary (lists and floats)."""
+
+        def arr(x: np.ndarray) -> list:
+            return np.where(np.isfinite(x), x, None).tolist()
+
+        return {
+            "K": arr(self.K),
+            "K_mean": float(self.K_mean) if np.isfinite(self.K_mean) else None,
+            "c": arr(self.c),
+            "psi0": arr(self.psi0),
+            "reset_interval": self.reset_interval.tolist(),
+            "residual_rms_rel": float(self.residual_rms_rel),
+            "period_s": float(self.period),
+            "params": {k: (v if not isinstance(v, float) or np.isfinite(v) else str(v))
+                       for k, v in self.params.items()},
+            "timings_s": {k: float(v) for k, v in self.timings.items()},
+            "smoothing_lambda": self.smooth.lam.tolist(),
+            "verified": self.verified,
+            "solver": self.solver_stats,
+            "effects": self.effects,
+        }
+
+
+def check_params(
+    *, n_rods: int, n_intervals: int, damping: float, stiffness_max: float,
+    smoothing: float | None,
+) -> None:
+    """Reject out-of-range inputs with a message that names the parameter."""
+    if not isinstance(n_rods, int | np.integer) or not 1 <= n_rods <= MAX_RODS:
+        raise CiliaInputError(f"number of rods N must be an integer in 1…{MAX_RODS}, got {n_rods}")
+    if not isinstance(n_intervals, int | np.integer) or not 1 <= n_intervals <= MAX_INTERVALS:
+        raise CiliaInputError(
+            f"number of intervals L must be an integer in 1…{MAX_INTERVALS}, got {n_intervals}"
+        )
+    if not (np.isfinite(damping) and damping > 0):
+        raise CiliaInputError(f"damping b must be a finite number > 0, got {damping}")
+    if not (stiffness_max > 0) or np.isnan(stiffness_max):
+        raise CiliaInputError(f"stiffness bound C must be > 0, got {stiffness_max}")
+    if smoothing is not None and not (np.isfinite(smoothing) and smoothing >= 0):
+        raise CiliaInputError(f"smoothing strength must be ≥ 0 (or automatic), got {smoothing}")
+
+
+def resolve_period(trace: Trace, period: float | None) -> tuple[float, dict[str, Any]]:
+    """The period to use: given, stated by the trace, or estimated from the data."""
+    if period is not None:
+        if not (np.isfinite(period) and period > 0):
+            raise CiliaInputError(f"period must be a positive number of seconds, got {period}")
+        return float(period), {"method": "given"}
+    if trace.period is not None:
+        return float(trace.period), {"method": "trace"}
+    from .period import estimate_period
+
+    est = estimate_period(trace.time, trace.phi)
+    return float(est.period), {"method": est.method, "confidence": float(est.confidence)}
+
+
+def phase_grid(n_intervals: int, *, min_samples: int = 400, per_interval: int | None = None):
+    """Midpoint grid with the same number of samples in each interval (quadrature for ∫dt)."""
+    m = per_interval or max(4, int(np.ceil(min_samples / n_intervals)))
+    g = m * n_intervals
+    return (np.arange(g) + 0.5) / g
+
+
+def fit(
+    trace: Trace,
+    *,
+    n_rods: int | None = None,
+    n_intervals: int = 50,
+    damping: float = 5000.0,
+    stiffness_max: float = np.inf,
+    smoothing: float | None = None,
+    period: float | None = None,
+    control: ControlLaw = "free",
+    verify: bool = True,
+    rtol: float = 1e-4,
+    atol: float = 1e-6,
+) -> FitResult:
+    """Fit the paper's model to a trace and verify it by forward simulation.
+
+    ``smoothing=None`` chooses the spline's strength by GCV. ``stiffness_max`` is C (no
+    bound by default). The identification is exact for constraints (7) and (8).
+    """
+    n_rods = trace.n_rods if n_rods is None else n_rods
+    check_params(
+        n_rods=n_rods, n_intervals=n_intervals, damping=damping, stiffness_max=stiffness_max,
+        smoothing=smoothing,
+    )
+    if control != "free":
+        raise CiliaInputError(f"unknown control law {control!r}; choose 'free'")
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    phi_frames = resample_chain(trace.phi, n_rods)
+    per, per_info = resolve_period(trace, period)
+    span = trace.time[-1] - trace.time[0]
+    n_beats = max(span / per, 1e-12) + (np.median(np.diff(trace.time)) / per)
+    if trace.n_frames / n_beats < 3:
+        raise CiliaInputError(
+            f"{trace.source or 'trace'}: {trace.n_frames / n_beats:.1f} frames per beat "
+            f"(period {per:g} s); at least 3 are needed"
+        )
+    phase = fold_phase(trace.time, per)
+    timings["prepare"] = time.perf_counter() - t_start
+
+    t0 = time.perf_counter()
+    sb = smooth_periodic(phase, phi_frames, lam=smoothing)
+    t = phase_grid(n_intervals)
+    phi, dphi, ddphi = sb(t, 0), sb(t, 1), sb(t, 2)
+    timings["smoothing"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _, q_rel = inverse_dynamics(phi, dphi, ddphi)
+    psi, dpsi = to_relative(phi), to_relative(dphi)
+    timings["inverse_dynamics"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    ident = identify_free(psi, q_rel + damping * dpsi, n_intervals, stiffness_max=stiffness_max)
+    timings["identification"] = time.perf_counter() - t0
+
+    m = t.size // n_intervals
+    c_t = np.repeat(ident.c, m, axis=0)
+    p0_t = np.repeat(ident.psi0, m, axis=0)
+    q_model = -c_t * (psi - p0_t) - damping * dpsi
+    residual = q_model - q_rel
+    rms_rel = float(np.sqrt(np.sum(residual**2) / max(np.sum(q_rel**2), 1e-300)))
+
+    t0 = time.perf_counter()
+    solver_stats: dict[str, Any] = {}
+    if verify:
+        phi0, dphi0 = sb(np.array([0.0]), 0)[0], sb(np.array([0.0]), 1)[0]
+        fw = simulate(
+            Control(ident.c, ident.psi0), damping=damping, phi0=phi0, dphi0=dphi0,
+            t_eval=t, rtol=rtol, atol=atol,
+        )
+        phi_sim = fw.phi
+        k = np.mean((phi_sim - phi) ** 2, axis=0) if fw.success else np.full(n_rods, np.inf)
+        solver_stats = {
+            "method": "Rodas3", "rtol": rtol, "atol": atol, "n_steps": fw.n_steps,
+            "nfev": fw.nfev, "njev": fw.njev, "success": fw.success, "message": fw.message,
+        }
+    else:
+        phi_sim = np.full_like(phi, np.nan)
+        k = np.full(n_rods, np.nan)
+    timings["verification"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+
+    params = {
+        "n_rods": int(n_rods), "n_intervals": int(n_intervals), "damping": float(damping),
+        "stiffness_max": float(stiffness_max), "smoothing": smoothing, "control": control,
+        "period_method": per_info.get("method"), "period_confidence": per_info.get("confidence"),
+        "source": trace.source,
+    }
+    return FitResult(
+        params=params, period=per, t=t, phi_smooth=phi, dphi_smooth=dphi, ddphi_smooth=ddphi,
+        psi_smooth=psi, q_rel=q_rel, q_model=q_model, residual=residual, c=ident.c,
+        psi0=ident.psi0, reset_interval=ident.reset_interval, bound_active=ident.bound_active,
+        phi_sim=phi_sim, K=k, K_mean=float(np.mean(k)), residual_rms_rel=rms_rel,
+        frames_phase=phase, phi_frames=phi_frames, smooth=sb, timings=timings,
+        verified=verify, solver_stats=solver_stats,
+    )

@@ -1,0 +1,175 @@
+"""Beats whose truth is known: the chain run forward under a chosen control.
+
+Tests and the sample-data scripts use these. The generator runs whole cycles until two
+successive cycles differ by less than ``tol`` rad, so the beat is truly periodic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .chain import to_relative
+from .forward import Control, ExtraForce, simulate_periodic
+from .trace import Trace, make_trace
+
+
+@dataclass(frozen=True)
+class SyntheticBeat:
+    """A generated trace with the control (and extra forces) that made it."""
+
+    trace: Trace
+    control: Control
+    damping: float
+    cycles: int  # cycles run until periodic
+    phi_clean: np.ndarray  # (frames, N) noise-free angles
+    reset_interval: np.ndarray  # (N,) interval holding each ψ_i maximum
+
+
+def travelling_bend_control(
+    n_rods: int,
+    n_intervals: int,
+    *,
+    base_amplitude: float = 0.9,
+    bend_amplitude: float = 0.06,
+    lag: float = 0.03,
+    c_min: float = 5.0e4,
+    c_rise: float = 1.0,
+    reset: np.ndarray | None = None,
+) -> Control:
+    """A two-stroke control: the base swings, a bend travels tipward with phase ``lag``/rod.
+
+    Stiffness rises by the factor (1 + c_rise) through each rod's cycle, starting at its
+    ``reset`` interval (default: where its ψ⁰ peaks), so it obeys the paper's eq. 7 chain.
+    """
+    s = (np.arange(n_intervals) + 0.5) / n_intervals
+    k = np.arange(n_rods)
+    # a fast effective stroke: skewed phase map, then the recovery bend
+    skew = s + 0.18 * np.sin(2 * np.pi * s)
+    psi0 = np.empty((n_intervals, n_rods))
+    psi0[:, 0] = base_amplitude * np.cos(2 * np.pi * skew)
+    psi0[:, 1:] = bend_amplitude * np.cos(2 * np.pi * (skew[:, None] - lag * k[None, 1:]))
+    if reset is None:  # ψ_i peaks as the interval of highest ψ⁰_i ends
+        reset = (np.argmax(psi0, axis=0) + 1) % n_intervals
+    ramp = np.empty((n_intervals, n_rods))
+    for i in range(n_rods):
+        order = np.roll(np.arange(n_intervals), -int(reset[i]))
+        ramp[order, i] = np.linspace(0.0, 1.0, n_intervals)
+    c = c_min * (1.0 + c_rise * ramp)
+    return Control(c=c, psi0=psi0)
+
+
+def two_position_control(
+    n_rods: int,
+    n_intervals: int = 10,
+    *,
+    position_1: tuple[float, float] = (0.8, 0.25),
+    position_2: tuple[float, float] = (-0.9, -0.3),
+    effective: float = 0.4,
+    start: float = 0.1,
+    lag: float = 0.1,
+    c_low: float = 4.0e4,
+    c_high: float = 1.2e5,
+    relaxed: float = 0.4,
+) -> Control:
+    """The paper's two-equilibrium hypothesis: each hinge flips between two equilibria.
+
+    Rod i holds equilibrium I (``position_1``: base, other hinges) from phase
+    ``start + i·lag`` for a fraction ``effective`` of the cycle, then equilibrium II. Its
+    stiffness drops to ``c_low`` when it leaves I (where ψ_i peaks), and rises to
+    ``c_high`` a fraction ``relaxed`` of the cycle later. Controls change only at a few
+    boundaries, so most intervals are far from any switch.
+    """
+    lsz = n_intervals
+    c = np.empty((lsz, n_rods))
+    psi0 = np.empty((lsz, n_rods))
+    for i in range(n_rods):
+        k0 = int(round((start + i * lag) * lsz))
+        k1 = k0 + int(round(effective * lsz))
+        k2 = k1 + int(round(relaxed * lsz))
+        idx = np.arange(lsz)
+        in_one = ((idx - k0) % lsz) < (k1 - k0)
+        low = ((idx - k1) % lsz) < (k2 - k1)
+        j = 0 if i == 0 else 1
+        psi0[:, i] = np.where(in_one, position_1[j], position_2[j])
+        c[:, i] = np.where(low, c_low, c_high)
+    return Control(c=c, psi0=psi0)
+
+
+def generate_beat(
+    control: Control,
+    *,
+    damping: float = 5000.0,
+    extras: Sequence[ExtraForce] = (),
+    frames_per_beat: int = 100,
+    n_beats: int = 1,
+    period_s: float = 0.04,
+    noise_deg: float = 0.0,
+    seed: int = 0,
+    tol: float = 1e-5,
+    phi_start: np.ndarray | None = None,
+) -> SyntheticBeat:
+    """Run ``control`` until periodic, then sample ``n_beats`` beats with angle noise."""
+    phi0 = np.cumsum(control.psi0[0]) if phi_start is None else phi_start
+    res, cycles = simulate_periodic(
+        control, damping=damping, phi0=phi0, extras=extras, tol=tol,
+        n_eval=max(frames_per_beat, 200),
+    )
+    # resample the periodic cycle at the frame phases via a second, exact run
+    from .forward import simulate
+
+    frames = frames_per_beat * n_beats
+    ph = np.arange(frames) / frames_per_beat
+    fw = simulate(
+        control, damping=damping, phi0=res.phi[0], dphi0=res.dphi[0], t_span=(0.0, n_beats),
+        t_eval=ph, extras=extras, method="Radau", rtol=1e-8, atol=1e-10,
+    )
+    clean = fw.phi
+    rng = np.random.default_rng(seed)
+    noisy = clean + np.deg2rad(noise_deg) * rng.standard_normal(clean.shape)
+    trace = make_trace(
+        ph * period_s, noisy, period=period_s, source="synthetic",
+        meta={"generator": "cilia_core.synthetic", "noise_deg": noise_deg, "cycles": cycles},
+    )
+    m = res.phi.shape[0]
+    reset = (np.argmax(to_relative(res.phi), axis=0) * control.n_intervals) // m
+    return SyntheticBeat(
+        trace=trace, control=control, damping=damping, cycles=cycles, phi_clean=clean,
+        reset_interval=reset,
+    )
+
+
+def base_model_beat(
+    n_rods: int = 10,
+    n_intervals: int = 10,
+    *,
+    frames_per_beat: int = 100,
+    n_beats: int = 1,
+    noise_deg: float = 0.0,
+    seed: int = 0,
+    damping: float = 5000.0,
+    **control_kw,
+) -> SyntheticBeat:
+    """A beat of the base model whose stiffness chain resets where each ψ_i truly peaks.
+
+    The reset intervals depend on the motion, so the control is rebuilt from the motion
+    until they agree (two or three passes).
+    """
+    ctl = travelling_bend_control(n_rods, n_intervals, **control_kw)
+    beat = generate_beat(ctl, damping=damping, frames_per_beat=frames_per_beat, tol=1e-5)
+    for _ in range(4):
+        ctl_new = travelling_bend_control(
+            n_rods, n_intervals, reset=beat.reset_interval, **control_kw
+        )
+        if np.array_equal(ctl_new.c, beat.control.c):
+            break
+        beat = generate_beat(
+            ctl_new, damping=damping, frames_per_beat=frames_per_beat, tol=1e-5,
+            phi_start=beat.phi_clean[0],
+        )
+    return generate_beat(
+        beat.control, damping=damping, frames_per_beat=frames_per_beat, n_beats=n_beats,
+        noise_deg=noise_deg, seed=seed, phi_start=beat.phi_clean[0],
+    )
