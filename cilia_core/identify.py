@@ -152,7 +152,8 @@ def _rod_chain(
     mean_psi, mean_y = st.mean_psi[:, i], st.mean_y[:, i]
     with np.errstate(divide="ignore", invalid="ignore"):
         psi0 = np.where(c > 0, (mean_y + c * mean_psi) / c, mean_psi)
-    if ((c > 0) & ((psi0 < lo) | (psi0 > hi))).any():
+    # at c = 0 the bounds force d = 0, so a zero stiffness also needs the exact pass
+    if ((c <= 0) | (psi0 < lo) | (psi0 > hi)).any():
         c = _rod_bounded(st, i, order, lo, hi, c_max)
     return c
 

@@ -70,8 +70,8 @@ def two_position_control(
     effective: float = 0.4,
     start: float = 0.1,
     lag: float = 0.1,
-    c_low: float = 4.0e4,
-    c_high: float = 1.2e5,
+    c_low: float = 1.0e4,
+    c_high: float = 3.0e4,
     relaxed: float = 0.4,
 ) -> Control:
     """The paper's two-equilibrium hypothesis: each hinge flips between two equilibria.
@@ -141,8 +141,17 @@ def generate_beat(
     )
 
 
+def _with_reset(control: Control, reset: np.ndarray) -> Control:
+    """Rotate each rod's stiffness pattern so its drop falls at interval ``reset[i]``."""
+    c = control.c.copy()
+    for i in range(c.shape[1]):
+        drop = int(np.argmin(c[:, i] - np.roll(c[:, i], 1)))  # where c falls
+        c[:, i] = np.roll(c[:, i], int(reset[i]) - drop)
+    return Control(c=c, psi0=control.psi0)
+
+
 def base_model_beat(
-    n_rods: int = 10,
+    n_rods: int = 5,
     n_intervals: int = 10,
     *,
     frames_per_beat: int = 100,
@@ -152,23 +161,25 @@ def base_model_beat(
     damping: float = 5000.0,
     **control_kw,
 ) -> SyntheticBeat:
-    """A beat of the base model whose stiffness chain resets where each ψ_i truly peaks.
+    """A base-model beat that obeys eq. 7: each c_i drops where ψ_i truly peaks.
 
-    The reset intervals depend on the motion, so the control is rebuilt from the motion
-    until they agree (two or three passes).
+    Starts from :func:`two_position_control`, then moves each rod's stiffness drop to
+    the interval boundary nearest its ψ_i maximum and re-runs, until they agree.
     """
-    ctl = travelling_bend_control(n_rods, n_intervals, **control_kw)
-    beat = generate_beat(ctl, damping=damping, frames_per_beat=frames_per_beat, tol=1e-5)
-    for _ in range(4):
-        ctl_new = travelling_bend_control(
-            n_rods, n_intervals, reset=beat.reset_interval, **control_kw
-        )
-        if np.array_equal(ctl_new.c, beat.control.c):
+    ctl = two_position_control(n_rods, n_intervals, **control_kw)
+    beat = generate_beat(ctl, damping=damping, frames_per_beat=frames_per_beat)
+    for _ in range(6):
+        psi = to_relative(beat.phi_clean)
+        peak = np.argmax(psi, axis=0) / frames_per_beat  # phase of each ψ_i maximum
+        reset = np.round(peak * n_intervals).astype(int) % n_intervals
+        new = _with_reset(beat.control, reset)
+        if np.array_equal(new.c, beat.control.c):
             break
         beat = generate_beat(
-            ctl_new, damping=damping, frames_per_beat=frames_per_beat, tol=1e-5,
-            phi_start=beat.phi_clean[0],
+            new, damping=damping, frames_per_beat=frames_per_beat, phi_start=beat.phi_clean[0]
         )
+    else:
+        raise RuntimeError("stiffness resets did not settle on the ψ maxima")
     return generate_beat(
         beat.control, damping=damping, frames_per_beat=frames_per_beat, n_beats=n_beats,
         noise_deg=noise_deg, seed=seed, phi_start=beat.phi_clean[0],

@@ -1,0 +1,181 @@
+"""The ``cilia`` command: fit, diagnose and serve from the shell.
+
+Every user-fixable problem (file, parameter) is printed as one line naming it, with
+exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CiliaInputError
+
+_DEFAULTS = {"intervals": 50, "damping": 5000.0, "stiffness_max": float("inf")}
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def _add_trace_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("trace", help="trace file (long CSV, Poon 4-column, angle table) or ImageJ folder/zip")
+    p.add_argument("--rods", "-N", type=int, default=None,
+                   help="number of rods N (default: the trace's own; 20 for polylines)")
+    p.add_argument("--period", type=_number, default=None,
+                   help="beat period in seconds (default: estimated by autocorrelation)")
+    p.add_argument("--fps", type=_number, default=None, help="frames per second, where the file has frames")
+    p.add_argument("--pixel-size", type=_number, default=None, help="µm per pixel, where the file has pixels")
+    p.add_argument("--wall-angle", type=_number, default=None,
+                   help="direction of the cell surface in radians (default: estimated)")
+    p.add_argument("--length-policy", choices=["scale", "truncate"], default="scale",
+                   help="what to do with frames whose traced length is off (default: scale)")
+    p.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"],
+                   help="damping b (default: %(default)g)")
+    p.add_argument("--json", type=Path, default=None, help="write the full result as JSON here")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="cilia",
+        description="Cilia Beat Lab: identify a hinged-rod model of a beating cilium "
+        "(Krivovichev & Tregoubov 2011) by inverse dynamics, and verify it.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    f = sub.add_parser("fit", help="fit c(t) and ψ⁰(t) and verify by forward simulation",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _add_trace_options(f)
+    f.add_argument("--intervals", "-L", type=int, default=_DEFAULTS["intervals"],
+                   help="number of control intervals L")
+    f.add_argument("--stiffness-max", "-C", type=_number, default=_DEFAULTS["stiffness_max"],
+                   help="upper bound C on the stiffness (inf: does not bind)")
+    f.add_argument("--smoothing", type=_number, default=None,
+                   help="spline smoothing strength λ (default: chosen by GCV)")
+    f.add_argument("--control", default="free", help="control law: free (paper eqs. 6-8) or smooth")
+    f.add_argument("--effects", default="", help="comma-separated extra effects, e.g. fluid_drag")
+    f.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law")
+    f.add_argument("--no-verify", action="store_true", help="skip the forward simulation")
+
+    d = sub.add_parser("diagnose", help="rank the physical effects the model is missing",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    _add_trace_options(d)
+    d.add_argument("--control", default="smooth", help="control law used for the ranking")
+    d.add_argument("--effects", default="", help="effects already included, comma-separated")
+    d.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law")
+
+    s = sub.add_parser("serve", help="start the browser app",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("trace", nargs="?", default=None, help="trace to open (default: the shipped sample)")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind; anything but loopback is public")
+    s.add_argument("--port", type=int, default=8080, help="port")
+    return ap
+
+
+def _load(args: argparse.Namespace):
+    from .formats import load_trace
+
+    return load_trace(
+        args.trace, n_rods=args.rods, fps=args.fps, pixel_size=args.pixel_size,
+        wall_angle=args.wall_angle, length_policy=args.length_policy, period=args.period,
+    )
+
+
+def _effects(text: str) -> tuple[str, ...]:
+    return tuple(e.strip() for e in text.split(",") if e.strip())
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3e}" if np.isfinite(x) else str(x)
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from .pipeline import fit
+
+    trace = _load(args)
+    kw = {}
+    effects = _effects(args.effects)
+    if effects:
+        kw["effects"] = effects
+    if args.harmonics is not None:
+        kw["n_harmonics"] = args.harmonics
+    res = fit(
+        trace, n_rods=args.rods, n_intervals=args.intervals, damping=args.damping,
+        stiffness_max=args.stiffness_max, smoothing=args.smoothing, period=args.period,
+        control=args.control, verify=not args.no_verify, **kw,
+    )
+    out = res.to_json()
+    n = res.n_rods
+    print(f"{trace.source}: {trace.n_frames} frames, period {res.period:.6g} s, "
+          f"N = {n}, L = {res.n_intervals}, b = {args.damping:g}, C = {args.stiffness_max:g}")
+    print(f"force residual (relative RMS): {res.residual_rms_rel:.4f}")
+    print(f"K_mean = {_fmt(res.K_mean)}")
+    print("  rod        K_i   c_min      c_max")
+    for i in range(n):
+        print(f"  {i + 1:3d}  {_fmt(res.K[i])}  {res.c[:, i].min():9.4g}  {res.c[:, i].max():9.4g}")
+    for name, coefs in out.get("effects", {}).items():
+        print(f"  effect {name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in coefs.items()))
+    print("timings (s): " + ", ".join(f"{k} {v:.4f}" for k, v in res.timings.items()))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    from .diagnose import diagnose
+
+    trace = _load(args)
+    kw = {}
+    if args.harmonics is not None:
+        kw["n_harmonics"] = args.harmonics
+    dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
+                  effects=_effects(args.effects), **kw)
+    out = dg.to_json()
+    print(f"{trace.source}: error metric: {out['error_metric']}")
+    print("  rank  effect                 before      after   significant")
+    for k, row in enumerate(out["ranking"], 1):
+        print(f"  {k:4d}  {row['effect']:20s} {row['error_before']:.4e} {row['error_after']:.4e}"
+              f"   {'yes' if row['significant'] else 'no'}")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from app import serve
+
+    serve(args.trace, host=args.host, port=args.port)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``cilia`` console script."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "fit":
+            return _cmd_fit(args)
+        if args.command == "diagnose":
+            return _cmd_diagnose(args)
+        return _cmd_serve(args)
+    except CiliaInputError as exc:
+        print(f"cilia: error: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        print(f"cilia: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
