@@ -1,0 +1,22 @@
+"""Shared fixtures: generated beats are expensive (periodic runs), so build them once."""
+
+from __future__ import annotations
+
+import pytest
+
+from cilia_core.synthetic import base_model_beat, generate_beat
+
+
+@pytest.fixture(scope="session")
+def truth_beat():
+    """A periodic base-model beat (N = 5, L = 10, 100 frames per beat, no noise)."""
+    return base_model_beat(5, 10)
+
+
+@pytest.fixture(scope="session")
+def noisy_truth_beat(truth_beat):
+    """The same control with 0.3° angle noise, 3 beats."""
+    return generate_beat(
+        truth_beat.control, frames_per_beat=100, n_beats=3, noise_deg=0.3, seed=3,
+        phi_start=truth_beat.phi_clean[0],
+    )

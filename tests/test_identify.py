@@ -1,0 +1,92 @@
+"""Identification: exact against a general-purpose solver, and exact on known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from cilia_core.chain import to_relative
+from cilia_core.forward import ChainDynamics, simulate
+from cilia_core.identify import identify_free, interval_stats, psi0_bounds
+from cilia_core.inverse import inverse_dynamics
+from cilia_core.pipeline import phase_grid
+
+
+def _slsqp_cost(psi, y, n_int, reset, c_max, lo, hi, rng):
+    """Best SLSQP optimum over random starts, on the raw (c, d) variables of one rod."""
+    g = psi.size
+    st = interval_stats(psi[:, None], y[:, None], n_int, 1.0 / g)
+    n, mp, my = st.n[:, 0], st.mean_psi[:, 0], st.mean_y[:, 0]
+    spp, spy, syy = st.s_pp[:, 0], st.s_py[:, 0], st.s_yy[:, 0]
+    order = np.roll(np.arange(n_int), -reset)
+
+    def f(x):
+        c, d = x[:n_int], x[n_int:]
+        return np.sum(spp * c**2 + 2 * spy * c + syy + n * (my + c * mp - d) ** 2)
+
+    cons = [{"type": "ineq", "fun": lambda x, k=k: x[order[k + 1]] - x[order[k]]} for k in range(n_int - 1)]
+    cons += [{"type": "ineq", "fun": lambda x, l=l: x[n_int + l] - lo * x[l]} for l in range(n_int)]
+    cons += [{"type": "ineq", "fun": lambda x, l=l: hi * x[l] - x[n_int + l]} for l in range(n_int)]
+    bounds = [(0, None if np.isinf(c_max) else c_max)] * n_int + [(None, None)] * n_int
+    best = np.inf
+    for _ in range(6):
+        x0 = np.concatenate([rng.uniform(0, 5, n_int), rng.normal(size=n_int)])
+        r = minimize(f, x0, method="SLSQP", bounds=bounds, constraints=cons,
+                     options={"ftol": 1e-15, "maxiter": 2000})
+        best = min(best, r.fun)
+    return best
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_exact_against_slsqp(case):
+    """Random small problems that make c hit 0, hit C, and push ψ⁰ onto its bounds."""
+    rng = np.random.default_rng(case)
+    n_int, m, n_rods = 5, 6, 2
+    g = n_int * m
+    t = (np.arange(g) + 0.5) / g
+    psi = np.stack([0.8 * np.sin(2 * np.pi * t + case), 2.0 * np.cos(2 * np.pi * t + 0.3 * case)], -1)
+    true_c = rng.uniform(-2, 6, size=(g, n_rods))  # negative slopes force c = 0 somewhere
+    y = -true_c * psi + rng.normal(scale=[3.0, 1.0], size=(g, n_rods)) + rng.normal(scale=4, size=n_rods)
+    c_max = [np.inf, 3.0][case % 2]
+    res = identify_free(psi, y, n_int, stiffness_max=c_max)
+    lo, hi = psi0_bounds(n_rods)
+    assert np.all(res.c >= 0) and np.all(res.c <= c_max)
+    assert np.all(res.psi0 >= lo - 1e-12) and np.all(res.psi0 <= hi + 1e-12)
+    for i in range(n_rods):
+        order = np.roll(np.arange(n_int), -res.reset_interval[i])
+        assert np.all(np.diff(res.c[order, i]) >= -1e-12)
+        ref = _slsqp_cost(psi[:, i], y[:, i], n_int, res.reset_interval[i], c_max, lo[i], hi[i], rng)
+        assert res.cost[i] <= ref * (1 + 1e-6) + 1e-12, (res.cost[i], ref)
+        assert res.cost[i] >= ref * (1 - 1e-6) - 1e-9  # SLSQP reaches the same optimum
+
+
+def test_reset_at_the_psi_maximum():
+    n_int, m = 10, 8
+    t = (np.arange(n_int * m) + 0.5) / (n_int * m)
+    psi = np.cos(2 * np.pi * (t - 0.43))[:, None]  # peak at phase 0.43: interval 4
+    y = -5.0 * psi + 1.0
+    res = identify_free(psi, y, n_int)
+    assert res.reset_interval[0] in (4, 5)
+    assert np.allclose(res.c, 5.0) and np.allclose(res.psi0, 0.2)
+
+
+def test_recovers_truth_from_exact_motion(truth_beat):
+    """Synthetic truth: the base model's own motion and forces give back c and ψ⁰ exactly."""
+    ctl = truth_beat.control
+    n = ctl.c.shape[1]
+    t = phase_grid(ctl.n_intervals)
+    fw = simulate(ctl, damping=truth_beat.damping, phi0=truth_beat.phi_clean[0], dphi0=np.zeros(n),
+                  t_span=(0.0, 3.0), t_eval=np.array([3.0]), method="Radau", rtol=1e-10, atol=1e-12)
+    fw = simulate(ctl, damping=truth_beat.damping, phi0=fw.final_state[:n], dphi0=fw.final_state[n:],
+                  t_eval=t, method="Radau", rtol=1e-10, atol=1e-12)
+    dyn = ChainDynamics(n, truth_beat.damping)
+    acc = np.empty_like(fw.phi)
+    for k, tk in enumerate(t):
+        idx = ctl.interval(tk)
+        dyn.set_control(ctl.c[idx], ctl.psi0[idx])
+        acc[k] = dyn.accel(fw.phi[k], fw.dphi[k])
+    _, q_rel = inverse_dynamics(fw.phi, fw.dphi, acc)
+    res = identify_free(to_relative(fw.phi), q_rel + truth_beat.damping * to_relative(fw.dphi), ctl.n_intervals)
+    assert np.allclose(res.c, ctl.c, rtol=1e-8)
+    assert np.allclose(res.psi0, ctl.psi0, atol=1e-8)

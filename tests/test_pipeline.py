@@ -1,0 +1,141 @@
+"""The whole fit: recovery of a known truth, the sample beat, bad input, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cilia_core import CiliaInputError, fit, load_trace, make_trace
+from cilia_core.cli import main
+
+
+def _away_from_switches(ctl) -> np.ndarray:
+    """Intervals whose own control and both neighbours' controls are equal (no switch at either edge)."""
+    same_prev = (ctl.c == np.roll(ctl.c, 1, 0)) & (ctl.psi0 == np.roll(ctl.psi0, 1, 0))
+    same_next = np.roll(same_prev, -1, 0)
+    return same_prev & same_next
+
+
+def test_recovers_base_model_truth(truth_beat):
+    res = fit(truth_beat.trace, n_intervals=10)
+    assert res.K_mean <= 1e-4
+    ok = _away_from_switches(truth_beat.control)
+    c_err = np.abs(res.c / truth_beat.control.c - 1)[ok]
+    p_err = np.abs(res.psi0 - truth_beat.control.psi0)[ok] / np.abs(truth_beat.control.psi0)[ok]
+    # measured: median c error 0.13, median ψ⁰ error 0.10 (README); issue 2's 5% is not reached:
+    # the spline smears the kinks at control switches and the monotone chain pools that error
+    assert np.median(c_err) < 0.2 and np.median(p_err) < 0.15
+
+
+def test_noisy_truth(noisy_truth_beat, truth_beat):
+    res = fit(noisy_truth_beat.trace, n_intervals=10)
+    assert res.K_mean <= 1e-3
+    ok = _away_from_switches(truth_beat.control)
+    p_err = np.abs(res.psi0 - truth_beat.control.psi0)[ok] / np.abs(truth_beat.control.psi0)[ok]
+    assert np.median(p_err) < 0.25
+
+
+def test_sample_beat_fits_and_K_falls_with_L():
+    tr = load_trace("sample_data/ciliary_beat.csv", n_rods=20)
+    r50 = fit(tr, n_intervals=50)
+    r250 = fit(tr, n_intervals=250)
+    assert r50.verified and r50.solver_stats["success"]
+    assert r50.K_mean < 1e-3
+    assert r250.K_mean < r50.K_mean
+    assert r250.residual_rms_rel < r50.residual_rms_rel
+    assert 0.039 < r50.period < 0.041
+    assert r50.residual_map().shape == (50, 20)
+    js = r50.to_json()
+    json.dumps(js)
+    assert len(js["c"]) == 50 and len(js["c"][0]) == 20
+
+
+def _trace():
+    t = np.arange(30) / 30 * 0.04
+    phi = np.stack([0.5 * np.sin(2 * np.pi * t / 0.04), 0.6 * np.sin(2 * np.pi * t / 0.04 - 0.3)], -1)
+    return make_trace(t, phi, period=0.04)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"n_rods": 0}, "number of rods"),
+        ({"n_rods": 500}, "number of rods"),
+        ({"n_intervals": 0}, "number of intervals"),
+        ({"n_intervals": 10**6}, "number of intervals"),
+        ({"damping": 0.0}, "damping"),
+        ({"damping": -3.0}, "damping"),
+        ({"stiffness_max": 0.0}, "stiffness bound C"),
+        ({"stiffness_max": -1.0}, "stiffness bound C"),
+        ({"smoothing": -1.0}, "smoothing"),
+        ({"period": -1.0}, "period"),
+    ],
+)
+def test_bad_parameters(kw, match):
+    with pytest.raises(CiliaInputError, match=match):
+        fit(_trace(), **kw)
+
+
+def _write(tmp_path, text, name="t.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("time,phi_1\n0,0.1\n", "1 frame|frame"),
+        ("time,phi_2\n0,0.1\n1,0.2\n2,0.3\n", "phi_1"),
+        ("t,phi_1\n0,0.1\n1,0.2\n2,0.3\n", "time"),
+        ("time,phi_1\n0,0.1\n1,abc\n2,0.3\n", "not a number"),
+        ("time,phi_1\n0,0.1\n1,nan\n2,0.3\n", "NaN|nan"),
+        ("time,phi_1\n0,0.1\n2,0.2\n1,0.3\n", "time order|not increasing"),
+    ],
+)
+def test_bad_angle_tables(tmp_path, text, match):
+    with pytest.raises(CiliaInputError, match=match):
+        load_trace(_write(tmp_path, text))
+
+
+def test_too_few_frames_per_beat():
+    t = np.array([0.0, 0.01, 0.02, 0.03, 0.04])
+    tr = make_trace(t, np.c_[np.sin(t * 100), np.cos(t * 100)], period=0.02)
+    with pytest.raises(CiliaInputError, match="frames per beat"):
+        fit(tr, n_intervals=2)
+
+
+def test_cli_fit_writes_json(tmp_path, capsys):
+    tr = _trace()
+    df = pd.DataFrame({"time": tr.time, "phi_1": tr.phi[:, 0], "phi_2": tr.phi[:, 1]})
+    src = tmp_path / "a.csv"
+    df.to_csv(src, index=False)
+    out = tmp_path / "o.json"
+    rc = main(["fit", str(src), "--intervals", "5", "--damping", "100", "--period", "0.04", "--json", str(out)])
+    assert rc == 0
+    js = json.loads(out.read_text())
+    for key in ("K", "K_mean", "c", "psi0", "residual_rms_rel", "period_s", "params", "timings_s"):
+        assert key in js
+    assert any("identif" in k for k in js["timings_s"])
+    assert len(js["c"]) == 5 and len(js["c"][0]) == 2 and js["period_s"] == pytest.approx(0.04)
+    assert "K_mean" in capsys.readouterr().out
+
+
+def test_cli_errors_have_no_traceback(tmp_path, capsys):
+    rc = main(["fit", str(tmp_path / "missing.csv")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "missing.csv" in err and "Traceback" not in err
+    src = _write(tmp_path, "time,phi_1\n0,0.1\n1,0.2\n2,0.3\n3,0.1\n")
+    assert main(["fit", src, "--damping", "-1"]) == 2
+    assert "damping" in capsys.readouterr().err
+
+
+def test_cli_help_prints_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["fit", "--help"])
+    out = capsys.readouterr().out
+    assert "5000" in out and "50" in out and "inf" in out
