@@ -1,0 +1,5 @@
+"""``python -m app [TRACE] [--host H] [--port P]``."""
+
+from .server import _main
+
+_main()

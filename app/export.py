@@ -1,0 +1,78 @@
+"""Downloads: the fit as one tidy CSV table, and one beat as a standalone HTML page."""
+
+from __future__ import annotations
+
+import io
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .session import Session
+
+EXPORT_FRAMES = 60
+"""Frames recorded per beat in the HTML export."""
+
+_PER_PHASE = ("phi_smooth", "phi_sim", "psi_smooth", "q_rel", "q_model", "residual")
+_PER_INTERVAL = ("c", "psi0")
+
+
+def fit_csv(result: Any) -> bytes:
+    """All arrays of a fit in long form: ``quantity, rod, phase, value``.
+
+    One table holds quantities sampled on different grids (G phases, L intervals, one
+    value per rod) without padding; spreadsheets and pandas pivot it back easily.
+    """
+    out = io.StringIO()
+    out.write("quantity,rod,phase,value\n")
+    t = np.asarray(result.t, float)
+    for name in _PER_PHASE:
+        arr = np.asarray(getattr(result, name), float)
+        _write_block(out, name, np.broadcast_to(t[:, None], arr.shape), arr)
+    for name in _PER_INTERVAL:
+        arr = np.asarray(getattr(result, name), float)
+        starts = np.arange(arr.shape[0]) / arr.shape[0]
+        _write_block(out, name, np.broadcast_to(starts[:, None], arr.shape), arr)
+    for i, k in enumerate(np.asarray(result.K, float), start=1):
+        out.write(f"K,{i},,{k:.10g}\n")
+    for key, value in dict(result.params).items():
+        out.write(f"param:{key},,,{value}\n")
+    out.write(f"period_s,,,{float(result.period):.10g}\n")
+    return out.getvalue().encode()
+
+
+def _write_block(out: io.StringIO, name: str, phase: np.ndarray, values: np.ndarray) -> None:
+    rods = np.broadcast_to(np.arange(1, values.shape[1] + 1)[None, :], values.shape)
+    for p, r, v in zip(phase.ravel(), rods.ravel(), values.ravel(), strict=True):
+        out.write(f"{name},{r},{p:.6g},{v:.10g}\n")
+
+
+def record_beat_html(session: Session, result: Any, *, frames: int = EXPORT_FRAMES) -> str:
+    """Replay one beat of ``session``'s scene into viser's serializer; return HTML.
+
+    viser 1.1.1 offers a scene serializer on the server only, which would record the
+    *shared* scene; this tab's chains live in its client scope, so the recorder is
+    attached to the client's own connection (``_websock_connection``), the scene is
+    re-emitted once and the beat is drawn frame by frame with sleeps in between.
+    """
+    conn = session.client._websock_connection  # noqa: SLF001 -- no public per-client recorder
+    serializer = conn.get_message_serializer(filter=lambda message: message.include_in_scene_serialization)
+    try:
+        # The page opens with the app's start view.
+        from viser import _messages
+
+        from .server import CAMERA_LOOK_AT, CAMERA_POSITION
+
+        conn.queue_message(_messages.SetCameraPositionMessage(CAMERA_POSITION, initial=True))
+        conn.queue_message(_messages.SetCameraLookAtMessage(CAMERA_LOOK_AT, initial=True))
+        session.scene.rebuild()
+        seconds = 1.0 / max(float(session.speed.value), 0.05)
+        for k in range(frames):
+            session.draw_scene(phase=k / frames)
+            serializer.insert_sleep(seconds / frames)
+    except BaseException:
+        serializer.serialize()  # detaches the recorder
+        raise
+    html = serializer.as_html()
+    session.draw_scene()
+    return html

@@ -1,0 +1,154 @@
+"""Start the Viser server: one :class:`~app.session.Session` per browser tab."""
+
+from __future__ import annotations
+
+import ipaddress
+import threading
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import viser
+
+from .fitting import FitParams, FitService
+from .session import Session, load_trace_file
+
+if TYPE_CHECKING:
+    from cilia_core.trace import Trace
+
+CAMERA_POSITION = (0.35, -1.9, 0.8)
+CAMERA_LOOK_AT = (0.0, 0.0, 0.45)
+SAMPLE_TRACE = Path(__file__).resolve().parent.parent / "sample_data" / "ciliary_beat.csv"
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``; anything else is reachable by others."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class CiliaApp:
+    """A running app: the viser server, the shared fit service and the live sessions."""
+
+    def __init__(
+        self,
+        trace: Trace,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        params: FitParams | None = None,
+        service: FitService | None = None,
+        verbose: bool = False,
+    ) -> None:
+        self.trace = trace
+        self.default_params = params or FitParams(n_rods=trace.n_rods)
+        self.service = service or FitService()
+        self.sessions: dict[int, Session] = {}
+        self._lock = threading.Lock()
+        self._warm = threading.Thread(target=self._prefit, name="cilia-prefit", daemon=True)
+        self._warm.start()
+        self.server = viser.ViserServer(host=host, port=port, label="Cilia Beat Lab", verbose=verbose)
+        self.server.initial_camera.position = CAMERA_POSITION
+        self.server.initial_camera.look_at = CAMERA_LOOK_AT
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}"
+
+    def _prefit(self) -> None:
+        # Fit the start trace once, before anyone asks: the first tab (and the thirtieth)
+        # then open on a finished fit served from the cache.
+        try:
+            self.service.fit(self.trace, self.default_params)
+        except Exception as exc:  # shown again, per tab, when a session asks
+            warnings.warn(f"fitting the start trace failed: {exc}", stacklevel=1)
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        session = Session(client, self)
+        with self._lock:
+            self.sessions[client.client_id] = session
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            session = self.sessions.pop(client.client_id, None)
+        if session is not None:
+            session.close()
+
+    def wait_ready(self, timeout: float = 120.0) -> bool:
+        """Block until the start trace is fitted (for scripts and tests)."""
+        self._warm.join(timeout)
+        return not self._warm.is_alive()
+
+    def stop(self) -> None:
+        with self._lock:
+            sessions = list(self.sessions.values())
+            self.sessions.clear()
+        for session in sessions:
+            session.close()
+        self.server.stop()
+
+
+def serve(
+    trace: str | Path | Trace | None = None,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    block: bool = True,
+    verbose: bool = True,
+) -> CiliaApp:
+    """Serve the app on ``host:port`` with ``trace`` (default: the shipped sample beat).
+
+    Binding to anything but loopback lets every machine on the network open the app and
+    upload files to this computer, so it is allowed but warned about. With
+    ``block=False`` the running :class:`CiliaApp` is returned; call ``.stop()`` on it.
+    """
+    if not is_loopback(host):
+        warnings.warn(
+            f"serving on {host}: anyone who can reach this address can use the app and "
+            "upload files to it; use 127.0.0.1 unless you mean to share it",
+            UserWarning,
+            stacklevel=2,
+        )
+    if trace is None:
+        trace = SAMPLE_TRACE
+    if isinstance(trace, str | Path):
+        trace = load_trace_file(Path(trace))
+    app = CiliaApp(trace, host=host, port=port, verbose=verbose)
+    if verbose:
+        print(f"Cilia Beat Lab: open {app.url} in a browser (Ctrl+C to stop)")
+    if not block:
+        return app
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()
+    return app
+
+
+def _main(argv: list[str] | None = None) -> Any:
+    """``python -m app.server [TRACE] [--host H] [--port P]`` until ``cilia serve`` exists."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m app.server", description=serve.__doc__)
+    parser.add_argument("trace", nargs="?", default=None)
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8080)
+    args = parser.parse_args(argv)
+    return serve(args.trace, host=args.host, port=args.port)
+
+
+if __name__ == "__main__":
+    _main()

@@ -1,0 +1,391 @@
+"""Unit tests of the web app: callbacks driven from Python through GUI handle values.
+
+A real viser server runs on 127.0.0.1 (free port) and a plain websocket client plays
+the browser, so every session has a real ``ClientHandle``. Fits are real
+``cilia_core.pipeline.fit`` calls on the shipped sample beat, kept small (N=10, L=20)
+so each takes well under a second.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("cilia_core.pipeline")
+
+import msgspec  # noqa: E402
+import viser  # noqa: E402
+import websockets.sync.client  # noqa: E402
+from viser import _messages  # noqa: E402
+
+from app import server as app_server  # noqa: E402
+from app.fitting import FitParams, FitService, LatestOnlyWorker  # noqa: E402
+from app.server import CiliaApp, is_loopback  # noqa: E402
+from app.session import Session, load_trace_file  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "sample_data" / "ciliary_beat.csv"
+FAST = FitParams(n_rods=10, n_intervals=20)
+WAIT = 60.0
+
+
+class WsClient:
+    """A minimal browser stand-in: connects with viser's subprotocol and drains messages."""
+
+    def __init__(self, port: int) -> None:
+        self.ws = websockets.sync.client.connect(
+            f"ws://127.0.0.1:{port}",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            max_size=None,
+        )
+        self.received = 0
+        # viser counts a client as connected once it reports its camera.
+        camera = _messages.ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0),
+            position=(0.0, -2.0, 0.5),
+            fov=1.0,
+            near=0.01,
+            far=100.0,
+            image_height=600,
+            image_width=800,
+            look_at=(0.0, 0.0, 0.5),
+            up_direction=(0.0, 0.0, 1.0),
+        )
+        self.ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        try:
+            while True:
+                self.ws.recv()
+                self.received += 1
+        except Exception:
+            return
+
+    def close(self) -> None:
+        self.ws.close()
+        self._thread.join(5)
+
+
+def write_angle_table(path: Path, n_rods: int = 8) -> Path:
+    """A good upload: the sample beat as an angle table with fewer rods."""
+    trace = load_trace_file(SAMPLE)
+    from cilia_core.chain import resample_chain
+
+    phi = resample_chain(trace.phi, n_rods)
+    cols = ",".join(["time", *[f"phi_{i + 1}" for i in range(n_rods)]])
+    rows = [",".join(f"{v:.9g}" for v in (t, *p)) for t, p in zip(trace.time, phi, strict=True)]
+    path.write_text(cols + "\n" + "\n".join(rows) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def running_app():
+    app = CiliaApp(load_trace_file(SAMPLE), host="127.0.0.1", port=0, params=FAST)
+    assert app.wait_ready(WAIT)
+    yield app
+    app.stop()
+
+
+@pytest.fixture
+def session(running_app):
+    client, sess = open_session(running_app)
+    yield sess
+    client.close()
+
+
+def open_session(app: CiliaApp) -> tuple[WsClient, Session]:
+    before = set(app.sessions)
+    client = WsClient(app.port)
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        new = set(app.sessions) - before
+        if new:
+            sess = app.sessions[new.pop()]
+            assert sess.worker.wait_idle(WAIT)
+            assert sess.result is not None
+            return client, sess
+        time.sleep(0.02)
+    raise AssertionError("no session was created for the websocket client")
+
+
+def settle(sess: Session) -> None:
+    time.sleep(0.05)
+    assert sess.worker.wait_idle(WAIT)
+
+
+# ---------------------------------------------------------------- pure pieces
+def test_loopback_detection():
+    assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.5")
+    assert not is_loopback("example.org")
+
+
+def test_serve_warns_when_not_loopback(monkeypatch):
+    started = {}
+
+    class Dummy:
+        url = "http://x"
+
+        def __init__(self, trace, **kw):
+            started.update(kw, trace=trace)
+
+    monkeypatch.setattr(app_server, "CiliaApp", Dummy)
+    with pytest.warns(UserWarning, match="anyone who can reach"):
+        app_server.serve(SAMPLE, host="0.0.0.0", port=1, block=False, verbose=False)
+    assert started["host"] == "0.0.0.0"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        app_server.serve(SAMPLE, port=1, block=False, verbose=False)
+    assert started["host"] == "127.0.0.1" and started["port"] == 1
+
+
+def test_worker_keeps_only_latest_request():
+    gate = threading.Event()
+    done: list[int] = []
+    worker: LatestOnlyWorker[int] = LatestOnlyWorker()
+
+    def job(k: int):
+        def run() -> int:
+            gate.wait(5)
+            return k
+
+        return run
+
+    for k in range(6):
+        worker.submit(job(k), done.append, lambda exc: None)
+    gate.set()
+    assert worker.wait_idle(5)
+    assert done == [5], "stale requests must be coalesced or dropped"
+    assert worker.dropped >= 4
+    worker.close()
+
+
+def test_fit_service_shares_identical_fits():
+    calls = []
+
+    def counting_fit(trace, params):
+        calls.append(params)
+        time.sleep(0.2)
+        return object()
+
+    service = FitService(fit_fn=counting_fit)
+    trace = load_trace_file(SAMPLE)
+    results = []
+    threads = [threading.Thread(target=lambda: results.append(service.fit(trace, FAST))) for _ in range(5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len({id(r) for r in results}) == 1
+
+
+def test_params_describe_change():
+    a = FitParams(n_rods=10, n_intervals=50)
+    b = FitParams(n_rods=10, n_intervals=20, damping=100.0)
+    assert b.describe_change(a) == "L 50→20, b 5000→100"
+    assert "+drag" in FitParams(effects=("drag",)).describe_change(FitParams())
+
+
+# --------------------------------------------------------------- session
+def test_session_opens_on_fitted_sample(session):
+    r = session.result
+    assert r.c.shape == (FAST.n_intervals, FAST.n_rods)
+    assert np.isfinite(r.K_mean)
+    assert "mean K" in session.status.content
+    assert session.phi_plot is not None and session.k_plot is not None
+    assert session.c_map is not None and session.res_map is not None
+    assert len(session.history) == 1
+    assert session.control.options == ("free",) or "free" in session.control.options
+
+
+def test_slider_refits_and_plots_change(session):
+    old = session.result
+    old_c = np.array(session.c_lines.data[1])
+    session.n_intervals.value = 10
+    settle(session)
+    assert session.result is not old
+    assert session.result.c.shape[0] == 10
+    assert not np.array_equal(np.array(session.c_lines.data[1]), old_c)
+    assert session.history[-1].label == "L 20→10"
+    assert not session.progress.visible
+
+
+def test_rapid_changes_are_coalesced(session):
+    completed = session.worker.completed
+    for L in range(11, 19):
+        session.n_intervals.value = L
+    settle(session)
+    assert session.result.c.shape[0] == 18
+    assert session.worker.completed - completed < 8
+    assert session.params.n_intervals == 18
+
+
+def test_last_good_result_stays_while_refitting(running_app, monkeypatch):
+    client, sess = open_session(running_app)
+    try:
+        slow_started = threading.Event()
+        real = running_app.service._fit_fn
+
+        def slow(trace, params):
+            slow_started.set()
+            time.sleep(0.8)
+            from app.fitting import _core_fit
+
+            return (real or _core_fit)(trace, params)
+
+        monkeypatch.setattr(running_app.service, "_fit_fn", slow)
+        before = sess.result
+        sess.damping.value = 4000.0
+        assert slow_started.wait(5)
+        assert sess.result is before, "the old fit stays until the new one arrives"
+        assert sess.progress.visible and "refitting" in sess.status.content
+        settle(sess)
+        assert sess.result is not before and sess.result.params["damping"] == 4000.0
+        assert not sess.progress.visible
+    finally:
+        client.close()
+
+
+def test_invalid_setting_notifies_and_keeps_fit(session):
+    before = session.result
+    session.damping.value = 0.0
+    settle(session)
+    assert session.result is before
+    title, body = session.notifications[-1]
+    assert "refit" in title.lower() and "damping" in body
+
+
+def test_bad_upload_keeps_trace_and_fit(session):
+    trace, result = session.trace, session.result
+    ok = session.on_upload("broken.csv", b"time,phi_1\n0,0.1\n0,0.2\n")
+    assert not ok
+    title, body = session.notifications[-1]
+    assert "broken.csv" in title and "kept" in body
+    assert "/tmp" not in body, "temporary paths are not shown to the user"
+    ok = session.on_upload("empty.csv", b"")
+    assert not ok and "empty" in session.notifications[-1][0].lower()
+    settle(session)
+    assert session.trace is trace and session.result is result
+
+
+def test_upload_that_cannot_be_fitted_keeps_trace(session):
+    trace, result = session.trace, session.result
+    content = b"time,phi_1,phi_2\n0,0,0\n0.001,0,0\n0.002,0,0\n0.003,0,0\n"  # no beat
+    session.on_upload("tiny.csv", content)
+    settle(session)
+    assert session.trace is trace and session.result is result
+    title, body = session.notifications[-1]
+    assert title == "Could not fit this trace" and "kept" in body
+    assert session.n_rods.value == result.c.shape[1]
+
+
+def test_good_upload_replaces_trace(session, tmp_path):
+    path = write_angle_table(tmp_path / "beat8.csv", n_rods=8)
+    assert session.on_upload(path.name, path.read_bytes())
+    settle(session)
+    assert session.trace.source == "beat8.csv"
+    assert session.result.c.shape[1] == 8
+    assert session.n_rods.value == 8
+    assert "beat8.csv" in session.trace_md.content
+    assert session.history[-1].label.startswith("beat8.csv")
+
+
+def test_downloads(session):
+    session.send_download("json")
+    name, payload = session.downloads[-1]
+    assert name.endswith("_fit.json")
+    data = json.loads(payload)
+    assert len(data["K"]) == session.result.c.shape[1]
+    session.send_download("csv")
+    name, payload = session.downloads[-1]
+    text = payload.decode()
+    assert name.endswith(".csv") and text.startswith("quantity,rod,phase,value")
+    assert "\nc,1," in text and "\nK,1,," in text
+    session.send_download("html")
+    name, payload = session.downloads[-1]
+    assert name.endswith(".html") and b"__VISER_EMBED_DATA__" in payload
+    assert len(payload) > 100_000
+
+
+def test_playback_moves_phase_and_slider(session):
+    session.speed.value = 2.0
+    session.toggle_play()
+    assert session.playing and session.play.label == "Pause"
+    p0 = session.phase
+    time.sleep(0.4)
+    session.toggle_play()
+    assert not session.playing and session.play.label == "Play"
+    assert session.phase != p0
+    assert abs(session.phase_slider.value - round(session.phase, 3)) < 0.1
+
+
+def test_phase_slider_and_colouring(session):
+    for mode in session.colour_by.options:
+        session.colour_by.value = mode
+        session.phase_slider.value = 0.37
+    assert session.phase == pytest.approx(0.37)
+    session.show_simulated.value = False
+    assert not session.scene.simulated.visible
+
+
+def test_rod_choice_changes_phi_plot(session):
+    y1 = np.array(session.phi_plot.data[1])
+    session.plot_rod.value = 5
+    assert not np.allclose(np.array(session.phi_plot.data[1]), y1)
+    assert "Rod 5" in session.phi_plot.title
+
+
+def test_sessions_are_isolated(running_app, tmp_path):
+    ca, a = open_session(running_app)
+    cb, b = open_session(running_app)
+    try:
+        assert a.client.client_id != b.client.client_id
+        assert a.n_rods is not b.n_rods
+        b_trace, b_result = b.trace, b.result
+        path = write_angle_table(tmp_path / "mine.csv", n_rods=6)
+        assert a.on_upload(path.name, path.read_bytes())
+        settle(a)
+        a.n_intervals.value = 12
+        settle(a)
+        assert a.trace.source == "mine.csv" and a.result.c.shape == (12, 6)
+        assert b.trace is b_trace and b.result is b_result
+        assert b.n_intervals.value == FAST.n_intervals
+        assert b.history == b.history[:1]
+    finally:
+        ca.close()
+        cb.close()
+
+
+def test_disconnect_closes_session(running_app):
+    client, sess = open_session(running_app)
+    cid = sess.client.client_id
+    client.close()
+    deadline = time.monotonic() + 10
+    while cid in running_app.sessions and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert cid not in running_app.sessions
+    assert sess._closed.is_set()
+
+
+# ------------------------------------------------- effects (issue 4, waits)
+def test_add_effect_lowers_error(session):
+    """Waits for ``cilia_core.diagnose`` and ``cilia_core.effects`` (issue 4)."""
+    pytest.importorskip("cilia_core.diagnose")
+    pytest.importorskip("cilia_core.effects")
+    session.rank_effects()
+    settle(session)
+    assert session.add_effect_buttons, "ranking offers at least one effect to add"
+    before = session.history[-1].error
+    name = next(iter(session.add_effect_buttons))
+    session.add_effect(name)
+    settle(session)
+    assert name in session.params.effects
+    assert session.history[-1].error < before
