@@ -56,6 +56,75 @@ def interval_stats(psi: np.ndarray, y: np.ndarray, n_intervals: int, w: float) -
     )
 
 
+def stats_from_quadratic(
+    alpha: np.ndarray, beta: np.ndarray, gamma: np.ndarray, g1: np.ndarray, g2: np.ndarray,
+    h: np.ndarray,
+) -> IntervalStats:
+    """Write α c² + 2β cd + γ d² − 2g₁c − 2g₂d + h in the profiled form of IntervalStats."""
+    n = gamma
+    mp = -beta / gamma
+    my = g2 / gamma
+    return IntervalStats(
+        n=n, mean_psi=mp, mean_y=my, s_pp=alpha - n * mp**2, s_py=-g1 - n * my * mp,
+        s_yy=h - n * my**2,
+    )
+
+
+def weak_interval_stats(
+    phi: np.ndarray,
+    dphi: np.ndarray,
+    n_intervals: int,
+    damping: float,
+    *,
+    n_test: int = 4,
+    power: int = 3,
+) -> IntervalStats:
+    """Per-interval least squares of the equations of motion in weak form.
+
+    Each interval's equations are tested against ``n_test`` windows w_k = sin^power(πs)·P_k
+    (Legendre P_k, s the position in the interval) that vanish at its ends. Integrating by
+    parts, Q = d(Aφ̇)/dt + φ̇∘(Bφ̇) and bψ̇ need only φ and φ̇, never φ̈, so the fit
+    does not rest on the spline's second derivative. That derivative is what noise and
+    the unresolved transients at control switches corrupt most.
+    ``phi`` and ``dphi`` are (L·m, N) on a uniform midpoint grid, interval by interval.
+    """
+    from numpy.polynomial import legendre
+
+    from .chain import forces_to_relative, inertia_matrices, to_relative
+
+    g, n_rods = phi.shape
+    m = g // n_intervals
+    h = 1.0 / n_intervals
+    s = (np.arange(m) + 0.5) / m
+    x = 2 * s - 1
+    base = np.sin(np.pi * s) ** power
+    dbase = power * np.sin(np.pi * s) ** (power - 1) * np.cos(np.pi * s) * np.pi
+    eye = np.eye(n_test)
+    pk = np.stack([legendre.legval(x, eye[k]) for k in range(n_test)])
+    dpk = np.stack([2 * legendre.legval(x, legendre.legder(eye[k])) for k in range(n_test)])
+    w = base * pk * (h / m)  # test functions times the quadrature weight dt
+    dw = (dbase * pk + base * dpk) / h * (h / m)
+    a, b = inertia_matrices(phi)
+    momentum = forces_to_relative(np.einsum("gij,gj->gi", a, dphi))
+    extra = forces_to_relative(dphi * np.einsum("gij,gj->gi", b, dphi))
+    psi = to_relative(phi).reshape(n_intervals, m, n_rods)
+    mom = momentum.reshape(n_intervals, m, n_rods)
+    ext = extra.reshape(n_intervals, m, n_rods)
+    # ∫w(−cψ + d) = −∫ẇ p^rel + ∫w (φ̇∘Bφ̇)^rel − b∫ẇψ   (w = 0 at both ends)
+    coef_c = -np.einsum("km,lmi->lki", w, psi)
+    coef_d = w.sum(axis=1)
+    rhs = (-np.einsum("km,lmi->lki", dw, mom) + np.einsum("km,lmi->lki", w, ext)
+           - damping * np.einsum("km,lmi->lki", dw, psi))
+    scale = 1.0 / (h * float(np.sum(coef_d**2)))  # keep the cost near the strong form's units
+    alpha = np.einsum("lki,lki->li", coef_c, coef_c) * scale
+    beta = np.einsum("lki,k->li", coef_c, coef_d) * scale
+    gamma = np.full_like(alpha, np.sum(coef_d**2) * scale)
+    g1 = np.einsum("lki,lki->li", coef_c, rhs) * scale
+    g2 = np.einsum("lki,k->li", rhs, coef_d) * scale
+    hh = np.einsum("lki,lki->li", rhs, rhs) * scale
+    return stats_from_quadratic(alpha, beta, gamma, g1, g2, hh)
+
+
 @dataclass(frozen=True)
 class Identification:
     """Identified control: c and ψ⁰ (L, N), each rod's reset interval, and the LS cost."""
@@ -173,17 +242,20 @@ def identify_free(
     stiffness_max: float = np.inf,
     weight: float | None = None,
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    stats: IntervalStats | None = None,
 ) -> Identification:
     """Exact constrained least squares for the paper's free equilibria (eqs. 5–8).
 
     ``psi`` and ``target`` are (L·m, N) samples on a uniform phase grid laid out interval
     by interval; ``target`` is the positional force Q^rel + bψ̇ from the inverse dynamics.
+    ``stats`` replaces the pointwise least squares by another per-interval quadratic in
+    (c, d), e.g. :func:`weak_interval_stats`; ``target`` is then unused.
     """
     g, n_rods = psi.shape
     if g % n_intervals:
         raise ValueError("the sample grid must hold the same number of samples in every interval")
     w = 1.0 / g if weight is None else weight
-    st = interval_stats(psi, target, n_intervals, w)
+    st = interval_stats(psi, target, n_intervals, w) if stats is None else stats
     lo, hi = psi0_bounds(n_rods) if bounds is None else bounds
     m = g // n_intervals
     # c can only drop at an interval boundary: try the two boundaries around each ψ_i peak
