@@ -28,6 +28,21 @@ class ExtraForce(Protocol):
         ...
 
 
+class AuxExtraForce(Protocol):
+    """An extra force with ``n_aux`` auxiliary states z (memory effects): Q^rel(φ, φ̇, z), ż.
+
+    ``aux_jacobians`` returns (∂Q/∂φ, ∂Q/∂φ̇, ∂Q/∂z, ∂ż/∂φ, ∂ż/∂φ̇, ∂ż/∂z) at one state.
+    """
+
+    n_aux: int
+
+    def q_rel_aux(self, phi: np.ndarray, dphi: np.ndarray, z: np.ndarray) -> np.ndarray: ...
+
+    def aux_rhs(self, phi: np.ndarray, dphi: np.ndarray, z: np.ndarray) -> np.ndarray: ...
+
+    def aux_jacobians(self, phi: np.ndarray, dphi: np.ndarray, z: np.ndarray) -> tuple: ...
+
+
 @dataclass(frozen=True)
 class Control:
     """Piecewise-constant stiffness and equilibria on L equal intervals of the cycle."""
@@ -59,6 +74,7 @@ class ForwardResult:
     success: bool
     message: str = ""
     final_state: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    aux: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (len(t), n_aux)
 
 
 class ChainDynamics:
@@ -84,6 +100,11 @@ class ChainDynamics:
         self._k_phi = np.zeros((n_rods, n_rods))
         self._diag = np.diag_indices(n_rods)
         self._adiag = inertia_matrices(np.zeros(n_rods))[0].diagonal().copy()
+        # extras with auxiliary states (memory) and an optional time-dependent control
+        self.aux_extras = tuple(e for e in self.extras if getattr(e, "n_aux", 0))
+        self.extras = tuple(e for e in self.extras if not getattr(e, "n_aux", 0))
+        self.n_aux = int(sum(e.n_aux for e in self.aux_extras))
+        self.control_fn = None  # t ↦ (c, ψ⁰) for a smooth control law
 
     def set_control(self, c: np.ndarray, psi0: np.ndarray) -> None:
         self.c = np.asarray(c, dtype=float)
@@ -103,12 +124,65 @@ class ChainDynamics:
 
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         n = self.n
+        if self.control_fn is not None:
+            self.set_control(*self.control_fn(t))
+        if self.n_aux:
+            return self._rhs_aux(y)
         phi, w = y[:n], y[n:]
         return np.concatenate([w, self.accel(phi, w)])
 
-    def jac(self, t: float, y: np.ndarray) -> np.ndarray:
+    def _split_aux(self, y: np.ndarray):
+        n, k = self.n, 2 * self.n
+        zs = []
+        for e in self.aux_extras:
+            zs.append(y[k : k + e.n_aux])
+            k += e.n_aux
+        return y[:n], y[n : 2 * n], zs
+
+    def _rhs_aux(self, y: np.ndarray) -> np.ndarray:
+        phi, w, zs = self._split_aux(y)
+        a, b = self._ab(phi)
+        q = self.q_rel(phi, w)
+        for e, z in zip(self.aux_extras, zs, strict=True):
+            q = q + e.q_rel_aux(phi, w, z)
+        acc = np.linalg.solve(a, forces_from_relative(q) - b @ w**2)
+        dz = [e.aux_rhs(phi, w, z) for e, z in zip(self.aux_extras, zs, strict=True)]
+        return np.concatenate([w, acc, *dz])
+
+    def _jac_aux(self, t: float, y: np.ndarray) -> np.ndarray:
+        """Jacobian with auxiliary states: the chain block plus the ż rows and Q(z) columns."""
+        n, na = self.n, self.n_aux
+        phi, w, zs = self._split_aux(y)
+        saved = self.extras
+        blocks = [e.aux_jacobians(phi, w, z) for e, z in zip(self.aux_extras, zs, strict=True)]
+        # fold each aux force into the chain part as a frozen-z extra for the (φ, φ̇) block
+        frozen = [_FrozenAux(e, z, jb) for e, z, jb in zip(self.aux_extras, zs, blocks,
+                                                         strict=True)]
+        self.extras = saved + tuple(frozen)
+        try:
+            jac_chain = self.jac(t, np.concatenate([phi, w]), _plain=True)
+        finally:
+            self.extras = saved
+        a, _ = self._ab(phi)
+        out = np.zeros((2 * n + na, 2 * n + na))
+        out[: 2 * n, : 2 * n] = jac_chain
+        k = 2 * n
+        for e, jb in zip(self.aux_extras, blocks, strict=True):
+            _, _, dq_dz, dz_dphi, dz_dw, dz_dz = jb
+            out[n : 2 * n, k : k + e.n_aux] = np.linalg.solve(a, self.p.T @ dq_dz)
+            out[k : k + e.n_aux, :n] = dz_dphi
+            out[k : k + e.n_aux, n : 2 * n] = dz_dw
+            out[k : k + e.n_aux, k : k + e.n_aux] = dz_dz
+            k += e.n_aux
+        return out
+
+    def jac(self, t: float, y: np.ndarray, _plain: bool = False) -> np.ndarray:
         n = self.n
-        phi, w = y[:n], y[n:]
+        if self.control_fn is not None and not _plain:
+            self.set_control(*self.control_fn(t))
+        if self.n_aux and not _plain:
+            return self._jac_aux(t, y)
+        phi, w = y[:n], y[n : 2 * n]
         a, b = self._ab(phi)
         rhs = forces_from_relative(self.q_rel(phi, w)) - b @ w**2
         alpha = np.linalg.solve(a, rhs)
@@ -130,6 +204,19 @@ class ChainDynamics:
         return jac
 
 
+class _FrozenAux:
+    """An auxiliary-state force seen at fixed z, for the (φ, φ̇) block of the Jacobian."""
+
+    def __init__(self, extra, z: np.ndarray, blocks: tuple):
+        self.extra, self.z, self.blocks = extra, z, blocks
+
+    def q_rel(self, phi: np.ndarray, dphi: np.ndarray) -> np.ndarray:
+        return self.extra.q_rel_aux(phi, dphi, self.z)
+
+    def jacobians(self, phi: np.ndarray, dphi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.blocks[0], self.blocks[1]
+
+
 def simulate(
     control: Control,
     *,
@@ -142,8 +229,14 @@ def simulate(
     method: Literal["Rodas3", "Radau", "BDF", "LSODA"] = "Rodas3",
     rtol: float = 1e-5,
     atol: float = 1e-7,
+    aux0: np.ndarray | None = None,
 ) -> ForwardResult:
-    """Integrate eq. 2 from (φ0, φ̇0) over t_span (phases; periodic control), by interval."""
+    """Integrate eq. 2 from (φ0, φ̇0) over t_span (phases; periodic control), by interval.
+
+    A control with a method ``at(t) -> (c, ψ⁰)`` (the smooth law) is time-dependent and
+    has no jumps; Rodas3 here freezes t within a step, so such controls use Radau/BDF.
+    Extras with auxiliary states start from ``aux0`` (zeros by default).
+    """
     n = control.c.shape[1]
     phi0 = np.asarray(phi0, dtype=float)
     dphi0 = np.asarray(dphi0, dtype=float)
@@ -156,13 +249,19 @@ def simulate(
         t_eval = np.linspace(t0, t1, 201)
     t_eval = np.asarray(t_eval, dtype=float)
     dyn = ChainDynamics(n, damping, extras)
-    lsteps = control.n_intervals
+    dyn.control_fn = getattr(control, "at", None)
+    if dyn.control_fn is not None and method == "Rodas3":
+        method = "Radau"
+    lsteps = 1 if dyn.control_fn is not None else control.n_intervals
     # interval boundaries inside the span
     k0, k1 = int(np.floor(t0 * lsteps + 1e-12)), int(np.ceil(t1 * lsteps - 1e-12))
     edges = np.clip(np.arange(k0, k1 + 1) / lsteps, t0, t1)
     edges[0], edges[-1] = t0, t1
-    y = np.concatenate([phi0, dphi0])
-    out = np.full((t_eval.size, 2 * n), np.nan)
+    aux0 = np.zeros(dyn.n_aux) if aux0 is None else np.asarray(aux0, dtype=float)
+    if aux0.shape != (dyn.n_aux,):
+        raise CiliaInputError(f"auxiliary initial state must have {dyn.n_aux} values")
+    y = np.concatenate([phi0, dphi0, aux0])
+    out = np.full((t_eval.size, 2 * n + dyn.n_aux), np.nan)
     nfev = njev = nlu = steps = 0
     ok, msg = True, ""
     for k in range(len(edges) - 1):
@@ -170,7 +269,8 @@ def simulate(
         if b <= a:
             continue
         idx = int(np.floor(0.5 * (a + b) * lsteps)) % lsteps
-        dyn.set_control(control.c[idx], control.psi0[idx])
+        if dyn.control_fn is None:
+            dyn.set_control(control.c[idx], control.psi0[idx])
         last = k == len(edges) - 2
         sel = (t_eval >= a) & ((t_eval < b) if not last else (t_eval <= b))
         if method == "Rodas3":
@@ -208,7 +308,7 @@ def simulate(
     return ForwardResult(
         t=t_eval,
         phi=out[:, :n],
-        dphi=out[:, n:],
+        dphi=out[:, n : 2 * n],
         nfev=nfev,
         njev=njev,
         nlu=nlu,
@@ -216,6 +316,7 @@ def simulate(
         success=ok,
         message=msg,
         final_state=y,
+        aux=out[:, 2 * n :],
     )
 
 
@@ -243,17 +344,19 @@ def simulate_periodic(
     t_eval = np.arange(n_eval) / n_eval
     prev = None
     phi, dphi = np.asarray(phi0, float), np.asarray(dphi0, float)
+    aux = None
     for cycle in range(1, max_cycles + 1):
         res = simulate(
             control, damping=damping, phi0=phi, dphi0=dphi, t_eval=t_eval, extras=extras,
-            method=method, rtol=rtol, atol=atol,
+            method=method, rtol=rtol, atol=atol, aux0=aux,
         )
         if not res.success:
             raise RuntimeError(f"forward simulation failed in cycle {cycle}: {res.message}")
         if prev is not None and np.max(np.abs(res.phi - prev)) < tol:
             return res, cycle
         prev = res.phi
-        phi, dphi = res.final_state[:n], res.final_state[n:]
+        phi, dphi = res.final_state[:n], res.final_state[n : 2 * n]
+        aux = res.final_state[2 * n :]
     raise RuntimeError(f"no periodic beat after {max_cycles} cycles (tolerance {tol} rad)")
 
 

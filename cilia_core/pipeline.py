@@ -7,6 +7,7 @@ them, and returns everything the app and the reports need in one :class:`FitResu
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -20,7 +21,7 @@ from .inverse import inverse_dynamics
 from .smoothing import SmoothBeat, fold_phase, smooth_periodic
 from .trace import Trace
 
-ControlLaw = Literal["free"]
+ControlLaw = Literal["free", "smooth"]
 MAX_RODS = 200
 MAX_INTERVALS = 2000
 
@@ -151,6 +152,8 @@ def fit(
     verify: bool = True,
     rtol: float = 1e-4,
     atol: float = 1e-6,
+    effects: Sequence[str] = (),
+    n_harmonics: int = 2,
 ) -> FitResult:
     """Fit the paper's model to a trace and verify it by forward simulation.
 
@@ -162,8 +165,8 @@ def fit(
         n_rods=n_rods, n_intervals=n_intervals, damping=damping, stiffness_max=stiffness_max,
         smoothing=smoothing,
     )
-    if control != "free":
-        raise CiliaInputError(f"unknown control law {control!r}; choose 'free'")
+    if control not in ("free", "smooth"):
+        raise CiliaInputError(f"unknown control law {control!r}; choose 'free' or 'smooth'")
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     phi_frames = resample_chain(trace.phi, n_rods)
@@ -191,12 +194,19 @@ def fit(
 
     t0 = time.perf_counter()
     ident = identify_free(psi, q_rel + damping * dpsi, n_intervals, stiffness_max=stiffness_max)
+    law = None  # the smooth law and effects: joint identification in laws.py
+    if control != "free" or effects:
+        from .laws import identify_for_fit
+
+        ident = law = identify_for_fit(
+            control, t, phi, dphi, q_rel, damping=damping, effects=effects,
+            n_intervals=n_intervals, n_harmonics=n_harmonics, stiffness_max=stiffness_max)
     timings["identification"] = time.perf_counter() - t0
 
     m = t.size // n_intervals
     c_t = np.repeat(ident.c, m, axis=0)
     p0_t = np.repeat(ident.psi0, m, axis=0)
-    q_model = -c_t * (psi - p0_t) - damping * dpsi
+    q_model = -c_t * (psi - p0_t) - damping * dpsi if law is None else law.q_model
     residual = q_model - q_rel
     rms_rel = float(np.sqrt(np.sum(residual**2) / max(np.sum(q_rel**2), 1e-300)))
 
@@ -205,13 +215,14 @@ def fit(
     if verify:
         phi0, dphi0 = sb(np.array([0.0]), 0)[0], sb(np.array([0.0]), 1)[0]
         fw = simulate(
-            Control(ident.c, ident.psi0), damping=damping, phi0=phi0, dphi0=dphi0,
-            t_eval=t, rtol=rtol, atol=atol,
+            Control(ident.c, ident.psi0) if law is None else law.control, damping=damping,
+            phi0=phi0, dphi0=dphi0, t_eval=t, rtol=rtol, atol=atol,
+            extras=() if law is None else law.extras,
         )
         phi_sim = fw.phi
         k = np.mean((phi_sim - phi) ** 2, axis=0) if fw.success else np.full(n_rods, np.inf)
         solver_stats = {
-            "method": "Rodas3", "rtol": rtol, "atol": atol, "n_steps": fw.n_steps,
+            "method": "Radau" if control == "smooth" else "Rodas3", "rtol": rtol, "atol": atol, "n_steps": fw.n_steps,
             "nfev": fw.nfev, "njev": fw.njev, "success": fw.success, "message": fw.message,
         }
     else:
@@ -225,6 +236,8 @@ def fit(
         "stiffness_max": float(stiffness_max), "smoothing": smoothing, "control": control,
         "period_method": per_info.get("method"), "period_confidence": per_info.get("confidence"),
         "source": trace.source,
+        "n_params": int(2 * n_rods * n_intervals if law is None else law.n_params),
+        "effects": list(law.effects) if law else [], "n_harmonics": int(n_harmonics),
     }
     return FitResult(
         params=params, period=per, t=t, phi_smooth=phi, dphi_smooth=dphi, ddphi_smooth=ddphi,
@@ -232,5 +245,5 @@ def fit(
         psi0=ident.psi0, reset_interval=ident.reset_interval, bound_active=ident.bound_active,
         phi_sim=phi_sim, K=k, K_mean=float(np.mean(k)), residual_rms_rel=rms_rel,
         frames_phase=phase, phi_frames=phi_frames, smooth=sb, timings=timings,
-        verified=verify, solver_stats=solver_stats,
+        verified=verify, solver_stats=solver_stats, effects=law.effects if law else {},
     )

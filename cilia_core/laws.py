@@ -1,0 +1,372 @@
+"""Control laws and their joint identification with effect coefficients θ.
+
+Like an optimiser in sparse identification, this stage takes the features of the effect
+library and finds the control and θ together. The force model is
+
+    Q^rel_i = −c_i(t)(ψ_i − ψ⁰_i(t)) − bψ̇_i + Σ_p F_ip(t) θ_p,
+
+with target y = Q^rel + bψ̇ from the inverse dynamics. Writing d = cψ⁰, it is linear in
+(c, d, θ), so every law below is a convex problem solved exactly:
+
+- ``free`` (the paper's eqs. 6–8): c, ψ⁰ piecewise constant on L intervals. For fixed θ the
+  exact isotonic identification (``identify_free``) gives the optimum; the profiled cost
+  J(θ) = min_{c,d} ‖·‖² is convex in θ with gradient −2Fᵀr (envelope theorem), so a bounded
+  quasi-Newton search over the few θ reaches the joint optimum.
+- ``smooth``: constant c_i and d_i(t) = c_iψ⁰_i(t) with M harmonics. Few parameters, so a
+  missing effect cannot hide in the control (MODEL.md §6). Bounded linear least squares
+  over (c_i ∈ [0, C], harmonic coefficients, θ within its bounds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import lsq_linear, minimize
+
+from .chain import to_relative
+from .forward import Control
+from .identify import identify_free, psi0_bounds
+
+ControlLaw = Literal["free", "smooth"]
+LAWS: tuple[str, ...] = ("free", "smooth")
+
+
+def harmonic_basis(t: np.ndarray, n_harmonics: int) -> np.ndarray:
+    """[1, cos 2πt, sin 2πt, …, cos 2πMt, sin 2πMt], shape (G, 2M+1)."""
+    t = np.asarray(t, dtype=float)
+    cols = [np.ones_like(t)]
+    for m in range(1, n_harmonics + 1):
+        cols += [np.cos(2 * np.pi * m * t), np.sin(2 * np.pi * m * t)]
+    return np.stack(cols, axis=-1)
+
+
+@dataclass(frozen=True)
+class SmoothControl(Control):
+    """Constant stiffness c_i and harmonic d_i(t) = c_iψ⁰_i(t); ``c``/``psi0`` hold samples.
+
+    ``at(t)`` makes :func:`forward.simulate` treat it as a smooth, time-dependent control.
+    """
+
+    stiffness: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
+    d_coef: np.ndarray = field(default_factory=lambda: np.zeros((1, 0)))  # (2M+1, N)
+
+    @property
+    def n_harmonics(self) -> int:
+        return (self.d_coef.shape[0] - 1) // 2
+
+    def d_at(self, t: np.ndarray) -> np.ndarray:
+        return harmonic_basis(np.atleast_1d(t), self.n_harmonics) @ self.d_coef
+
+    def psi0_at(self, t: np.ndarray) -> np.ndarray:
+        return self.d_at(t) / self._c_eff()
+
+    def _c_eff(self) -> np.ndarray:
+        # a rod with c = 0 still carries its force d(t): keep a tiny stiffness with a huge ψ⁰
+        floor = 1e-9 * max(float(np.max(self.stiffness, initial=0.0)), 1.0)
+        return np.maximum(self.stiffness, floor)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        m = 2 * np.pi * t * np.arange(1, self.n_harmonics + 1)
+        basis = np.empty(2 * self.n_harmonics + 1)
+        basis[0], basis[1::2], basis[2::2] = 1.0, np.cos(m), np.sin(m)
+        c = self._c_eff()
+        return c, (basis @ self.d_coef) / c
+
+    @classmethod
+    def build(
+        cls, stiffness: np.ndarray, d_coef: np.ndarray, *, n_intervals: int = 50
+    ) -> SmoothControl:
+        """From c (N,) and d harmonics (2M+1, N); samples at L interval midpoints for display."""
+        stiffness = np.asarray(stiffness, dtype=float)
+        d_coef = np.asarray(d_coef, dtype=float)
+        tm = (np.arange(n_intervals) + 0.5) / n_intervals
+        c_eff = np.maximum(stiffness, 1e-9 * max(float(stiffness.max(initial=0.0)), 1.0))
+        d = harmonic_basis(tm, (d_coef.shape[0] - 1) // 2) @ d_coef
+        return cls(c=np.tile(stiffness, (n_intervals, 1)), psi0=d / c_eff, stiffness=stiffness,
+                   d_coef=d_coef)
+
+    @classmethod
+    def from_psi0(
+        cls, stiffness: np.ndarray, psi0_coef: np.ndarray, *, n_intervals: int = 50
+    ) -> SmoothControl:
+        """From c (N,) and ψ⁰ harmonics (2M+1, N) (for generating beats)."""
+        stiffness = np.asarray(stiffness, dtype=float)
+        return cls.build(stiffness, np.asarray(psi0_coef) * stiffness[None, :],
+                         n_intervals=n_intervals)
+
+
+@dataclass
+class LawFit:
+    """A control law identified jointly with effect coefficients."""
+
+    law: str
+    control: Control  # SmoothControl for "smooth"; piecewise Control for "free"
+    theta: np.ndarray  # (P,) effect coefficients, in feature-column order
+    labels: list[tuple[str, str]]  # (effect, coefficient) per θ entry
+    model: np.ndarray  # (G, N) fitted positional force −cψ + d + Fθ (≈ y)
+    residual: np.ndarray  # (G, N) model − y
+    cost: float  # Σ w·residual²
+    n_params: int
+    reset_interval: np.ndarray  # (N,)
+    bound_active: np.ndarray  # (L, N) ψ⁰ outside / at its bounds
+    info: dict = field(default_factory=dict)
+
+    def coefficients(self) -> dict[str, dict[str, float]]:
+        out: dict[str, dict[str, float]] = {}
+        for (e, c), v in zip(self.labels, self.theta, strict=True):
+            out.setdefault(e, {})[c] = float(v)
+        return out
+
+
+def _theta_bounds(bounds, p: int) -> tuple[np.ndarray, np.ndarray]:
+    if bounds is None:
+        return np.full(p, -np.inf), np.full(p, np.inf)
+    lo, hi = (np.asarray(b, dtype=float).reshape(p) for b in bounds)
+    return lo, hi
+
+
+def identify_smooth(
+    t: np.ndarray,
+    psi: np.ndarray,
+    target: np.ndarray,
+    *,
+    n_harmonics: int = 2,
+    features: np.ndarray | None = None,
+    theta_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    stiffness_max: float = np.inf,
+    labels: list[tuple[str, str]] | None = None,
+    n_intervals: int = 50,
+) -> LawFit:
+    """Exact bounded least squares for the smooth law, jointly with θ.
+
+    ``t`` (G,), ``psi`` and ``target`` (G, N); ``features`` (G, N, P). All samples weigh the
+    same (a uniform phase grid is a quadrature of ∫dt; stacked beats simply add up).
+    """
+    g, n = psi.shape
+    feats = np.zeros((g, n, 0)) if features is None else np.asarray(features, dtype=float)
+    p = feats.shape[2]
+    h = harmonic_basis(t, n_harmonics)  # (G, K)
+    k = h.shape[1]
+    nv = n * (k + 1) + p
+    a = np.zeros((g, n, nv))
+    for i in range(n):
+        a[:, i, i * (k + 1)] = -psi[:, i]
+        a[:, i, i * (k + 1) + 1 : (i + 1) * (k + 1)] = h
+    a[:, :, n * (k + 1) :] = feats
+    a = a.reshape(g * n, nv)
+    y = np.asarray(target, dtype=float).reshape(g * n)
+    lo = np.full(nv, -np.inf)
+    hi = np.full(nv, np.inf)
+    lo[: n * (k + 1) : k + 1] = 0.0
+    hi[: n * (k + 1) : k + 1] = stiffness_max
+    tlo, thi = _theta_bounds(theta_bounds, p)
+    lo[n * (k + 1) :], hi[n * (k + 1) :] = tlo, thi
+    scale = np.sqrt(np.sum(a**2, axis=0))
+    scale = np.where(scale > 0, scale, 1.0)
+    r, z = _normal_factor(a / scale, y)
+    sol = lsq_linear(r, z, bounds=(lo * scale, hi * scale), method="bvls")
+    x = sol.x / scale
+    blocks = x[: n * (k + 1)].reshape(n, k + 1)
+    stiff, d_coef = blocks[:, 0], blocks[:, 1:].T
+    theta = x[n * (k + 1) :]
+    model = (a @ x).reshape(g, n)
+    resid = model - np.asarray(target, dtype=float)
+    ctl = SmoothControl.build(stiff, d_coef, n_intervals=n_intervals)
+    plo, phi_ = psi0_bounds(n)
+    bound_active = (ctl.psi0 <= plo[None, :]) | (ctl.psi0 >= phi_[None, :])
+    return LawFit(
+        law="smooth", control=ctl, theta=theta, labels=list(labels or [("", "")] * p)[:p],
+        model=model, residual=resid, cost=float(np.sum(resid**2) / g),
+        n_params=int(nv), reset_interval=np.argmax(psi, axis=0) * n_intervals // g,
+        bound_active=bound_active, info={"status": int(sol.status), "n_harmonics": n_harmonics},
+    )
+
+
+def _normal_factor(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, z) with ‖Ax − y‖² = ‖Rx − z‖² + const, from the small Gram matrix.
+
+    The bounded problem on the small square R has the same minimiser and is fast; the
+    Gram route also avoids a tall multi-threaded QR, which is slow on a busy machine.
+    """
+    g = a.T @ a
+    b = a.T @ y
+    w, v = np.linalg.eigh(g)
+    w = np.maximum(w, 1e-13 * max(float(w.max(initial=0.0)), 1e-300))
+    r = (v * np.sqrt(w)).T  # RᵀR = G
+    return r, (v.T @ b) / np.sqrt(w)
+
+
+def _free_parts(psi, target, n_intervals, stiffness_max, bounds):
+    def solve(theta, feats):
+        y = target - feats @ theta
+        ident = identify_free(psi, y, n_intervals, stiffness_max=stiffness_max, bounds=bounds)
+        m = psi.shape[0] // n_intervals
+        model_cd = -np.repeat(ident.c, m, axis=0) * psi + np.repeat(ident.d, m, axis=0)
+        return ident, model_cd - y  # residual of the control part at this θ
+
+    return solve
+
+
+def identify_free_effects(
+    psi: np.ndarray,
+    target: np.ndarray,
+    n_intervals: int,
+    *,
+    features: np.ndarray | None = None,
+    theta_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    stiffness_max: float = np.inf,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    labels: list[tuple[str, str]] | None = None,
+    tol: float = 1e-12,
+) -> LawFit:
+    """The paper's free law jointly with θ: exact inner identification, convex outer search.
+
+    J(θ) = min over (c, d) obeying eqs. 7–8 is convex (partial minimum of a jointly convex
+    quadratic over a convex set) and differentiable with ∇J = 2w Fᵀr, so L-BFGS-B within the
+    θ bounds converges to the joint optimum. Each rod's reset interval is re-chosen at
+    every θ, as ``identify_free`` does.
+    """
+    g, n = psi.shape
+    feats = np.zeros((g, n, 0)) if features is None else np.asarray(features, dtype=float)
+    p = feats.shape[2]
+    w = 1.0 / g
+    solve = _free_parts(psi, target, n_intervals, stiffness_max, bounds)
+    if p:
+        scale = np.sqrt(np.sum(feats**2, axis=(0, 1)))
+        scale = np.where(scale > 0, scale, 1.0)
+        fs = feats / scale
+        tlo, thi = _theta_bounds(theta_bounds, p)
+        j0 = w * float(np.sum(target**2)) or 1.0
+
+        def fun(u):
+            _, r = solve(u, fs)
+            return w * float(np.sum(r**2)) / j0, 2 * w * np.einsum("gip,gi->p", fs, r) / j0
+
+        u0 = np.clip(np.zeros(p), tlo * scale, thi * scale)
+        res = minimize(fun, u0, jac=True, method="L-BFGS-B",
+                       bounds=list(zip(tlo * scale, thi * scale, strict=True)),
+                       options={"ftol": tol, "gtol": 1e-10, "maxiter": 500})
+        theta = res.x / scale
+        info = {"nit": int(res.nit), "success": bool(res.success)}
+    else:
+        theta = np.zeros(0)
+        info = {}
+    ident, r = solve(theta, feats)
+    model = target + r
+    return LawFit(
+        law="free", control=Control(ident.c, ident.psi0), theta=theta,
+        labels=list(labels or [("", "")] * p)[:p], model=model, residual=r,
+        cost=float(w * np.sum(r**2)), n_params=int(2 * n * n_intervals + p),
+        reset_interval=ident.reset_interval, bound_active=ident.bound_active, info=info,
+    )
+
+
+def identify_law(
+    law: str,
+    t: np.ndarray,
+    psi: np.ndarray,
+    target: np.ndarray,
+    *,
+    features: np.ndarray | None = None,
+    theta_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    labels: list[tuple[str, str]] | None = None,
+    n_intervals: int = 50,
+    n_harmonics: int = 2,
+    stiffness_max: float = np.inf,
+) -> LawFit:
+    """Dispatch on the control law (``"free"`` or ``"smooth"``)."""
+    if law == "smooth":
+        return identify_smooth(t, psi, target, n_harmonics=n_harmonics, features=features,
+                               theta_bounds=theta_bounds, stiffness_max=stiffness_max,
+                               labels=labels, n_intervals=n_intervals)
+    if law == "free":
+        return identify_free_effects(psi, target, n_intervals, features=features,
+                                     theta_bounds=theta_bounds, stiffness_max=stiffness_max,
+                                     labels=labels)
+    raise ValueError(f"unknown control law {law!r}; choose from {LAWS}")
+
+
+def positional_target(q_rel: np.ndarray, dphi: np.ndarray, damping: float) -> np.ndarray:
+    """y = Q^rel + bψ̇: the force the control (and the effects) must supply."""
+    return q_rel + damping * to_relative(dphi)
+
+
+def travelling_wave_control(
+    n_rods: int,
+    *,
+    n_harmonics: int = 2,
+    stiffness: float = 5.0e4,
+    base_amplitude: float = 0.9,
+    bend_amplitude: float = 0.3,
+    lag: float = 0.04,
+    skew: float = 0.25,
+    n_intervals: int = 20,
+) -> SmoothControl:
+    """A smooth-law control for synthetic beats: the base swings, a bend travels tipward.
+
+    ψ⁰_1 = A(cos 2πt + ``skew``·sin 4πt) gives a fast effective and a slow recovery stroke;
+    hinges i ≥ 2 carry a bend of amplitude B lagging by ``lag`` cycles per rod (with a
+    second harmonic of 0.3·B), plus a small constant curvature.
+    """
+    coef = np.zeros((2 * n_harmonics + 1, n_rods))
+    coef[1, 0] = base_amplitude
+    if n_harmonics >= 2:
+        coef[4, 0] = skew * base_amplitude
+    for i in range(1, n_rods):
+        ph = 2 * np.pi * lag * i
+        coef[1, i], coef[2, i] = bend_amplitude * np.cos(ph), bend_amplitude * np.sin(ph)
+        if n_harmonics >= 2:
+            coef[3, i] = 0.3 * bend_amplitude * np.cos(2 * ph)
+            coef[4, i] = 0.3 * bend_amplitude * np.sin(2 * ph)
+    coef[0, 1:] = 0.05
+    return SmoothControl.from_psi0(np.full(n_rods, stiffness), coef, n_intervals=n_intervals)
+
+
+@dataclass
+class PipelineIdentification:
+    """What ``pipeline.fit`` needs from a law + effects identification."""
+
+    c: np.ndarray  # (L, N)
+    psi0: np.ndarray  # (L, N)
+    reset_interval: np.ndarray
+    bound_active: np.ndarray
+    q_model: np.ndarray  # (G, N) model Q^rel
+    control: Control  # for forward simulation
+    extras: list  # bound effects for forward simulation
+    effects: dict[str, dict[str, float]]
+    n_params: int
+
+
+def identify_for_fit(
+    law: str,
+    t: np.ndarray,
+    phi: np.ndarray,
+    dphi: np.ndarray,
+    q_rel: np.ndarray,
+    *,
+    damping: float,
+    effects=(),
+    n_intervals: int = 50,
+    n_harmonics: int = 2,
+    stiffness_max: float = np.inf,
+) -> PipelineIdentification:
+    """The identification stage of ``pipeline.fit`` for any law, jointly with effects."""
+    from .effects import extras_for, feature_stack, make_effects
+
+    effs = make_effects(effects)
+    psi, dpsi = to_relative(phi), to_relative(dphi)
+    feats, labels = feature_stack(effs, t, phi, dphi)
+    lo = np.concatenate([e.coef_bounds()[0] for e in effs]) if effs else np.zeros(0)
+    hi = np.concatenate([e.coef_bounds()[1] for e in effs]) if effs else np.zeros(0)
+    fit = identify_law(law, t, psi, q_rel + damping * dpsi, features=feats,
+                       theta_bounds=(lo, hi), labels=labels, n_intervals=n_intervals,
+                       n_harmonics=n_harmonics, stiffness_max=stiffness_max)
+    coefs = fit.coefficients()
+    ctl = fit.control
+    return PipelineIdentification(
+        c=ctl.c, psi0=ctl.psi0, reset_interval=fit.reset_interval,
+        bound_active=fit.bound_active, q_model=fit.model - damping * dpsi, control=ctl,
+        extras=extras_for(effs, coefs, phi.shape[1]), effects=coefs, n_params=fit.n_params,
+    )

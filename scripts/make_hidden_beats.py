@@ -1,0 +1,75 @@
+"""Regenerate ``sample_data/hidden_*.csv``: beats that hide one physical effect (or none).
+
+Each beat is the smooth control law (``laws.travelling_wave_control``, N = 8 rods,
+b = 5000) run forward with one hidden effect from the library until two successive
+cycles differ by less than 1e-5 rad (``synthetic.generate_beat``), then sampled at
+100 frames per beat for 3 beats, with 0.15° Gaussian angle noise. The file names do not
+say which effect is hidden; the truth is in the sidecar ``hidden_*.json`` (not shown to
+users by default) so that ``cilia diagnose`` can be tried blind and checked afterwards.
+
+Run: ``python scripts/make_hidden_beats.py [--check]`` (``--check`` writes nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cilia_core.diagnose import HIDDEN_EFFECTS, hidden_effect_beat
+
+OUT = Path(__file__).resolve().parent.parent / "sample_data"
+# file number → hidden effect (None: the base model only)
+BEATS: dict[int, str | None] = {
+    1: "fluid_drag", 2: None, 3: "quadratic_damping", 4: "cubic_stiffness",
+}
+SETTINGS = dict(n_rods=8, frames_per_beat=100, n_beats=3, noise_deg=0.15, damping=5000.0,
+                period_s=0.04)
+
+
+def make(number: int, effect: str | None):
+    beat = hidden_effect_beat(effect, seed=number, **SETTINGS)
+    fpb = SETTINGS["frames_per_beat"]
+    cycles = beat.phi_clean.reshape(SETTINGS["n_beats"], fpb, -1)
+    diff = float(np.max(np.abs(np.diff(cycles, axis=0)))) if len(cycles) > 1 else 0.0
+    truth = {
+        "effect": effect,
+        "coefficients": HIDDEN_EFFECTS.get(effect, {}) if effect else {},
+        "control": "cilia_core.laws.travelling_wave_control(8)",
+        "cycles_until_periodic": int(beat.cycles),
+        "max_difference_between_recorded_cycles_rad": diff,
+        "seed": number,
+        **SETTINGS,
+    }
+    return beat, truth
+
+
+def write(number: int, beat, truth: dict) -> None:
+    n = beat.trace.phi.shape[1]
+    head = "time," + ",".join(f"phi_{k}" for k in range(1, n + 1))
+    rows = [head] + [f"{t:.7f}," + ",".join(f"{v:.8f}" for v in row)
+                     for t, row in zip(beat.trace.time, beat.trace.phi, strict=True)]
+    (OUT / f"hidden_{number}.csv").write_text("\n".join(rows) + "\n")
+    (OUT / f"hidden_{number}.json").write_text(json.dumps(truth, indent=2) + "\n")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="generate and print, write nothing")
+    args = ap.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    for number, effect in BEATS.items():
+        beat, truth = make(number, effect)
+        print(f"hidden_{number}: {effect or 'none':18s} cycles {truth['cycles_until_periodic']:3d}"
+              f"  recorded cycles differ by {truth['max_difference_between_recorded_cycles_rad']:.1e}"
+              " rad")
+        if not args.check:
+            write(number, beat, truth)
+    if not args.check:
+        print(f"wrote {OUT}/hidden_*.csv and hidden_*.json")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Control laws identified jointly with effects: exactness, and the routes through fit()."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from cilia_core.chain import to_relative
+from cilia_core.effects import feature_stack, make_effect
+from cilia_core.forward import simulate, simulate_periodic
+from cilia_core.identify import psi0_bounds
+from cilia_core.laws import (
+    SmoothControl,
+    harmonic_basis,
+    identify_free_effects,
+    identify_smooth,
+    travelling_wave_control,
+)
+
+
+def _motion(n=4, g=200, seed=0):
+    rng = np.random.default_rng(seed)
+    t = (np.arange(g) + 0.5) / g
+    h = harmonic_basis(t, 3)
+    phi = h @ rng.normal(0, 0.3, (7, n))
+    dphi = (np.gradient(phi, t, axis=0))
+    return t, phi, dphi
+
+
+def test_smooth_law_recovers_exact_parameters_with_effects():
+    t, phi, dphi = _motion()
+    n = phi.shape[1]
+    psi = to_relative(phi)
+    effs = [make_effect("quadratic_damping"), make_effect("fluid_drag")]
+    feats, labels = feature_stack(effs, t, phi, dphi)
+    c = np.array([5e4, 3e4, 2e4, 1e4])
+    d = np.random.default_rng(1).normal(0, 5e3, (5, n))
+    theta = np.array([40.0, 3.0, 7.0])
+    y = -c * psi + harmonic_basis(t, 2) @ d + feats @ theta
+    lo = np.array([0.0, 0.0, 0.0])
+    fit = identify_smooth(t, psi, y, n_harmonics=2, features=feats,
+                          theta_bounds=(lo, np.full(3, np.inf)), labels=labels)
+    np.testing.assert_allclose(fit.theta, theta, rtol=1e-6)
+    np.testing.assert_allclose(fit.control.stiffness, c, rtol=1e-6)
+    np.testing.assert_allclose(fit.control.d_coef, d, rtol=1e-6, atol=1e-3)
+    co = fit.coefficients()
+    assert co["quadratic_damping"]["b2"] == pytest.approx(40.0, rel=1e-6)
+    assert co["fluid_drag"] == pytest.approx({"xi_t": 3.0, "xi_n": 7.0}, rel=1e-6)
+    assert fit.n_params == n * 6 + 3
+
+
+def test_smooth_law_respects_bounds():
+    t, phi, dphi = _motion(seed=2)
+    psi = to_relative(phi)
+    feats, labels = feature_stack([make_effect("quadratic_damping")], t, phi, dphi)
+    y = -2e4 * psi - 30.0 * feats[..., 0]  # a negative b2 would fit
+    fit = identify_smooth(t, psi, y, n_harmonics=1, features=feats,
+                          theta_bounds=(np.zeros(1), np.full(1, np.inf)), stiffness_max=1e4)
+    assert fit.theta[0] == 0.0 and np.all(fit.control.stiffness <= 1e4 + 1e-6)
+
+
+def test_free_law_with_effects_matches_a_general_solver():
+    """Profiled L-BFGS-B over θ with the exact isotonic inner step = the joint optimum."""
+    n, lsz, m = 2, 3, 6
+    g = lsz * m
+    t = (np.arange(g) + 0.5) / g
+    rng = np.random.default_rng(4)
+    phi = np.stack([0.6 * np.cos(2 * np.pi * t), 0.6 * np.cos(2 * np.pi * t)
+                    + 0.3 * np.sin(2 * np.pi * t)], 1)
+    dphi = np.gradient(phi, t, axis=0)
+    psi = to_relative(phi)
+    eff = make_effect("quadratic_damping")
+    feats, _ = feature_stack([eff], t, phi, dphi)
+    y = 800 * (-psi + 0.2) + 20.0 * feats[..., 0] + rng.normal(0, 30, psi.shape)
+    fit = identify_free_effects(psi, y, lsz, features=feats,
+                                theta_bounds=(np.zeros(1), np.full(1, np.inf)))
+    reset = fit.reset_interval
+    lo, hi = psi0_bounds(n)
+
+    def cost(x):
+        c, d, th = x[: n * lsz].reshape(lsz, n), x[n * lsz : 2 * n * lsz].reshape(lsz, n), x[-1]
+        model = -np.repeat(c, m, 0) * psi + np.repeat(d, m, 0) + feats[..., 0] * th
+        return float(np.sum((model - y) ** 2) / g)
+
+    cons = []
+    for i in range(n):
+        order = np.roll(np.arange(lsz), -int(reset[i]))
+        for a, b in zip(order[:-1], order[1:], strict=True):  # c non-decreasing along the chain
+            cons.append({"type": "ineq", "fun": lambda x, a=a, b=b, i=i:
+                         x[b * n + i] - x[a * n + i]})
+        for l_ in range(lsz):  # c·lo ≤ d ≤ c·hi
+            ci, di = l_ * n + i, n * lsz + l_ * n + i
+            cons.append({"type": "ineq", "fun": lambda x, ci=ci, di=di, i=i:
+                         x[di] - lo[i] * x[ci]})
+            cons.append({"type": "ineq", "fun": lambda x, ci=ci, di=di, i=i:
+                         hi[i] * x[ci] - x[di]})
+    x0 = np.concatenate([np.full(n * lsz, 500.0), np.zeros(n * lsz), [0.0]])
+    bnds = [(0, None)] * (n * lsz) + [(None, None)] * (n * lsz) + [(0, None)]
+    ref = minimize(cost, x0, method="SLSQP", bounds=bnds, constraints=cons,
+                   options={"ftol": 1e-14, "maxiter": 2000})
+    assert ref.success
+    assert fit.cost <= ref.fun * (1 + 1e-6) + 1e-9
+    assert fit.theta[0] == pytest.approx(ref.x[-1], rel=1e-3, abs=1e-3)
+
+
+def test_smooth_control_drives_the_forward_simulation():
+    ctl = travelling_wave_control(4, bend_amplitude=0.2)
+    assert isinstance(ctl, SmoothControl) and ctl.c.shape == (20, 4)
+    c, p0 = ctl.at(0.3)
+    np.testing.assert_allclose(p0, ctl.psi0_at(np.array([0.3]))[0])
+    res, cycles = simulate_periodic(ctl, damping=5000.0, phi0=np.cumsum(ctl.psi0[0]),
+                                    n_eval=100, rtol=1e-6, atol=1e-8)
+    again = simulate(ctl, damping=5000.0, phi0=res.phi[0], dphi0=res.dphi[0],
+                     t_eval=res.t, method="Radau", rtol=1e-6, atol=1e-8)
+    assert cycles < 20
+    assert np.max(np.abs(again.phi - res.phi)) < 1e-4
+
+
+def test_fit_routes_the_smooth_law_and_effects():
+    from cilia_core.diagnose import hidden_effect_beat
+    from cilia_core.pipeline import fit
+
+    beat = hidden_effect_beat("quadratic_damping", n_rods=4, frames_per_beat=60, n_beats=1,
+                              noise_deg=0.0)
+    base = fit(beat.trace, control="smooth", n_intervals=20)
+    with_eff = fit(beat.trace, control="smooth", effects=("quadratic_damping",), n_intervals=20)
+    assert set(with_eff.effects) == {"quadratic_damping"}
+    assert with_eff.effects["quadratic_damping"]["b2"] == pytest.approx(250, rel=0.1)
+    assert any("identif" in k for k in with_eff.timings)
+    assert with_eff.params["n_params"] == base.params["n_params"] + 1
+    assert with_eff.K_mean < 0.5 * base.K_mean
+    assert with_eff.to_json()["effects"]["quadratic_damping"]["b2"] > 0
