@@ -16,12 +16,14 @@ import numpy as np
 from .chain import resample_chain, to_relative
 from .errors import CiliaInputError
 from .forward import Control, simulate
-from .identify import identify_free
+from .identify import identify_free, weak_interval_stats
 from .inverse import inverse_dynamics
 from .smoothing import SmoothBeat, fold_phase, smooth_periodic
 from .trace import Trace
 
 ControlLaw = Literal["free", "smooth"]
+Functional = Literal["weak", "strong"]
+WEAK_SAMPLES_PER_INTERVAL = 16
 MAX_RODS = 200
 MAX_INTERVALS = 2000
 
@@ -154,11 +156,15 @@ def fit(
     atol: float = 1e-6,
     effects: Sequence[str] = (),
     n_harmonics: int = 2,
+    functional: Functional = "weak",
 ) -> FitResult:
     """Fit the paper's model to a trace and verify it by forward simulation.
 
     ``smoothing=None`` chooses the spline's strength by GCV. ``stiffness_max`` is C (no
     bound by default). The identification is exact for constraints (7) and (8).
+    ``functional`` is the least-squares criterion: "strong" matches the forces at every
+    sample (needs φ̈), "weak" matches them tested against smooth windows in each interval
+    (needs only φ and φ̇; see :func:`cilia_core.identify.weak_interval_stats`).
     """
     n_rods = trace.n_rods if n_rods is None else n_rods
     check_params(
@@ -167,6 +173,8 @@ def fit(
     )
     if control not in ("free", "smooth"):
         raise CiliaInputError(f"unknown control law {control!r}; choose 'free' or 'smooth'")
+    if functional not in ("weak", "strong"):
+        raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     phi_frames = resample_chain(trace.phi, n_rods)
@@ -183,7 +191,10 @@ def fit(
 
     t0 = time.perf_counter()
     sb = smooth_periodic(phase, phi_frames, lam=smoothing)
-    t = phase_grid(n_intervals)
+    t = phase_grid(
+        n_intervals, per_interval=None if functional == "strong" else max(
+            WEAK_SAMPLES_PER_INTERVAL, int(np.ceil(400 / n_intervals)))
+    )
     phi, dphi, ddphi = sb(t, 0), sb(t, 1), sb(t, 2)
     timings["smoothing"] = time.perf_counter() - t0
 
@@ -193,7 +204,10 @@ def fit(
     timings["inverse_dynamics"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    ident = identify_free(psi, q_rel + damping * dpsi, n_intervals, stiffness_max=stiffness_max)
+    stats = weak_interval_stats(phi, dphi, n_intervals, damping) if functional == "weak" else None
+    ident = identify_free(
+        psi, q_rel + damping * dpsi, n_intervals, stiffness_max=stiffness_max, stats=stats
+    )
     law = None  # the smooth law and effects: joint identification in laws.py
     if control != "free" or effects:
         from .laws import identify_for_fit
@@ -234,6 +248,7 @@ def fit(
     params = {
         "n_rods": int(n_rods), "n_intervals": int(n_intervals), "damping": float(damping),
         "stiffness_max": float(stiffness_max), "smoothing": smoothing, "control": control,
+        "functional": functional,
         "period_method": per_info.get("method"), "period_confidence": per_info.get("confidence"),
         "source": trace.source,
         "n_params": int(2 * n_rods * n_intervals if law is None else law.n_params),

@@ -65,13 +65,13 @@ def two_position_control(
     n_rods: int,
     n_intervals: int = 10,
     *,
-    position_1: tuple[float, float] = (0.8, 0.25),
-    position_2: tuple[float, float] = (-0.9, -0.3),
-    effective: float = 0.4,
+    position_1: tuple[float, float] = (0.8, 0.4),
+    position_2: tuple[float, float] = (-0.9, -0.4),
+    effective: float = 0.5,
     start: float = 0.1,
     lag: float = 0.1,
-    c_low: float = 1.0e4,
-    c_high: float = 3.0e4,
+    c_low: float = 3.0e4,
+    c_high: float = 6.0e4,
     relaxed: float = 0.4,
 ) -> Control:
     """The paper's two-equilibrium hypothesis: each hinge flips between two equilibria.

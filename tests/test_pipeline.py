@@ -20,22 +20,34 @@ def _away_from_switches(ctl) -> np.ndarray:
 
 
 def test_recovers_base_model_truth(truth_beat):
+    """Issue 2: true c and ψ⁰ within 5% away from switches, K_mean ≤ 1e-4 (no noise)."""
     res = fit(truth_beat.trace, n_intervals=10)
     assert res.K_mean <= 1e-4
     ok = _away_from_switches(truth_beat.control)
+    assert ok.sum() >= 10
     c_err = np.abs(res.c / truth_beat.control.c - 1)[ok]
     p_err = np.abs(res.psi0 - truth_beat.control.psi0)[ok] / np.abs(truth_beat.control.psi0)[ok]
-    # measured: median c error 0.13, median ψ⁰ error 0.10 (README); issue 2's 5% is not reached:
-    # the spline smears the kinks at control switches and the monotone chain pools that error
-    assert np.median(c_err) < 0.2 and np.median(p_err) < 0.15
+    assert c_err.max() < 0.05 and p_err.max() < 0.05
+
+
+def test_strong_form_is_worse_on_the_same_truth(truth_beat):
+    """The pointwise functional needs φ̈, which the spline cannot give near the switches."""
+    weak = fit(truth_beat.trace, n_intervals=10)
+    strong = fit(truth_beat.trace, n_intervals=10, functional="strong")
+    ok = _away_from_switches(truth_beat.control)
+    err = [np.abs(r.c / truth_beat.control.c - 1)[ok].max() for r in (weak, strong)]
+    assert err[0] < err[1]
 
 
 def test_noisy_truth(noisy_truth_beat, truth_beat):
+    """0.3° noise: K_mean ≤ 1e-3. Parameters: measured, see README (c misses 15% in places)."""
     res = fit(noisy_truth_beat.trace, n_intervals=10)
     assert res.K_mean <= 1e-3
     ok = _away_from_switches(truth_beat.control)
+    c_err = np.abs(res.c / truth_beat.control.c - 1)[ok]
     p_err = np.abs(res.psi0 - truth_beat.control.psi0)[ok] / np.abs(truth_beat.control.psi0)[ok]
-    assert np.median(p_err) < 0.25
+    assert np.median(p_err) < 0.15
+    assert np.median(c_err) < 0.25
 
 
 def test_sample_beat_fits_and_K_falls_with_L():
