@@ -132,6 +132,11 @@ class FitService:
         self._cache: OrderedDict[tuple[str, FitParams], Future[Any]] = OrderedDict()
         self._cache_size = cache_size
 
+    def run(self, job: Callable[[], R]) -> R:
+        """Run other heavy core work (a diagnosis) within the same CPU budget as fits."""
+        with self._slots:
+            return job()
+
     def fit(self, trace: Trace, params: FitParams) -> Any:
         """Fit (or reuse a finished or running fit); raises what the core raises."""
         key = (trace_key(trace), params)

@@ -71,14 +71,20 @@ def stiffness_lines(result: Any, rods: list[int]) -> dict[str, Any]:
     }
 
 
+def _log10(values: np.ndarray) -> np.ndarray:
+    # uPlot's own log axis labels small numbers as "0"; plotting log10 keeps labels honest.
+    v = np.asarray(values, float)
+    return np.log10(np.where(v > 0, v, np.nan))
+
+
 def k_per_rod(result: Any) -> dict[str, Any]:
-    """K_i, the verification error of each rod, on a log axis."""
+    """log10 K_i, the verification error of each rod."""
     k = np.asarray(result.K, float)
-    data = (np.arange(1, k.size + 1, dtype=float), np.where(k > 0, k, np.nan))
+    data = (np.arange(1, k.size + 1, dtype=float), _log10(k))
     series = (
         uplot.Series(label="rod"),
         uplot.Series(
-            label="K_i",
+            label="log10 K_i",
             stroke=_hex(SIMULATED_RGB),
             width=2,
             points=uplot.Series_Points(show=True, size=6),
@@ -87,33 +93,43 @@ def k_per_rod(result: Any) -> dict[str, Any]:
     return {
         "data": data,
         "series": series,
-        "scales": {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3)},
-        "axes": _axes("rod i", "K_i"),
+        "scales": _x_scale(),
+        "axes": (uplot.Axis(label="rod i", incrs=_COUNT_INCRS), uplot.Axis(label="log10 K_i", size=60)),
         "title": "Verification error K_i per rod",
     }
 
 
-def error_history(errors: list[float]) -> dict[str, Any]:
+_COUNT_INCRS = (1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
+
+
+def error_history(
+    errors: list[float],
+    *,
+    title: str = "Fit error after each change",
+    label: str = "mean K",
+    log: bool = True,
+) -> dict[str, Any]:
     """Error after each change in this session, so the user watches it fall."""
     y = np.asarray(errors, float) if errors else np.array([np.nan])
     x = np.arange(1, y.size + 1, dtype=float)
     if y.size == 1:  # uPlot needs two points to draw a scale
         x, y = np.array([1.0, 1.0001]), np.repeat(y, 2)
+    name = f"log10 {label}" if log else label
     series = (
         uplot.Series(label="change"),
         uplot.Series(
-            label="mean K",
+            label=name,
             stroke="#222222",
             width=2,
             points=uplot.Series_Points(show=True, size=7),
         ),
     )
     return {
-        "data": (x, np.where(y > 0, y, np.nan)),
+        "data": (x, _log10(y) if log else y),
         "series": series,
-        "scales": {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3)},
-        "axes": _axes("change #", "mean K"),
-        "title": "Error history (this session)",
+        "scales": _x_scale(),
+        "axes": (uplot.Axis(label="change #", incrs=_COUNT_INCRS), uplot.Axis(label=name, size=60)),
+        "title": title,
     }
 
 
@@ -126,9 +142,13 @@ def _upscale(rgb: np.ndarray, *, width: int = MAP_WIDTH, row_px: int | None = No
 
 
 def stiffness_map(result: Any) -> np.ndarray:
-    """c as an image: one row per rod (rod 1 on top), phase left to right."""
+    """log10 c as an image: one row per rod (rod 1 on top), phase left to right.
+
+    Stiffness spans decades along the cilium; a log colour scale shows the wave in
+    every rod, not just in the stiffest.
+    """
     c = np.asarray(result.c, float).T  # (N, L)
-    return _upscale(colormap(c, lo=0.0))
+    return _upscale(colormap(np.log10(np.where(c > 0, c, np.nan))))
 
 
 def residual_map(result: Any) -> np.ndarray:

@@ -91,7 +91,8 @@ class _Chain:
         wxyz = np.zeros((n, 4))
         wxyz[:, 0] = np.cos(phi / 2)
         wxyz[:, 2] = np.sin(phi / 2)
-        r = self._radius
+        # Thin rods for long chains, so hinges never swallow the rods between them.
+        r = self._radius * min(1.0, 12.0 / n)
         scales = np.tile([r, r, 1.0 / n], (n, 1))
         rod_rgb = np.tile(self._rgb, (n, 1)) if colours is None else colours
         if n != self._n or self._rods is None or self._hinges is None:
@@ -114,7 +115,7 @@ class _Chain:
                 _SPHERE.faces,
                 batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (n + 1, 1)),
                 batched_positions=world,
-                batched_scales=np.full(n + 1, 1.5 * r),
+                batched_scales=np.full(n + 1, 1.25 * r),
                 batched_colors=self._rgb,
                 opacity=self._opacity,
                 lod="off",
@@ -154,6 +155,9 @@ class ChainScene:
         self.simulated = _Chain(scene, "/simulated", SIMULATED_RGB, radius=0.014, depth=-0.03, opacity=None)
 
     def _add_wall(self) -> None:
+        # Lights are sent explicitly so that a recorded (exported) scene is lit like the app.
+        self._scene.configure_environment_map("warehouse", environment_intensity=0.8)
+        self._scene.configure_default_lights(True, cast_shadow=True)
         self._scene.set_up_direction("+z")
         self._scene.add_box(
             "/wall",

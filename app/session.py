@@ -9,6 +9,7 @@ stays live and the last good result stays drawn until the newest one replaces it
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import math
 import tempfile
@@ -48,13 +49,32 @@ def load_trace_file(path: Path) -> Trace:
     return load_trace(path)
 
 
-def available_effects() -> dict[str, Any]:
-    """The core's effect registry, or nothing while issue 4 is not merged."""
+def effect_registry() -> dict[str, Any]:
+    """The core's effect registry (issue 4), empty while it is not there."""
     try:
         from cilia_core.effects import EFFECTS
     except ImportError:
         return {}
     return dict(EFFECTS)
+
+
+def available_effects() -> dict[str, Any]:
+    """Effects that ``fit`` can include (it gains an ``effects`` option in issue 4)."""
+    try:
+        from cilia_core.pipeline import fit
+    except ImportError:
+        return {}
+    if "effects" not in inspect.signature(fit).parameters:
+        return {}
+    return effect_registry()
+
+
+def diagnose_available() -> bool:
+    try:
+        from cilia_core.diagnose import diagnose  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 @dataclasses.dataclass
@@ -86,6 +106,14 @@ class Session:
         self.worker: LatestOnlyWorker[Any] = LatestOnlyWorker(
             name=f"cilia-fit-{client.client_id}", on_busy=self._on_busy
         )
+        # Diagnosis has its own worker: a slider move must not discard a running ranking.
+        self.diag_worker: LatestOnlyWorker[Any] = LatestOnlyWorker(
+            name=f"cilia-diagnose-{client.client_id}", on_busy=self._on_diag_busy
+        )
+        self.diagnosis: Any = None
+        self.diag_effects: tuple[str, ...] = ()
+        self.diag_history: Any = None
+        self.diag_trace: Trace | None = None
         with client.atomic():
             self.scene = ChainScene(client.scene)
             self._build_gui()
@@ -179,20 +207,29 @@ class Session:
             self._plots_folder = gui.add_folder("Figures")
 
         with tabs.add_tab("Effects", icon=viser.Icon.FLASK):
-            self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS, disabled=not self._effects)
+            can_rank = diagnose_available()
+            self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS, disabled=not can_rank)
             self.ranking_md = gui.add_markdown(
-                "Effect ranking needs the diagnosis of issue 4 (`cilia_core.diagnose`)."
-                if not self._effects
-                else "Press *Rank effects* to see which missing physics explains most."
+                "Press *Rank effects* to see which missing physics explains most of the "
+                "model's failure (held-out force error, smooth control law)."
+                if can_rank
+                else "Effect ranking needs `cilia_core.diagnose` (issue 4)."
             )
             self._ranking_folder = gui.add_folder("Add an effect")
             self.add_effect_buttons: dict[str, viser.GuiButtonHandle] = {}
+            self.diag_plot = None
+            self._diag_folder = gui.add_folder("Error as effects are added")
+            with self._diag_folder:
+                self.diag_md = gui.add_markdown("", order=100)
             self.history_plot = None
-            self._history_folder = gui.add_folder("Error history")
+            self._history_folder = gui.add_folder("Fit error after each change")
             with self._history_folder:
                 self.history_md = gui.add_markdown("", order=100)
-            for name, effect in self._effects.items():
-                gui.add_markdown(getattr(effect, "explanation", f"**{name}**"))
+            explained = effect_registry()
+            if explained:
+                with gui.add_folder("What each effect is", expand_by_default=False):
+                    for name, effect in explained.items():
+                        gui.add_markdown(f"**{name}** — " + (getattr(effect, "explanation", "") or ""))
 
         with tabs.add_tab("Data", icon=viser.Icon.FILE):
             self.trace_md = gui.add_markdown(self._trace_summary(self.trace))
@@ -289,6 +326,13 @@ class Session:
             lambda result: self._on_fit_done(trace, params, result, text),
             lambda exc: self._on_fit_error(trace, exc),
         )
+
+    def _on_diag_busy(self, busy: bool) -> None:
+        if self._closed.is_set():
+            return
+        self.rank_button.disabled = busy
+        self.rank_button.label = "Ranking effects…" if busy else "Rank effects"
+        self.progress.visible = busy or self.worker.busy
 
     def _on_busy(self, busy: bool) -> None:
         if self._closed.is_set():
@@ -414,51 +458,120 @@ class Session:
 
     # ------------------------------------------------------------- effects
     def rank_effects(self) -> None:
-        """Rank candidate effects (needs ``cilia_core.diagnose`` from issue 4)."""
-        try:
-            from cilia_core.diagnose import diagnose
-        except ImportError:
+        """Rank the candidate effects for the current trace and settings (issue 4)."""
+        if not diagnose_available():
             self.notify("Not available yet", "Effect ranking arrives with cilia_core.diagnose.")
             return
+        from cilia_core.diagnose import ErrorHistory, diagnose
+
         params = self.settings_from_gui()
         trace = self.trace
+        with self._lock:
+            effects = self.diag_effects
+            if self.diag_trace is not trace:  # a new trace starts a new history
+                self.diag_history = ErrorHistory()
+                self.diag_trace = trace
+            history = self.diag_history
 
         def job() -> Any:
-            return diagnose(trace, n_rods=params.n_rods, damping=params.damping, effects=params.effects)
+            # The angle simulation per effect would cost ~5× more; the ranking uses forces.
+            return self.app.service.run(
+                lambda: diagnose(
+                    trace,
+                    n_rods=params.n_rods,
+                    damping=params.damping,
+                    n_intervals=params.n_intervals,
+                    stiffness_max=params.stiffness_max,
+                    smoothing=params.smoothing,
+                    effects=effects,
+                    simulate_angles=False,
+                    history=history,
+                )
+            )
 
-        self.worker.submit(job, self._on_ranking, lambda exc: self._on_fit_error(trace, exc))
+        self.diag_worker.submit(job, self._on_ranking, self._on_diag_error)
+
+    def add_effect(self, name: str) -> None:
+        """Add an effect to the model: re-rank the rest and record the error it reaches."""
+        with self._lock:
+            diagnosis = self.diagnosis
+        if diagnosis is None:
+            self.notify("Rank effects first", f"{name} can be added after a ranking.")
+            return
+        button = self.add_effect_buttons.pop(name, None)
+        if button is not None:
+            button.remove()
+        box = self.effect_boxes.get(name)
+        if box is not None and not box.value:
+            box.value = True  # the fit takes the effect too (fires a refit)
+        self.diag_worker.submit(
+            lambda: self.app.service.run(lambda: diagnosis.add(name)),
+            self._on_ranking,
+            self._on_diag_error,
+        )
+
+    def _on_diag_error(self, exc: BaseException) -> None:
+        if isinstance(exc, CiliaInputError):
+            self.notify("Could not rank effects", str(exc), color="red")
+        else:
+            traceback.print_exception(exc)
+            self.notify("Ranking failed (internal error)", f"{type(exc).__name__}: {exc}")
 
     def _on_ranking(self, diagnosis: Any) -> None:
-        rows = ["| effect | error before | error after | significant |", "|---|---|---|---|"]
+        if self._closed.is_set():
+            return
+        with self._lock:
+            self.diagnosis = diagnosis
+            self.diag_effects = tuple(diagnosis.effects)
+        rows = [
+            f"**Model:** {diagnosis.model_label} · held-out error "
+            f"**{diagnosis.base_error:.4g}** · {diagnosis.n_params} parameters",
+            "",
+            "| effect | before | after | gain | significant |",
+            "|---|---|---|---|---|",
+        ]
         for score in diagnosis.ranking:
             rows.append(
-                f"| {score.effect} | {score.error_before:.3g} | {score.error_after:.3g} | "
-                f"{'yes' if score.significant else 'no'} |"
+                f"| {score.effect} | {score.error_before:.4g} | {score.error_after:.4g} | "
+                f"{score.gain:+.1%} | {'**yes**' if score.significant else 'no'} |"
             )
+        flags = diagnosis.flags_by_kind()
+        if flags:
+            rows += ["", "Implausible parameters: " + ", ".join(f"{k} × {v}" for k, v in flags.items())]
+        rows += ["", f"<small>{diagnosis.error_metric}</small>"]
         with self.client.atomic():
             self.ranking_md.content = "\n".join(rows)
             for button in self.add_effect_buttons.values():
                 button.remove()
             self.add_effect_buttons.clear()
             with self._ranking_folder:
-                for score in diagnosis.ranking:
+                for k, score in enumerate(diagnosis.ranking):
                     name = str(score.effect)
-                    if name in self.effect_boxes and not self.effect_boxes[name].value:
-                        button = self.client.gui.add_button(f"Add {name}", icon=viser.Icon.PLUS)
-                        button.on_click(lambda _, n=name: self.add_effect(n))
-                        self.add_effect_buttons[name] = button
-        self.request_fit()
+                    button = self.client.gui.add_button(
+                        f"Add {name}",
+                        icon=viser.Icon.PLUS,
+                        color="green" if score.significant else None,
+                        hint=f"held-out error {score.error_before:.3g} → {score.error_after:.3g}",
+                        order=k,
+                    )
+                    button.on_click(lambda _, n=name: self.add_effect(n))
+                    self.add_effect_buttons[name] = button
+            self._draw_diag_history(diagnosis.history)
 
-    def add_effect(self, name: str) -> None:
-        """Switch an effect on and refit: the error history shows what it bought."""
-        box = self.effect_boxes.get(name)
-        if box is None:
-            self.notify("Unknown effect", name)
-            return
-        box.value = True  # fires the refit through the checkbox callback
-        button = self.add_effect_buttons.pop(name, None)
-        if button is not None:
-            button.remove()
+    def _draw_diag_history(self, history: Any) -> None:
+        entries = list(history.entries)
+        spec = plots.error_history(
+            [e.error for e in entries], title="Held-out error as effects are added", label="error", log=False
+        )
+        if self.diag_plot is None:
+            with self._diag_folder:
+                self.diag_plot = self.client.gui.add_uplot(**spec, aspect=1.6, order=1)
+        else:
+            _update_uplot(self.diag_plot, spec)
+        lines = ["| # | model | error | parameters |", "|---|---|---|---|"]
+        for i, e in enumerate(entries, start=1):
+            lines.append(f"| {i} | {e.model} | {e.error:.4g} | {e.n_params} |")
+        self.diag_md.content = "\n".join(lines)
 
     # ------------------------------------------------------------- drawing
     def _draw_plots(self, *, phi_only: bool = False) -> None:
@@ -489,7 +602,7 @@ class Session:
                 self.res_map.image = plots.residual_map(result)
                 _update_uplot(self.k_plot, plots.k_per_rod(result))
             assert self.c_caption and self.res_caption
-            self.c_caption.content = plots.map_caption(result, "stiffness c", result.c)
+            self.c_caption.content = plots.map_caption(result, "stiffness c (log colour scale)", result.c)
             self.res_caption.content = plots.map_caption(result, "force residual", result.residual)
 
     def _draw_history(self) -> None:
@@ -567,6 +680,7 @@ class Session:
         self._closed.set()
         self._play.set()
         self.worker.close()
+        self.diag_worker.close()
 
     # ------------------------------------------------------------- text
     def _status_text(self, *, refitting: bool = False) -> str:
@@ -574,7 +688,8 @@ class Session:
         if r is None:
             return "**Cilia Beat Lab** · fitting…"
         p = self.params
-        seconds = sum(float(v) for v in getattr(r, "timings", {}).values())
+        timings = dict(getattr(r, "timings", {}))
+        seconds = float(timings.get("total", sum(timings.values())))
         state = " · **refitting…**" if refitting else ""
         return (
             f"**{trace_name(self.trace)}** · N={r.phi_smooth.shape[1]} L={r.c.shape[0]} "

@@ -375,17 +375,23 @@ def test_disconnect_closes_session(running_app):
     assert sess._closed.is_set()
 
 
-# ------------------------------------------------- effects (issue 4, waits)
-def test_add_effect_lowers_error(session):
-    """Waits for ``cilia_core.diagnose`` and ``cilia_core.effects`` (issue 4)."""
+# ------------------------------------------------------ effects (issue 4)
+def test_rank_and_add_effect_lowers_error(session):
+    """Needs ``cilia_core.diagnose`` (issue 4)."""
     pytest.importorskip("cilia_core.diagnose")
-    pytest.importorskip("cilia_core.effects")
     session.rank_effects()
-    settle(session)
-    assert session.add_effect_buttons, "ranking offers at least one effect to add"
-    before = session.history[-1].error
-    name = next(iter(session.add_effect_buttons))
-    session.add_effect(name)
-    settle(session)
-    assert name in session.params.effects
-    assert session.history[-1].error < before
+    time.sleep(0.05)
+    assert session.diag_worker.wait_idle(WAIT)
+    assert session.diagnosis is not None
+    assert set(session.add_effect_buttons) == {s.effect for s in session.diagnosis.ranking}
+    assert "held-out error" in session.ranking_md.content
+    best = session.diagnosis.ranking[0]
+    session.add_effect(best.effect)
+    time.sleep(0.05)
+    assert session.diag_worker.wait_idle(WAIT)
+    entries = session.diagnosis.history.entries
+    assert len(entries) == 2 and best.effect in entries[-1].model
+    assert entries[-1].error < entries[0].error, "adding the best effect lowers the error"
+    assert best.effect not in session.add_effect_buttons
+    assert session.diag_plot is not None and len(session.diag_plot.data[0]) == 2
+    assert best.effect in session.diag_md.content

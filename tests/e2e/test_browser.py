@@ -1,0 +1,170 @@
+"""End-to-end: the real app in Debian's chromium, driven like a student would."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from .conftest import AppPage, artifacts_dir
+
+pytestmark = pytest.mark.e2e
+
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "sample_data" / "ciliary_beat.csv"
+
+
+def angle_table(path: Path, n_rods: int = 8) -> Path:
+    """A good upload: the sample beat rewritten as an angle table with fewer rods."""
+    from cilia_core.chain import resample_chain
+    from cilia_core.formats import load_trace
+
+    trace = load_trace(SAMPLE)
+    phi = resample_chain(trace.phi, n_rods)
+    head = ",".join(["time", *[f"phi_{i + 1}" for i in range(n_rods)]])
+    rows = [",".join(f"{v:.9g}" for v in (t, *p)) for t, p in zip(trace.time, phi, strict=True)]
+    path.write_text(head + "\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def test_opens_with_sample_fitted(app_page: AppPage):
+    status = app_page.status()
+    assert "ciliary_beat.csv" in status and "N=20 L=50" in status
+    assert app_page.page.locator("canvas").count() >= 1
+    app_page.page.wait_for_timeout(1500)  # let swiftshader draw the scene
+    app_page.shot("01-start")
+    app_page.tab("Plots")
+    app_page.plot("Rod 1: measured vs simulated").wait_for()
+    app_page.plot("Stiffness waves").scroll_into_view_if_needed()
+    app_page.shot("02-plots")
+    app_page.tab("Help")
+    assert app_page.page.get_by_text("L, intervals.").first.is_visible()
+
+
+def test_slider_refits_and_plots_change(app_page: AppPage):
+    app_page.tab("Plots")
+    lines = app_page.plot("Stiffness waves")
+    lines.scroll_into_view_if_needed()
+    before = lines.screenshot()
+    app_page.tab("Model")
+    app_page.set_number("L intervals", 20)
+    status = app_page.wait_fit(contains="L=20")
+    assert "N=20 L=20" in status
+    app_page.tab("Plots")
+    lines.scroll_into_view_if_needed()
+    app_page.page.wait_for_timeout(500)
+    assert lines.screenshot() != before, "the stiffness plot must redraw after a refit"
+    app_page.shot("03-after-L20")
+
+    # The phase slider moves the chains without refitting.
+    app_page.tab("Beat")
+    track = app_page.row("Phase").locator(".mantine-Slider-root")
+    bbox = track.bounding_box()
+    assert bbox is not None
+    before_scene = app_page.page.locator("canvas").first.screenshot()
+    app_page.page.mouse.click(bbox["x"] + 0.4 * bbox["width"], bbox["y"] + bbox["height"] / 2)
+    box = app_page.row("Phase").locator("input.mantine-NumberInput-input")
+    app_page.page.wait_for_function(
+        "el => parseFloat(el.value) > 0.2", arg=box.element_handle(), timeout=10_000
+    )
+    app_page.page.wait_for_timeout(1000)
+    assert app_page.page.locator("canvas").first.screenshot() != before_scene
+    assert "refitting" not in app_page.status()
+
+    app_page.tab("Effects")
+    table = app_page.page.get_by_text("L 50→20")
+    table.first.wait_for()
+
+
+def test_upload_bad_then_good(app_page: AppPage, tmp_path: Path):
+    app_page.tab("Data")
+    upload = app_page.page.locator("input[type=file]").first
+    bad = tmp_path / "garbage.csv"
+    bad.write_text("this is,not\na trace,at all\n")
+    upload.set_input_files(str(bad))
+    app_page.notification("Could not read garbage.csv").wait_for(timeout=20_000)
+    app_page.shot("04-bad-upload")
+    assert "ciliary_beat.csv" in app_page.status()
+
+    good = angle_table(tmp_path / "my_beat.csv", n_rods=8)
+    upload.set_input_files(str(good))
+    status = app_page.wait_fit(contains="my_beat.csv")
+    assert "N=8" in status
+    app_page.page.get_by_text(re.compile("my_beat.csv.*8 rods")).first.wait_for()
+    app_page.page.wait_for_timeout(800)
+    app_page.shot("05-good-upload")
+
+
+def test_downloads(app_page: AppPage):
+    app_page.tab("Data")
+    page = app_page.page
+    with page.expect_download(timeout=30_000) as info:
+        page.get_by_role("button", name="Download fit (JSON)").click()
+    data = json.loads(Path(info.value.path()).read_text())
+    assert len(data["K"]) == 20 and "c" in data
+    with page.expect_download(timeout=30_000) as info:
+        page.get_by_role("button", name="Download fit (CSV)").click()
+    assert Path(info.value.path()).read_text().startswith("quantity,rod,phase,value")
+    with page.expect_download(timeout=60_000) as info:
+        page.get_by_role("button", name="Export animation (HTML)").click()
+    html = artifacts_dir() / info.value.suggested_filename
+    info.value.save_as(html)
+    assert "__VISER_EMBED_DATA__" in html.read_text()
+
+    # The export is standalone: it plays from file:// with no server behind it.
+    offline = page.context.new_page()
+    offline.goto(html.as_uri())
+    offline.locator("canvas").first.wait_for(timeout=20_000)
+    offline.wait_for_timeout(4000)
+    offline.screenshot(path=str(artifacts_dir() / "06-exported-html.png"))
+    offline.close()
+
+
+def test_two_tabs_are_isolated(browser, app_url, tmp_path: Path):
+    ctx_a = browser.new_context(viewport={"width": 1400, "height": 900})
+    ctx_b = browser.new_context(viewport={"width": 1400, "height": 900})
+    try:
+        a = AppPage(ctx_a.new_page(), app_url).open()
+        b = AppPage(ctx_b.new_page(), app_url).open()
+        a.tab("Data")
+        a.page.locator("input[type=file]").first.set_input_files(
+            str(angle_table(tmp_path / "student_a.csv", n_rods=6))
+        )
+        assert "N=6" in a.wait_fit(contains="student_a.csv")
+        b.tab("Model")
+        b.set_number("L intervals", 30)
+        assert "ciliary_beat.csv" in b.wait_fit(contains="L=30")
+        # Neither change reached the other tab.
+        assert "student_a.csv" in a.status() and "L=50" in a.status()
+        b.tab("Data")
+        assert b.page.get_by_text("student_a.csv").count() == 0
+        a.shot("07-tab-a")
+        b.shot("08-tab-b")
+    finally:
+        ctx_a.close()
+        ctx_b.close()
+
+
+def test_add_effect_makes_error_fall(app_page: AppPage):
+    """Rank effects, add the best one and watch the held-out error fall (issue 4)."""
+    pytest.importorskip("cilia_core.diagnose")
+    page = app_page.page
+    app_page.tab("Effects")
+    page.get_by_role("button", name="Rank effects").click()
+    add = page.get_by_role("button", name=re.compile("^Add ")).first
+    add.wait_for(timeout=120_000)
+    history = page.locator("table", has=page.locator("th", has_text="parameters"))
+    assert history.locator("tbody tr").count() == 1
+    app_page.shot("09-ranking")
+    add.click()
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('table')].some(t => t.innerText.includes("
+        "'parameters') && t.querySelectorAll('tbody tr').length >= 2)",
+        timeout=120_000,
+    )
+    errors = [float(x) for x in history.locator("tbody tr td:nth-child(3)").all_inner_texts()]
+    assert errors[-1] < errors[0], f"error history must fall: {errors}"
+    history.scroll_into_view_if_needed()
+    app_page.shot("10-effect-added")
