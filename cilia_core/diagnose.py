@@ -32,7 +32,16 @@ from .errors import CiliaInputError
 from .forward import simulate
 from .identify import identify_free, psi0_bounds
 from .inverse import inverse_dynamics
-from .laws import LAWS, ControlLaw, LawFit, harmonic_basis, identify_law, positional_target
+from .laws import (
+    LAWS,
+    ControlLaw,
+    LawFit,
+    band_limit,
+    default_band,
+    harmonic_basis,
+    identify_law,
+    positional_target,
+)
 from .pipeline import check_params, phase_grid, resolve_period
 from .smoothing import fold_phase, smooth_periodic
 from .trace import Trace
@@ -218,13 +227,7 @@ class _Samples:
     feats: dict[tuple[str, int | None], np.ndarray] = field(default_factory=dict)
 
 
-def _band(x: np.ndarray, k: int | None) -> np.ndarray:
-    """Keep harmonics ≤ k along the (uniform, periodic) first axis."""
-    if k is None:
-        return x
-    spec = np.fft.rfft(x, axis=0)
-    spec[k + 1 :] = 0.0
-    return np.fft.irfft(spec, n=x.shape[0], axis=0)
+_band = band_limit
 
 
 def _samples(phase, phi, t, damping, smoothing) -> _Samples:
@@ -340,8 +343,7 @@ def diagnose(
     phase = fold_phase(trace.time, per)
     t = phase_grid(n_intervals)
     if control == "smooth":
-        k_band = band if band is not None else max(2 * n_harmonics, n_harmonics + 1)
-        k_band = min(k_band, t.size // 2 - 1)
+        k_band = band if band is not None else default_band(n_harmonics, t.size)
     else:
         k_band = None
     fitter = _Fitter(control, n_harmonics, n_intervals, stiffness_max, k_band)

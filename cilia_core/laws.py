@@ -33,6 +33,24 @@ ControlLaw = Literal["free", "smooth"]
 LAWS: tuple[str, ...] = ("free", "smooth")
 
 
+def band_limit(x: np.ndarray, k: int | None) -> np.ndarray:
+    """Keep harmonics ≤ k along the first axis (a uniform grid over one cycle).
+
+    The smooth law absorbs every effect's harmonics ≤ M; the evidence is in M+1…K, where
+    the spline's derivative noise is still small, so fits compare forces in that band.
+    """
+    if k is None:
+        return x
+    spec = np.fft.rfft(x, axis=0)
+    spec[k + 1 :] = 0.0
+    return np.fft.irfft(spec, n=x.shape[0], axis=0)
+
+
+def default_band(n_harmonics: int, n_samples: int) -> int:
+    """K = 2M (at least M + 1), below the grid's Nyquist limit."""
+    return min(max(2 * n_harmonics, n_harmonics + 1), n_samples // 2 - 1)
+
+
 def harmonic_basis(t: np.ndarray, n_harmonics: int) -> np.ndarray:
     """[1, cos 2πt, sin 2πt, …, cos 2πMt, sin 2πMt], shape (G, 2M+1)."""
     t = np.asarray(t, dtype=float)
@@ -351,8 +369,13 @@ def identify_for_fit(
     n_intervals: int = 50,
     n_harmonics: int = 2,
     stiffness_max: float = np.inf,
+    band: int | None | Literal["auto"] = "auto",
 ) -> PipelineIdentification:
-    """The identification stage of ``pipeline.fit`` for any law, jointly with effects."""
+    """The identification stage of ``pipeline.fit`` for any law, jointly with effects.
+
+    The smooth law is fitted in harmonics ≤ K (``band``; "auto": K = 2M, as ``diagnose``)
+    and its model force is then evaluated on the full motion.
+    """
     from .effects import extras_for, feature_stack, make_effects
 
     effs = make_effects(effects)
@@ -360,13 +383,22 @@ def identify_for_fit(
     feats, labels = feature_stack(effs, t, phi, dphi)
     lo = np.concatenate([e.coef_bounds()[0] for e in effs]) if effs else np.zeros(0)
     hi = np.concatenate([e.coef_bounds()[1] for e in effs]) if effs else np.zeros(0)
-    fit = identify_law(law, t, psi, q_rel + damping * dpsi, features=feats,
-                       theta_bounds=(lo, hi), labels=labels, n_intervals=n_intervals,
-                       n_harmonics=n_harmonics, stiffness_max=stiffness_max)
+    k = None
+    if law == "smooth":
+        k = default_band(n_harmonics, t.size) if band == "auto" else band
+    y = q_rel + damping * dpsi
+    fit = identify_law(law, t, band_limit(psi, k), band_limit(y, k),
+                       features=band_limit(feats, k), theta_bounds=(lo, hi), labels=labels,
+                       n_intervals=n_intervals, n_harmonics=n_harmonics,
+                       stiffness_max=stiffness_max)
     coefs = fit.coefficients()
     ctl = fit.control
+    model = fit.model
+    if law == "smooth":
+        model = (-ctl.stiffness * psi + harmonic_basis(t, n_harmonics) @ ctl.d_coef
+                 + feats @ fit.theta)
     return PipelineIdentification(
         c=ctl.c, psi0=ctl.psi0, reset_interval=fit.reset_interval,
-        bound_active=fit.bound_active, q_model=fit.model - damping * dpsi, control=ctl,
+        bound_active=fit.bound_active, q_model=model - damping * dpsi, control=ctl,
         extras=extras_for(effs, coefs, phi.shape[1]), effects=coefs, n_params=fit.n_params,
     )
