@@ -13,7 +13,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 from scipy.integrate import solve_ivp
+from scipy.linalg.lapack import dgetrf, dgetrs, dposv
 
+from ._kernels import HAVE_NUMBA, rodas3_base
 from .chain import forces_from_relative, inertia_matrices, lever, relative_matrix, to_relative
 from .errors import CiliaInputError
 
@@ -83,10 +85,18 @@ class ChainDynamics:
     def _ab(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A and B at one state via cos(φi−φj) = cicj + sisj (no N×N trig calls)."""
         cs, sn = np.cos(phi), np.sin(phi)
-        a = self.m * (np.outer(cs, cs) + np.outer(sn, sn))
+        cc, ss = cs[:, None] * cs[None, :], sn[:, None] * sn[None, :]
+        sc = sn[:, None] * cs[None, :]
+        a = self.m * (cc + ss)
         a[self._diag] = self._adiag
-        b = self.m * (np.outer(sn, cs) - np.outer(cs, sn))
+        b = self.m * (sc - sc.T)
         return a, b
+
+    @staticmethod
+    def _solve_spd(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """A x = rhs for the SPD inertia matrix, by LAPACK's Cholesky (little call overhead)."""
+        _, x, info = dposv(a, rhs)
+        return x if info == 0 else np.linalg.solve(a, rhs)
 
     def __init__(self, n_rods: int, damping: float, extras: Sequence[ExtraForce] = ()):
         self.n = n_rods
@@ -120,7 +130,7 @@ class ChainDynamics:
     def accel(self, phi: np.ndarray, dphi: np.ndarray) -> np.ndarray:
         a, b = self._ab(phi)
         rhs = forces_from_relative(self.q_rel(phi, dphi)) - b @ dphi**2
-        return np.linalg.solve(a, rhs)
+        return self._solve_spd(a, rhs)
 
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         n = self.n
@@ -185,7 +195,7 @@ class ChainDynamics:
         phi, w = y[:n], y[n : 2 * n]
         a, b = self._ab(phi)
         rhs = forces_from_relative(self.q_rel(phi, w)) - b @ w**2
-        alpha = np.linalg.solve(a, rhs)
+        alpha = self._solve_spd(a, rhs)
         c0 = a.copy()
         np.fill_diagonal(c0, 0.0)  # M∘cos(Δ) off the diagonal
         v = w**2
@@ -200,7 +210,7 @@ class ChainDynamics:
         d_w = dq_dw - 2.0 * b * w[None, :]
         jac = np.zeros((2 * n, 2 * n))
         jac[:n, n:] = np.eye(n)
-        jac[n:, :] = np.linalg.solve(a, np.hstack([d_phi, d_w]))
+        jac[n:, :] = self._solve_spd(a, np.hstack([d_phi, d_w]))
         return jac
 
 
@@ -230,6 +240,7 @@ def simulate(
     rtol: float = 1e-5,
     atol: float = 1e-7,
     aux0: np.ndarray | None = None,
+    use_kernel: bool = True,
 ) -> ForwardResult:
     """Integrate eq. 2 from (φ0, φ̇0) over t_span (phases; periodic control), by interval.
 
@@ -262,6 +273,9 @@ def simulate(
         raise CiliaInputError(f"auxiliary initial state must have {dyn.n_aux} values")
     y = np.concatenate([phi0, dphi0, aux0])
     out = np.full((t_eval.size, 2 * n + dyn.n_aux), np.nan)
+    # the base model's Rodas3 runs compiled; extras and smooth controls use the Python path
+    compiled = (method == "Rodas3" and use_kernel and HAVE_NUMBA and not dyn.extras
+                and not dyn.n_aux and dyn.control_fn is None)
     nfev = njev = nlu = steps = 0
     ok, msg = True, ""
     for k in range(len(edges) - 1):
@@ -277,13 +291,24 @@ def simulate(
             at_start = sel & (t_eval <= a)
             out[at_start] = y
             inner = sel & ~at_start
-            try:
-                y_end, vals, st = rodas3(
-                    dyn.rhs, dyn.jac, y, a, b, t_eval=t_eval[inner], rtol=rtol, atol=atol
+            if compiled:
+                y_end, vals, arr = rodas3_base(
+                    y, a, b, t_eval[inner], rtol, atol, dyn.m, dyn._adiag, dyn.c, dyn.psi0,
+                    dyn.b,
                 )
-            except RuntimeError as exc:
-                ok, msg = False, f"interval {idx + 1}: {exc}"
-                break
+                st = {"nfev": int(arr[0]), "njev": int(arr[1]), "nlu": int(arr[2] + arr[3]),
+                      "n_steps": int(arr[2])}
+                if arr[4] < 0:
+                    ok, msg = False, f"interval {idx + 1}: step size underflow"
+                    break
+            else:
+                try:
+                    y_end, vals, st = rodas3(
+                        dyn.rhs, dyn.jac, y, a, b, t_eval=t_eval[inner], rtol=rtol, atol=atol
+                    )
+                except RuntimeError as exc:
+                    ok, msg = False, f"interval {idx + 1}: {exc}"
+                    break
             out[inner] = vals
             nfev += st["nfev"]
             njev += st["njev"]
@@ -363,10 +388,9 @@ def simulate_periodic(
 # Rodas3 (Sandu et al. 1997): 4-stage, order-3, L-stable, stiffly accurate Rosenbrock method
 # with an embedded order-2 error estimate. Written in the KPP form
 #   (I/(hγ) − J) K_i = f(y + Σ_j a_ij K_j) + Σ_j (c_ij / h) K_j,   y_new = y + Σ m_i K_i.
+# a = (a21; a31 a32; a41 a42 a43) = (0; 2 0; 2 0 1), c = (4; 1 −1; 1 −1 −8/3), m = (2 0 1 1),
+# γ = ½, error estimate = K4 (the same tableau is compiled in _kernels.rodas3_base).
 _R3_GAMMA = 0.5
-_R3_A = {2: (0.0,), 3: (2.0, 0.0), 4: (2.0, 0.0, 1.0)}
-_R3_C = {2: (4.0,), 3: (1.0, -1.0), 4: (1.0, -1.0, -8.0 / 3.0)}
-_R3_M = (2.0, 0.0, 1.0, 1.0)
 
 
 def rodas3(
@@ -386,8 +410,6 @@ def rodas3(
     One LU and three right-hand sides per step, so a step costs a few right-hand-side
     evaluations, which is what makes verification fast.
     """
-    from scipy.linalg import lu_factor, lu_solve
-
     y = np.asarray(y0, dtype=float).copy()
     t = float(t0)
     span = t1 - t0
@@ -409,15 +431,19 @@ def rodas3(
         jm = jac(t, y)
         stats["njev"] += 1
         while True:
-            lu = lu_factor(eye / (h * _R3_GAMMA) - jm, check_finite=False)
+            lu, piv, _ = dgetrf(eye / (h * _R3_GAMMA) - jm)
             stats["nlu"] += 1
-            k1 = lu_solve(lu, f0, check_finite=False)
-            k2 = lu_solve(lu, f0 + (4.0 / h) * k1, check_finite=False)
+
+            def solve(v, lu=lu, piv=piv):
+                return dgetrs(lu, piv, v)[0]
+
+            k1 = solve(f0)
+            k2 = solve(f0 + (4.0 / h) * k1)
             f3 = rhs(t, y + 2.0 * k1)
-            k3 = lu_solve(lu, f3 + (k1 - k2) / h, check_finite=False)
+            k3 = solve(f3 + (k1 - k2) / h)
             y4 = y + 2.0 * k1 + k3
             f4 = rhs(t, y4)
-            k4 = lu_solve(lu, f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h, check_finite=False)
+            k4 = solve(f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
             y_new = y4 + k4
             stats["nfev"] += 2
             scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import isotonic_regression
 
+from ._kernels import HAVE_NUMBA, pava_bounded
+
 _TINY = 1e-300
 
 
@@ -189,6 +191,20 @@ def _rod_bounded(
     st: IntervalStats, i: int, order: np.ndarray, lo: float, hi: float, c_max: float
 ) -> np.ndarray:
     """Exact c for one rod with ψ⁰ bounds, by generalised PAVA along ``order``."""
+    if HAVE_NUMBA:
+        c = np.empty(len(order))
+        c[order] = pava_bounded(
+            st.s_pp[order, i], st.s_py[order, i], st.n[order, i], st.mean_psi[order, i],
+            st.mean_y[order, i], float(lo), float(hi), float(c_max),
+        )
+        return c
+    return _rod_bounded_py(st, i, order, lo, hi, c_max)
+
+
+def _rod_bounded_py(
+    st: IntervalStats, i: int, order: np.ndarray, lo: float, hi: float, c_max: float
+) -> np.ndarray:
+    """The same PAVA in plain Python (the reference for the compiled one)."""
     # per interval: s_pp c² + 2 s_py c + n·relu(my + c(mp − hi))² + n·relu(−(my + c(mp − lo)))²
     terms_of = []
     for l in order:

@@ -1,0 +1,245 @@
+"""Compiled kernels for the forward problem of the base model (numba, when importable).
+
+The profile of a fit is dominated by the verification's integrator: a few thousand
+Rodas3 steps, each a handful of 20×20 operations, where Python's per-call overhead is
+most of the cost. These kernels run the same method (see ``forward.rodas3``) with the
+same step control in compiled code. ``forward.simulate`` falls back to the Python
+implementation when numba is missing or the model has extra effects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # numba is a declared dependency, but the numerics never require it
+    from numba import njit
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only where numba is absent
+    HAVE_NUMBA = False
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        def wrap(f):
+            return f
+
+        return wrap if not args or not callable(args[0]) else args[0]
+
+
+@njit(cache=True)
+def _ab(phi, m, adiag):
+    n = phi.size
+    cs = np.cos(phi)
+    sn = np.sin(phi)
+    a = np.empty((n, n))
+    b = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            a[i, j] = m[i, j] * (cs[i] * cs[j] + sn[i] * sn[j])
+            b[i, j] = m[i, j] * (sn[i] * cs[j] - cs[i] * sn[j])
+        a[i, i] = adiag[i]
+    return a, b
+
+
+@njit(cache=True)
+def _rhs(y, m, adiag, c, psi0, damping):
+    n = c.size
+    phi = y[:n]
+    w = y[n:]
+    a, b = _ab(phi, m, adiag)
+    q_rel = np.empty(n)
+    for i in range(n):
+        psi = phi[i] - (phi[i - 1] if i > 0 else 0.0)
+        dpsi = w[i] - (w[i - 1] if i > 0 else 0.0)
+        q_rel[i] = -c[i] * (psi - psi0[i]) - damping * dpsi
+    rhs = np.empty(n)
+    for i in range(n):
+        rhs[i] = q_rel[i] - (q_rel[i + 1] if i < n - 1 else 0.0)
+    rhs -= b @ (w * w)
+    out = np.empty(2 * n)
+    out[:n] = w
+    out[n:] = np.linalg.solve(a, rhs)
+    return out
+
+
+@njit(cache=True)
+def _jac(y, m, adiag, c, psi0, damping):
+    n = c.size
+    phi = y[:n]
+    w = y[n:]
+    a, b = _ab(phi, m, adiag)
+    acc = _rhs(y, m, adiag, c, psi0, damping)[n:]
+    v = w * w
+    c0 = a.copy()
+    for i in range(n):
+        c0[i, i] = 0.0
+    c0v = c0 @ v
+    balpha = b @ acc
+    rhs = np.zeros((n, 2 * n))
+    # elastic part: -Pᵀ diag(c) P ; damping part: -b PᵀP
+    for i in range(n):
+        rhs[i, i] -= c[i]
+        rhs[i, n + i] -= damping
+        if i > 0:
+            rhs[i, i - 1] += c[i]
+            rhs[i, n + i - 1] += damping
+        if i < n - 1:
+            rhs[i, i] -= c[i + 1]
+            rhs[i, i + 1] += c[i + 1]
+            rhs[i, n + i] -= damping
+            rhs[i, n + i + 1] += damping
+    for i in range(n):
+        rhs[i, i] += -c0v[i] + balpha[i]
+        for j in range(n):
+            rhs[i, j] += c0[i, j] * v[j] - b[i, j] * acc[j]
+            rhs[i, n + j] -= 2.0 * b[i, j] * w[j]
+    jac = np.zeros((2 * n, 2 * n))
+    for i in range(n):
+        jac[i, n + i] = 1.0
+    jac[n:, :] = np.linalg.solve(a, rhs)
+    return jac
+
+
+@njit(cache=True)
+def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping):
+    """Rodas3 on one interval of constant control; returns (y_end, values at t_eval, stats)."""
+    gamma = 0.5
+    y = y0.copy()
+    t = t0
+    span = t1 - t0
+    size = y.size
+    f0 = _rhs(y, m, adiag, c, psi0, damping)
+    out = np.empty((t_eval.size, size))
+    k_out = 0
+    nfev, njev, nsteps, nrej = 1, 0, 0, 0
+    scale = atol + rtol * np.abs(y)
+    d0 = np.sqrt(np.mean((y / scale) ** 2))
+    d1 = np.sqrt(np.mean((f0 / scale) ** 2))
+    h = 0.01 * d0 / d1 if (d0 > 1e-5 and d1 > 1e-5) else 1e-6
+    h = min(h, 1e-3 * span, span)
+    eye = np.eye(size)
+    err = 1.0
+    while t < t1:
+        if t + h > t1 or t1 - (t + h) < 1e-12 * span:
+            h = t1 - t
+        jm = _jac(y, m, adiag, c, psi0, damping)
+        njev += 1
+        while True:
+            winv = np.linalg.inv(eye / (h * gamma) - jm)
+            k1 = winv @ f0
+            k2 = winv @ (f0 + (4.0 / h) * k1)
+            f3 = _rhs(y + 2.0 * k1, m, adiag, c, psi0, damping)
+            k3 = winv @ (f3 + (k1 - k2) / h)
+            y4 = y + 2.0 * k1 + k3
+            f4 = _rhs(y4, m, adiag, c, psi0, damping)
+            k4 = winv @ (f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
+            y_new = y4 + k4
+            nfev += 2
+            scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))
+            err = np.sqrt(np.mean((k4 / scale) ** 2))
+            if np.isfinite(err) and err <= 1.0:
+                break
+            nrej += 1
+            if np.isfinite(err):
+                h *= max(0.2, 0.9 * err ** (-1.0 / 3.0))
+            else:
+                h *= 0.2
+            if h < 1e-14 * max(1.0, abs(t)):
+                return y, out[:k_out], np.array([nfev, njev, nsteps, nrej, -1])
+        f_new = _rhs(y_new, m, adiag, c, psi0, damping)
+        nfev += 1
+        nsteps += 1
+        t_new = t + h
+        while k_out < t_eval.size and t_eval[k_out] <= t_new + 1e-14 * span:
+            th = (t_eval[k_out] - t) / h
+            h00 = (1 + 2 * th) * (1 - th) ** 2
+            h10 = th * (1 - th) ** 2
+            h01 = th**2 * (3 - 2 * th)
+            h11 = th**2 * (th - 1)
+            out[k_out] = h00 * y + h10 * h * f0 + h01 * y_new + h11 * h * f_new
+            k_out += 1
+        t = t_new
+        y = y_new
+        f0 = f_new
+        h *= min(5.0, max(0.2, 0.9 * max(err, 1e-10) ** (-1.0 / 3.0)))
+    return y, out[:k_out], np.array([nfev, njev, nsteps, nrej, 0])
+
+
+@njit(cache=True)
+def _deriv(cval, s2, s1, tn, ts, ta, tb, k):
+    d = 2.0 * s2 * cval + 2.0 * s1
+    for j in range(k):
+        arg = ts[j] * (ta[j] + tb[j] * cval)
+        if arg > 0.0:
+            d += 2.0 * tn[j] * ts[j] * tb[j] * arg
+    return d
+
+
+@njit(cache=True)
+def _block_min(s2, s1, tn, ts, ta, tb, k, c_max):
+    """argmin on [0, c_max] of s2 c² + 2 s1 c + Σ n·relu(s(a + b c))² (see identify)."""
+    if _deriv(0.0, s2, s1, tn, ts, ta, tb, k) >= 0.0:
+        return 0.0
+    finite = np.isfinite(c_max)
+    if finite and _deriv(c_max, s2, s1, tn, ts, ta, tb, k) <= 0.0:
+        return c_max
+    kinks = np.empty(k)
+    nk = 0
+    for j in range(k):
+        if tb[j] != 0.0:
+            x = -ta[j] / tb[j]
+            if x > 0.0 and (not finite or x < c_max):
+                kinks[nk] = x
+                nk += 1
+    kinks = np.sort(kinks[:nk])
+    c_prev, d_prev = 0.0, _deriv(0.0, s2, s1, tn, ts, ta, tb, k)
+    for j in range(nk):
+        d = _deriv(kinks[j], s2, s1, tn, ts, ta, tb, k)
+        if d >= 0.0:
+            if d == d_prev:
+                return kinks[j]
+            return c_prev - d_prev * (kinks[j] - c_prev) / (d - d_prev)
+        c_prev, d_prev = kinks[j], d
+    c1 = c_prev + 1.0 + abs(c_prev)
+    d1 = _deriv(c1, s2, s1, tn, ts, ta, tb, k)
+    if d1 <= d_prev:
+        return c_max if finite else c_prev
+    root = c_prev - d_prev * (c1 - c_prev) / (d1 - d_prev)
+    return min(root, c_max)
+
+
+@njit(cache=True)
+def pava_bounded(spp, spy, n, mp, my, lo, hi, c_max):
+    """Generalised pool-adjacent-violators for one rod, intervals already in chain order."""
+    L = spp.size
+    # two hinge terms per interval: ψ⁰ above hi, ψ⁰ below lo
+    tn = np.empty(2 * L)
+    ts = np.empty(2 * L)
+    ta = np.empty(2 * L)
+    tb = np.empty(2 * L)
+    for l in range(L):
+        tn[2 * l], ts[2 * l], ta[2 * l], tb[2 * l] = n[l], 1.0, my[l], mp[l] - hi
+        tn[2 * l + 1], ts[2 * l + 1], ta[2 * l + 1], tb[2 * l + 1] = n[l], -1.0, my[l], mp[l] - lo
+    start = np.empty(L, np.int64)
+    val = np.empty(L)
+    s2 = np.empty(L)
+    s1 = np.empty(L)
+    nb = 0
+    for l in range(L):
+        b_start, b2, b1 = l, spp[l], spy[l]
+        v = _block_min(b2, b1, tn[2 * l:], ts[2 * l:], ta[2 * l:], tb[2 * l:], 2, c_max)
+        while nb > 0 and val[nb - 1] > v:
+            nb -= 1
+            b_start = start[nb]
+            b2 += s2[nb]
+            b1 += s1[nb]
+            k = 2 * (l + 1 - b_start)
+            v = _block_min(b2, b1, tn[2 * b_start:], ts[2 * b_start:], ta[2 * b_start:],
+                           tb[2 * b_start:], k, c_max)
+        start[nb], val[nb], s2[nb], s1[nb] = b_start, v, b2, b1
+        nb += 1
+    out = np.empty(L)
+    for j in range(nb):
+        stop = start[j + 1] if j + 1 < nb else L
+        for l in range(start[j], stop):
+            out[l] = val[j]
+    return out
