@@ -140,11 +140,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
     dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
                   effects=_effects(args.effects), **kw)
     out = dg.to_json()
-    print(f"{trace.source}: error metric: {out['error_metric']}")
-    print("  rank  effect                 before      after   significant")
-    for k, row in enumerate(out["ranking"], 1):
-        print(f"  {k:4d}  {row['effect']:20s} {row['error_before']:.4e} {row['error_after']:.4e}"
-              f"   {'yes' if row['significant'] else 'no'}")
+    print(f"{trace.source}: {trace.n_frames} frames")
+    print(dg.summary())
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
         print(f"wrote {args.json}")

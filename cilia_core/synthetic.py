@@ -125,6 +125,7 @@ def generate_beat(
     fw = simulate(
         control, damping=damping, phi0=res.phi[0], dphi0=res.dphi[0], t_span=(0.0, n_beats),
         t_eval=ph, extras=extras, method="Radau", rtol=1e-8, atol=1e-10,
+        aux0=res.aux[0] if res.aux.size else None,
     )
     clean = fw.phi
     rng = np.random.default_rng(seed)

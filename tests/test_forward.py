@@ -71,3 +71,18 @@ def test_bad_initial_state():
     ctl = Control(c=np.ones((2, 3)), psi0=np.zeros((2, 3)))
     with pytest.raises(CiliaInputError):
         simulate(ctl, damping=1.0, phi0=np.zeros(2), dphi0=np.zeros(3))
+
+
+def test_compiled_kernel_matches_python_path():
+    from cilia_core._kernels import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba not installed: only the Python path exists")
+    n, n_int = 6, 8
+    ctl = travelling_bend_control(n, n_int, c_min=3e4)
+    t = np.linspace(0, 1, 57)
+    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t, rtol=1e-5, atol=1e-7)
+    a = simulate(ctl, **kw)
+    b = simulate(ctl, use_kernel=False, **kw)
+    assert a.n_steps == b.n_steps
+    assert np.abs(a.phi - b.phi).max() < 1e-9

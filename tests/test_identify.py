@@ -90,3 +90,22 @@ def test_recovers_truth_from_exact_motion(truth_beat):
     res = identify_free(to_relative(fw.phi), q_rel + truth_beat.damping * to_relative(fw.dphi), ctl.n_intervals)
     assert np.allclose(res.c, ctl.c, rtol=1e-8)
     assert np.allclose(res.psi0, ctl.psi0, atol=1e-8)
+
+
+def test_compiled_pava_matches_python():
+    from cilia_core._kernels import HAVE_NUMBA
+    from cilia_core.identify import _rod_bounded, _rod_bounded_py
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba not installed: only the Python path exists")
+    rng = np.random.default_rng(7)
+    n_int, m = 12, 5
+    g = n_int * m
+    psi = rng.normal(size=(g, 1)) * 0.5
+    y = -rng.uniform(-3, 5, size=(g, 1)) * psi + rng.normal(size=(g, 1)) * 2 + 3
+    st = interval_stats(psi, y, n_int, 1.0 / g)
+    order = np.roll(np.arange(n_int), -4)
+    for c_max in (np.inf, 2.0):
+        a = _rod_bounded(st, 0, order, -0.5, 0.5, c_max)
+        b = _rod_bounded_py(st, 0, order, -0.5, 0.5, c_max)
+        assert np.allclose(a, b, rtol=1e-10, atol=1e-12)
