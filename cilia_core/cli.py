@@ -31,12 +31,14 @@ def _add_trace_options(p: argparse.ArgumentParser) -> None:
                    help="number of rods N (default: the trace's own; 20 for polylines)")
     p.add_argument("--period", type=_number, default=None,
                    help="beat period in seconds (default: estimated by autocorrelation)")
-    p.add_argument("--fps", type=_number, default=None, help="frames per second, where the file has frames")
-    p.add_argument("--pixel-size", type=_number, default=None, help="µm per pixel, where the file has pixels")
+    p.add_argument("--fps", type=_number, default=None,
+                   help="frames per second, where the file has frames (default: from the file)")
+    p.add_argument("--pixel-size", type=_number, default=None,
+                   help="µm per pixel, where the file has pixels (default: units as in the file)")
     p.add_argument("--wall-angle", type=_number, default=None,
                    help="direction of the cell surface in radians (default: estimated)")
     p.add_argument("--length-policy", choices=["scale", "truncate"], default="scale",
-                   help="what to do with frames whose traced length is off (default: scale)")
+                   help="what to do with frames whose traced length is off (default: %(default)s)")
     p.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"],
                    help="damping b (default: %(default)g)")
     p.add_argument("--json", type=Path, default=None, help="write the full result as JSON here")
@@ -47,36 +49,41 @@ def _parser() -> argparse.ArgumentParser:
         prog="cilia",
         description="Cilia Beat Lab: identify a hinged-rod model of a beating cilium "
         "(Krivovichev & Tregoubov 2011) by inverse dynamics, and verify it.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = ap.add_subparsers(dest="command", required=True)
 
     f = sub.add_parser("fit", help="fit c(t) and ψ⁰(t) and verify by forward simulation",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_trace_options(f)
     f.add_argument("--intervals", "-L", type=int, default=_DEFAULTS["intervals"],
-                   help="number of control intervals L")
+                   help="number of control intervals L (default: %(default)s)")
     f.add_argument("--stiffness-max", "-C", type=_number, default=_DEFAULTS["stiffness_max"],
-                   help="upper bound C on the stiffness (inf: does not bind)")
+                   help="upper bound C on the stiffness (default: %(default)s, i.e. it does not bind)")
     f.add_argument("--smoothing", type=_number, default=None,
                    help="spline smoothing strength λ (default: chosen by GCV)")
-    f.add_argument("--control", default="free", help="control law: free (paper eqs. 6-8) or smooth")
-    f.add_argument("--effects", default="", help="comma-separated extra effects, e.g. fluid_drag")
-    f.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law")
+    f.add_argument("--control", default="free",
+                   help="control law: free (paper eqs. 6-8) or smooth (default: %(default)s)")
+    f.add_argument("--effects", default="", help="comma-separated extra effects, e.g. fluid_drag (default: none)")
+    f.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law (default: 2)")
+    f.add_argument("--functional", choices=["weak", "strong"], default="weak",
+                   help="least-squares criterion of the free law: weak form (needs φ, φ') or pointwise "
+                   "forces (needs φ'') (default: %(default)s)")
     f.add_argument("--no-verify", action="store_true", help="skip the forward simulation")
 
     d = sub.add_parser("diagnose", help="rank the physical effects the model is missing",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_trace_options(d)
-    d.add_argument("--control", default="smooth", help="control law used for the ranking")
-    d.add_argument("--effects", default="", help="effects already included, comma-separated")
-    d.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law")
+    d.add_argument("--control", default="smooth", help="control law used for the ranking (default: %(default)s)")
+    d.add_argument("--effects", default="", help="effects already included, comma-separated (default: none)")
+    d.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law (default: 2)")
 
     s = sub.add_parser("serve", help="start the browser app",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    s.add_argument("trace", nargs="?", default=None, help="trace to open (default: the shipped sample)")
-    s.add_argument("--host", default="127.0.0.1", help="address to bind; anything but loopback is public")
-    s.add_argument("--port", type=int, default=8080, help="port")
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("trace", nargs="?", default=None, help="trace to open (default: the shipped sample beat)")
+    s.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default: %(default)s); anything but loopback is public")
+    s.add_argument("--port", type=int, default=8080, help="port (default: %(default)s)")
     return ap
 
 
@@ -110,7 +117,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     res = fit(
         trace, n_rods=args.rods, n_intervals=args.intervals, damping=args.damping,
         stiffness_max=args.stiffness_max, smoothing=args.smoothing, period=args.period,
-        control=args.control, verify=not args.no_verify, **kw,
+        control=args.control, verify=not args.no_verify, functional=args.functional, **kw,
     )
     out = res.to_json()
     n = res.n_rods
