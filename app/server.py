@@ -106,12 +106,16 @@ def serve(
     port: int = 8080,
     block: bool = True,
     verbose: bool = True,
+    n_rods: int | None = None,
+    n_intervals: int = 50,
 ) -> CiliaApp:
     """Serve the app on ``host:port`` with ``trace`` (default: the shipped sample beat).
 
     Binding to anything but loopback lets every machine on the network open the app and
-    upload files to this computer, so it is allowed but warned about. With
-    ``block=False`` the running :class:`CiliaApp` is returned; call ``.stop()`` on it.
+    upload files to this computer, so it is allowed but warned about. ``n_rods`` and
+    ``n_intervals`` are the settings every new tab starts from (N defaults to the
+    trace's own). With ``block=False`` the running :class:`CiliaApp` is returned; call
+    ``.stop()`` on it.
     """
     if not is_loopback(host):
         warnings.warn(
@@ -124,7 +128,8 @@ def serve(
         trace = SAMPLE_TRACE
     if isinstance(trace, str | Path):
         trace = load_trace_file(Path(trace))
-    app = CiliaApp(trace, host=host, port=port, verbose=verbose)
+    params = FitParams(n_rods=n_rods or trace.n_rods, n_intervals=n_intervals)
+    app = CiliaApp(trace, host=host, port=port, params=params, verbose=verbose)
     if verbose:
         print(f"Cilia Beat Lab: open {app.url} in a browser (Ctrl+C to stop)")
     if not block:
@@ -139,15 +144,17 @@ def serve(
 
 
 def _main(argv: list[str] | None = None) -> Any:
-    """``python -m app.server [TRACE] [--host H] [--port P]`` until ``cilia serve`` exists."""
+    """``python -m app [TRACE] [--host H] [--port P] [--rods N] [--intervals L]``."""
     import argparse
 
     parser = argparse.ArgumentParser(prog="python -m app.server", description=serve.__doc__)
     parser.add_argument("trace", nargs="?", default=None)
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080)
+    parser.add_argument("--rods", type=int, default=None, help="starting N (default: trace's)")
+    parser.add_argument("--intervals", type=int, default=50, help="starting L")
     args = parser.parse_args(argv)
-    return serve(args.trace, host=args.host, port=args.port)
+    return serve(args.trace, host=args.host, port=args.port, n_rods=args.rods, n_intervals=args.intervals)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ MAX_UPLOAD_BYTES = 20 * 1024 * 1024
 FRAME_SECONDS = 1.0 / 25.0
 
 
-def load_trace_file(path: Path) -> Trace:
+def load_trace_file(path: Path, *, fps: float | None = None) -> Trace:
     """Read any trace format the core knows (angle tables until ``formats`` lands)."""
     try:
         from cilia_core.formats import load_trace
@@ -46,7 +46,7 @@ def load_trace_file(path: Path) -> Trace:
         from cilia_core.trace import read_angle_table
 
         return read_angle_table(path)
-    return load_trace(path)
+    return load_trace(path, fps=fps)
 
 
 def effect_registry() -> dict[str, Any]:
@@ -233,6 +233,12 @@ class Session:
 
         with tabs.add_tab("Data", icon=viser.Icon.FILE):
             self.trace_md = gui.add_markdown(self._trace_summary(self.trace))
+            self.fps = gui.add_number(
+                "fps (0 = file)",
+                initial_value=0.0,
+                min=0.0,
+                hint="Frame rate for files that number frames instead of timing them.",
+            )
             self.upload = gui.add_upload_button("Upload trace", icon=viser.Icon.UPLOAD, hint=CONTROLS["upload"])
             self.download_json = gui.add_button("Download fit (JSON)", icon=viser.Icon.DOWNLOAD)
             self.download_csv = gui.add_button("Download fit (CSV)", icon=viser.Icon.DOWNLOAD)
@@ -308,7 +314,13 @@ class Session:
             self.request_fit()
 
     def _on_smoothing_auto(self) -> None:
-        self.smoothing_log.disabled = bool(self.smoothing_auto.value)
+        auto = bool(self.smoothing_auto.value)
+        self.smoothing_log.disabled = auto
+        lam = getattr(getattr(self.result, "smooth", None), "lam", None)
+        if not auto and lam is not None and np.all(np.asarray(lam) > 0):
+            # Start the manual slider at what GCV chose, so unticking changes nothing yet.
+            value = float(np.clip(np.round(np.log10(np.median(lam)) * 4) / 4, -12.0, 2.0))
+            self._set_quietly(self.smoothing_log, value)
         self._on_setting()
 
     # ------------------------------------------------------------- fitting
@@ -410,7 +422,8 @@ class Session:
             with tempfile.TemporaryDirectory(prefix="cilia-upload-") as tmp:
                 path = Path(tmp) / safe
                 path.write_bytes(content)
-                trace = load_trace_file(path)
+                fps = float(self.fps.value)
+                trace = load_trace_file(path, fps=fps if fps > 0 else None)
         except CiliaInputError as exc:
             self.notify(
                 f"Could not read {safe}",
@@ -423,6 +436,12 @@ class Session:
             self.notify(f"Could not read {safe}", f"{type(exc).__name__}: {exc}", color="red")
             return False
         trace = dataclasses.replace(trace, source=safe)
+        if trace.warnings:
+            self.notify(
+                f"{safe}: read with warnings",
+                "; ".join(w.replace(str(path), safe) for w in trace.warnings[:3]),
+                color="yellow",
+            )
         with self._lock:
             self._candidate = trace
         self.n_rods.max = max(self.n_rods.max, trace.n_rods)
@@ -579,7 +598,7 @@ class Session:
         if result is None:
             return
         gui = self.client.gui
-        with self.client.atomic(), self._plots_folder:
+        with self._lock, self.client.atomic(), self._plots_folder:
             phi = plots.phi_plot(result, int(self.plot_rod.value))
             if self.phi_plot is None:
                 self.phi_plot = gui.add_uplot(**phi, aspect=1.6, order=1)

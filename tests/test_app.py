@@ -145,6 +145,23 @@ def test_serve_warns_when_not_loopback(monkeypatch):
         warnings.simplefilter("error")
         app_server.serve(SAMPLE, port=1, block=False, verbose=False)
     assert started["host"] == "127.0.0.1" and started["port"] == 1
+    assert started["params"] == FitParams(n_rods=started["trace"].n_rods, n_intervals=50)
+
+
+def test_serve_starts_with_sample_fitted():
+    """The default start: shipped sample, loopback, fitted before the first tab opens."""
+    app = app_server.serve(port=0, block=False, verbose=False)
+    try:
+        assert app.server.get_host() == "127.0.0.1"
+        assert Path(app.trace.source).name == "ciliary_beat.csv"
+        assert app.wait_ready(WAIT)
+        client, sess = open_session(app)
+        try:
+            assert sess.worker.completed == 1 and sess.result.c.shape == (50, app.trace.n_rods)
+        finally:
+            client.close()
+    finally:
+        app.stop()
 
 
 def test_worker_keeps_only_latest_request():

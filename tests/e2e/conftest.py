@@ -50,7 +50,8 @@ def app_url() -> Iterator[str]:
     port = free_port()
     log = open(artifacts_dir() / "e2e-server.log", "w")  # noqa: SIM115 -- closed below
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app", "--host", "127.0.0.1", "--port", str(port)],
+        # The shipped sample at N=10 keeps every fit (and the suite) short on 2 cores.
+        [sys.executable, "-m", "app", "--host", "127.0.0.1", "--port", str(port), "--rods", "10"],
         cwd=ROOT,
         stdout=log,
         stderr=subprocess.STDOUT,
@@ -95,7 +96,7 @@ def browser() -> Iterator[object]:
 
 @pytest.fixture
 def context(browser):
-    ctx = browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
+    ctx = browser.new_context(viewport={"width": 1280, "height": 860}, accept_downloads=True)
     yield ctx
     ctx.close()
 

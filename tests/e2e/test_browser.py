@@ -31,7 +31,7 @@ def angle_table(path: Path, n_rods: int = 8) -> Path:
 
 def test_opens_with_sample_fitted(app_page: AppPage):
     status = app_page.status()
-    assert "ciliary_beat.csv" in status and "N=20 L=50" in status
+    assert "ciliary_beat.csv" in status and "N=10 L=50" in status
     assert app_page.page.locator("canvas").count() >= 1
     app_page.page.wait_for_timeout(1500)  # let swiftshader draw the scene
     app_page.shot("01-start")
@@ -51,7 +51,7 @@ def test_slider_refits_and_plots_change(app_page: AppPage):
     app_page.tab("Model")
     app_page.set_number("L intervals", 20)
     status = app_page.wait_fit(contains="L=20")
-    assert "N=20 L=20" in status
+    assert "N=10 L=20" in status
     app_page.tab("Plots")
     lines.scroll_into_view_if_needed()
     app_page.page.wait_for_timeout(500)
@@ -66,9 +66,7 @@ def test_slider_refits_and_plots_change(app_page: AppPage):
     before_scene = app_page.page.locator("canvas").first.screenshot()
     app_page.page.mouse.click(bbox["x"] + 0.4 * bbox["width"], bbox["y"] + bbox["height"] / 2)
     box = app_page.row("Phase").locator("input.mantine-NumberInput-input")
-    app_page.page.wait_for_function(
-        "el => parseFloat(el.value) > 0.2", arg=box.element_handle(), timeout=10_000
-    )
+    app_page.page.wait_for_function("el => parseFloat(el.value) > 0.2", arg=box.element_handle(), timeout=10_000)
     app_page.page.wait_for_timeout(1000)
     assert app_page.page.locator("canvas").first.screenshot() != before_scene
     assert "refitting" not in app_page.status()
@@ -103,7 +101,7 @@ def test_downloads(app_page: AppPage):
     with page.expect_download(timeout=30_000) as info:
         page.get_by_role("button", name="Download fit (JSON)").click()
     data = json.loads(Path(info.value.path()).read_text())
-    assert len(data["K"]) == 20 and "c" in data
+    assert len(data["K"]) == 10 and "c" in data
     with page.expect_download(timeout=30_000) as info:
         page.get_by_role("button", name="Download fit (CSV)").click()
     assert Path(info.value.path()).read_text().startswith("quantity,rod,phase,value")
@@ -123,15 +121,13 @@ def test_downloads(app_page: AppPage):
 
 
 def test_two_tabs_are_isolated(browser, app_url, tmp_path: Path):
-    ctx_a = browser.new_context(viewport={"width": 1400, "height": 900})
-    ctx_b = browser.new_context(viewport={"width": 1400, "height": 900})
+    ctx_a = browser.new_context(viewport={"width": 1280, "height": 860})
+    ctx_b = browser.new_context(viewport={"width": 1280, "height": 860})
     try:
         a = AppPage(ctx_a.new_page(), app_url).open()
         b = AppPage(ctx_b.new_page(), app_url).open()
         a.tab("Data")
-        a.page.locator("input[type=file]").first.set_input_files(
-            str(angle_table(tmp_path / "student_a.csv", n_rods=6))
-        )
+        a.page.locator("input[type=file]").first.set_input_files(str(angle_table(tmp_path / "student_a.csv", n_rods=6)))
         assert "N=6" in a.wait_fit(contains="student_a.csv")
         b.tab("Model")
         b.set_number("L intervals", 30)
