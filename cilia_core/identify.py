@@ -277,7 +277,10 @@ def identify_free(
     # c can only drop at an interval boundary: try the two boundaries around each ψ_i peak
     peak = np.argmax(psi, axis=0)
     cand = np.stack([peak // m, (peak // m + 1) % n_intervals])
-    slope = -st.s_py / np.maximum(st.s_pp, _TINY)
+    # an interval where ψ_i hardly moves says nothing about its c: near-zero weight, and a
+    # neutral slope so that pooling, not a huge ratio of tiny numbers, decides its value
+    flat = st.s_pp <= 1e-12 * (np.abs(st.s_pp).max(axis=0, keepdims=True) + _TINY)
+    slope = np.where(flat, 0.0, -st.s_py / np.where(flat, 1.0, st.s_pp))
     wts = np.maximum(st.s_pp, 1e-15 * (st.s_pp.max() + _TINY))
     c = np.empty((n_intervals, n_rods))
     reset = np.empty(n_rods, dtype=int)

@@ -15,7 +15,7 @@ import numpy as np
 
 from .chain import resample_chain, to_relative
 from .errors import CiliaInputError
-from .forward import Control, simulate
+from .forward import Control, ForwardResult, simulate
 from .identify import identify_free, weak_interval_stats
 from .inverse import inverse_dynamics
 from .smoothing import SmoothBeat, fold_phase, smooth_periodic
@@ -228,11 +228,16 @@ def fit(
     solver_stats: dict[str, Any] = {}
     if verify:
         phi0, dphi0 = sb(np.array([0.0]), 0)[0], sb(np.array([0.0]), 1)[0]
-        fw = simulate(
-            Control(ident.c, ident.psi0) if law is None else law.control, damping=damping,
-            phi0=phi0, dphi0=dphi0, t_eval=t, rtol=rtol, atol=atol,
-            extras=() if law is None else law.extras,
-        )
+        try:
+            fw = simulate(
+                Control(ident.c, ident.psi0) if law is None else law.control, damping=damping,
+                phi0=phi0, dphi0=dphi0, t_eval=t, rtol=rtol, atol=atol,
+                extras=() if law is None else law.extras,
+            )
+        except (np.linalg.LinAlgError, FloatingPointError, RuntimeError, ValueError) as exc:
+            # an identified model can be unphysical (e.g. infinite stiffness): report, go on
+            fw = ForwardResult(t=t, phi=np.full_like(phi, np.nan), dphi=np.full_like(phi, np.nan),
+                               nfev=0, njev=0, nlu=0, n_steps=0, success=False, message=str(exc))
         phi_sim = fw.phi
         k = np.mean((phi_sim - phi) ** 2, axis=0) if fw.success else np.full(n_rods, np.inf)
         solver_stats = {

@@ -151,3 +151,14 @@ def test_cli_help_prints_defaults(capsys):
         main(["fit", "--help"])
     out = capsys.readouterr().out
     assert "5000" in out and "50" in out and "inf" in out
+
+
+def test_rod_that_never_bends_does_not_break_the_fit():
+    """ψ_2 ≡ 0: its stiffness is unidentifiable; the fit must still finish with finite numbers."""
+    t = np.arange(60) / 60 * 0.04
+    base = 0.6 * np.sin(2 * np.pi * t / 0.04)
+    tr = make_trace(t, np.c_[base, base], period=0.04)
+    res = fit(tr, n_intervals=6)
+    assert np.all(np.isfinite(res.c)) and np.all(np.isfinite(res.psi0))
+    assert res.solver_stats["success"] is False or np.all(np.isfinite(res.K))
+    json.dumps(res.to_json())
