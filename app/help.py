@@ -18,9 +18,10 @@ CONTROLS: dict[str, str] = {
     "smoothing": "**Smoothing.** Strength λ of the periodic smoothing spline fitted to "
     "the measured angles before differentiation. *Auto* chooses λ by generalised "
     "cross-validation.",
-    "control": "**Control law.** *free*: c and ψ⁰ free on each interval (paper eq. 7: "
-    "c rises through the cycle and drops once, when ψ_i peaks). Tighter laws, when the "
-    "core offers them, expose missing physics sooner.",
+    "control": "**Control law.** *free*: c and ψ⁰ free on each of the L intervals "
+    "(paper eq. 7: c rises through the cycle and drops once, when ψ_i peaks). *smooth*: "
+    "a constant c_i per rod and a ψ⁰_i(t) of a few harmonics — far fewer parameters, so "
+    "missing physics shows in the error instead of being absorbed.",
     "effects": "**Effects.** Extra physics added to the force law; each adds a few "
     "global coefficients. See the *Effects* tab for what each one explains.",
     "colour": "**Colour rods.** Colour the simulated chain by its error K_i over the "
@@ -30,8 +31,9 @@ CONTROLS: dict[str, str] = {
     "simulated forward from the fitted c and ψ⁰. Speed is in beats per second.",
     "upload": "**Upload a trace.** Any format the core reads (angle table CSV, traced "
     "points, …). A file that cannot be read leaves the current trace and fit in place.",
-    "download": "**Downloads.** The fit as JSON (everything) or CSV tables, and the "
-    "animation as one standalone HTML file that opens offline.",
+    "download": "**Downloads.** The fit as JSON (everything) or as one long CSV table "
+    "(quantity, rod, phase, value), and one beat as a standalone HTML file that opens "
+    "offline.",
 }
 
 

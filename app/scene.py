@@ -162,7 +162,7 @@ class ChainScene:
         self._scene.add_box(
             "/wall",
             color=WALL_RGB,
-            dimensions=(2.6, 0.6, 0.04),
+            dimensions=(1.8, 0.5, 0.04),
             position=(0.0, 0.0, -0.02),
         )
 

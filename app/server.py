@@ -16,8 +16,8 @@ from .session import Session, load_trace_file
 if TYPE_CHECKING:
     from cilia_core.trace import Trace
 
-CAMERA_POSITION = (0.35, -1.9, 0.8)
-CAMERA_LOOK_AT = (0.0, 0.0, 0.45)
+CAMERA_POSITION = (0.3, -1.55, 0.75)
+CAMERA_LOOK_AT = (0.05, 0.0, 0.42)
 SAMPLE_TRACE = Path(__file__).resolve().parent.parent / "sample_data" / "ciliary_beat.csv"
 
 

@@ -662,6 +662,13 @@ class Session:
         self.draw_scene()
 
     def _on_view_change(self) -> None:
+        mode = self.colour_by.value
+        ramp = " Rod colour: dark blue = low → green → yellow → red = high"
+        self.legend.content = (
+            "<small>Blue: measured beat (smoothed). Orange: forward simulation."
+            + ("" if mode == "chain colour" else f"{ramp} {mode}.")
+            + "</small>"
+        )
         self.draw_scene()
 
     def toggle_play(self) -> None:

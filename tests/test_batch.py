@@ -1,0 +1,126 @@
+"""Batch fitting: one summary row per trace, bad traces reported, locally and on Dask."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cilia_core.batch import CSV_COLUMNS, SUMMARY_NAME, read_summary, run_batch
+from cilia_core.cli import main
+from cilia_core.errors import CiliaInputError
+
+
+@pytest.fixture(scope="module")
+def traces(tmp_path_factory):
+    """Two good angle tables (4 rods, 2 beats), one unreadable file and one missing path."""
+    d = tmp_path_factory.mktemp("traces")
+    paths = []
+    for k, shift in enumerate((0.0, 0.3)):
+        n = 60
+        ph = 2 * np.pi * np.arange(n) / 30
+        phi = np.stack([0.5 * np.cos(ph + shift + 0.2 * i) + 0.1 * i for i in range(4)], 1)
+        df = pd.DataFrame({"time": np.arange(n) / 30 * 0.04, **{f"phi_{i + 1}": phi[:, i] for i in range(4)}})
+        p = d / f"good_{k}.csv"
+        df.to_csv(p, index=False)
+        paths.append(p)
+    bad = d / "bad.csv"
+    bad.write_text("hello,world\n1,2\n")
+    return [paths[0], bad, d / "missing.csv", paths[1]]
+
+
+def _check_rows(rows, table, traces):
+    assert [r.trace for r in rows] == [str(p) for p in traces]  # input order
+    assert [r.status for r in rows] == ["ok", "error", "error", "ok"]
+    assert [t["trace"] for t in table] == [str(p) for p in traces]
+    for r, t in zip(rows, table, strict=True):
+        assert tuple(t) == CSV_COLUMNS
+        if r.ok:
+            assert r.error == "" and r.n_rods == 4 and r.n_intervals == 10
+            assert math.isfinite(r.K_mean) and r.K_mean < 1e-2
+            assert abs(r.period_s - 0.04) < 1e-6
+            assert r.t_total > 0 and r.t_verification > 0 and r.wall_s >= r.t_total
+            assert float(t["K_mean"]) == pytest.approx(r.K_mean)
+        else:
+            assert r.error and t["error"] == r.error and t["K_mean"] == ""
+    assert "unknown columns" in rows[1].error
+    assert "no such file" in rows[2].error
+
+
+def test_batch_local(traces, tmp_path):
+    stream = io.StringIO()
+    rows = run_batch(traces, out_dir=tmp_path / "out", n_intervals=10, progress=stream)
+    _check_rows(rows, read_summary(tmp_path / "out" / SUMMARY_NAME), traces)
+    bar = stream.getvalue().splitlines()
+    assert len(bar) == 4 and bar[-1].startswith("[" + "#" * 30 + "] 4/4") and "(2 failed)" in bar[-1]
+
+
+def test_batch_same_numbers_as_fit(traces, tmp_path):
+    from cilia_core import fit, load_trace
+
+    rows = run_batch(traces[:1], out_dir=tmp_path, n_intervals=10, progress=False)
+    res = fit(load_trace(traces[0]), n_intervals=10)
+    assert rows[0].K_mean == pytest.approx(res.K_mean, rel=1e-12)
+    assert rows[0].residual_rms_rel == pytest.approx(res.residual_rms_rel, rel=1e-12)
+
+
+def test_batch_dask_local_cluster(traces, tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, host="127.0.0.1", protocol="tcp",
+        dashboard_address=None,
+    ) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
+        rows = run_batch(traces, out_dir=tmp_path / "dask", scheduler=address, n_intervals=10,
+                         progress=io.StringIO())
+    _check_rows(rows, read_summary(tmp_path / "dask" / SUMMARY_NAME), traces)
+    local = run_batch(traces, out_dir=tmp_path / "local", n_intervals=10, progress=False)
+    for a, b in zip(rows, local, strict=True):  # same numbers wherever the fit ran
+        assert (a.K_mean is None and b.K_mean is None) or a.K_mean == pytest.approx(b.K_mean, rel=1e-12)
+
+
+def test_batch_unreachable_scheduler(traces, tmp_path):
+    pytest.importorskip("dask.distributed")
+    with pytest.raises(CiliaInputError, match="cannot reach the Dask scheduler"):
+        run_batch(traces[:1], out_dir=tmp_path, scheduler="tcp://127.0.0.1:9", timeout=2, progress=False)
+
+
+def test_batch_without_dask(traces, tmp_path, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_dask(name, *args, **kwargs):
+        if name.startswith("dask"):
+            raise ImportError(name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    with pytest.raises(CiliaInputError, match=r"pip install 'dask\[distributed\]'"):
+        run_batch(traces[:1], out_dir=tmp_path, scheduler="tcp://127.0.0.1:8786", progress=False)
+
+
+def test_batch_bad_options(traces, tmp_path):
+    with pytest.raises(CiliaInputError, match="intervals L"):
+        run_batch(traces, out_dir=tmp_path, n_intervals=0, progress=False)
+    with pytest.raises(CiliaInputError, match="no traces"):
+        run_batch([], out_dir=tmp_path, progress=False)
+    f = tmp_path / "file"
+    f.write_text("")
+    with pytest.raises(CiliaInputError, match="directory"):
+        run_batch(traces, out_dir=f, progress=False)
+
+
+def test_cli_batch(traces, tmp_path, capsys):
+    rc = main(["batch", *map(str, traces), "--out", str(tmp_path / "cli"), "-L", "10"])
+    assert rc == 1  # two traces failed, the table is still written
+    out = capsys.readouterr()
+    assert "2 of 4 traces fitted" in out.out and "4/4" in out.err
+    assert len(read_summary(tmp_path / "cli" / SUMMARY_NAME)) == 4
+    rc = main(["batch", str(traces[0]), "--out", str(tmp_path / "one"), "-L", "10"])
+    assert rc == 0
+    assert main(["batch", str(traces[0]), "--out", str(tmp_path / "x"), "-L", "0"]) == 2
