@@ -17,11 +17,11 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any, Generic, TypeVar, get_args
 
+from cilia_core.pipeline import ControlLaw, FitResult, fit
+
 if TYPE_CHECKING:
     from cilia_core.trace import Trace
 
-ControlLaw = str
-"""A control law name; :func:`control_laws` lists the ones the core accepts."""
 
 R = TypeVar("R")
 
@@ -47,9 +47,8 @@ class FitParams:
             "stiffness_max": self.stiffness_max,
             "smoothing": self.smoothing,
             "control": self.control,
+            "effects": self.effects,
         }
-        if self.effects:  # only a core with issue 4 accepts ``effects``
-            kwargs["effects"] = self.effects
         return kwargs
 
     def describe_change(self, before: FitParams | None) -> str:
@@ -88,11 +87,7 @@ def _fmt(value: object) -> str:
 
 def control_laws() -> tuple[str, ...]:
     """The control laws ``cilia_core.pipeline.fit`` accepts (its ``ControlLaw`` Literal)."""
-    try:
-        from cilia_core.pipeline import ControlLaw as CoreLaw
-    except ImportError:
-        return ("free",)
-    return tuple(str(a) for a in get_args(CoreLaw)) or ("free",)
+    return tuple(str(a) for a in get_args(ControlLaw)) or ("free",)
 
 
 def trace_key(trace: Trace) -> str:
@@ -104,10 +99,7 @@ def trace_key(trace: Trace) -> str:
     return h.hexdigest()
 
 
-def _core_fit(trace: Trace, params: FitParams) -> Any:
-    # Imported late: the app module must import even while the core is being built.
-    from cilia_core.pipeline import fit
-
+def _core_fit(trace: Trace, params: FitParams) -> FitResult:
     return fit(trace, **params.fit_kwargs())
 
 

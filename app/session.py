@@ -17,12 +17,16 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import viser
 
+from cilia_core.diagnose import ErrorHistory, diagnose
+from cilia_core.effects import EFFECTS
 from cilia_core.errors import CiliaInputError
+from cilia_core.formats import load_trace
+from cilia_core.pipeline import fit
 
 from . import export, plots
 from .fitting import ControlLaw, FitParams, LatestOnlyWorker, control_laws
@@ -34,47 +38,24 @@ if TYPE_CHECKING:
 
     from .server import CiliaApp
 
+DownloadKind = Literal["json", "csv", "html"]
 MAX_UPLOAD_BYTES = 20 * 1024 * 1024
 FRAME_SECONDS = 1.0 / 25.0
 
 
 def load_trace_file(path: Path, *, fps: float | None = None) -> Trace:
-    """Read any trace format the core knows (angle tables until ``formats`` lands)."""
-    try:
-        from cilia_core.formats import load_trace
-    except ImportError:
-        from cilia_core.trace import read_angle_table
-
-        return read_angle_table(path)
+    """Read a trace in any format ``cilia_core.formats`` knows."""
     return load_trace(path, fps=fps)
 
 
 def effect_registry() -> dict[str, Any]:
-    """The core's effect registry (issue 4), empty while it is not there."""
-    try:
-        from cilia_core.effects import EFFECTS
-    except ImportError:
-        return {}
+    """The core's candidate effects, by name."""
     return dict(EFFECTS)
 
 
 def available_effects() -> dict[str, Any]:
-    """Effects that ``fit`` can include (it gains an ``effects`` option in issue 4)."""
-    try:
-        from cilia_core.pipeline import fit
-    except ImportError:
-        return {}
-    if "effects" not in inspect.signature(fit).parameters:
-        return {}
-    return effect_registry()
-
-
-def diagnose_available() -> bool:
-    try:
-        from cilia_core.diagnose import diagnose  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Effects ``fit`` can include (all registered ones, once it takes ``effects``)."""
+    return effect_registry() if "effects" in inspect.signature(fit).parameters else {}
 
 
 @dataclasses.dataclass
@@ -207,13 +188,10 @@ class Session:
             self._plots_folder = gui.add_folder("Figures")
 
         with tabs.add_tab("Effects", icon=viser.Icon.FLASK):
-            can_rank = diagnose_available()
-            self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS, disabled=not can_rank)
+            self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
             self.ranking_md = gui.add_markdown(
                 "Press *Rank effects* to see which missing physics explains most of the "
                 "model's failure (held-out force error, smooth control law)."
-                if can_rank
-                else "Effect ranking needs `cilia_core.diagnose` (issue 4)."
             )
             self._ranking_folder = gui.add_folder("Add an effect")
             self.add_effect_buttons: dict[str, viser.GuiButtonHandle] = {}
@@ -450,7 +428,7 @@ class Session:
         return True
 
     # ------------------------------------------------------------ downloads
-    def send_download(self, kind: str) -> None:
+    def send_download(self, kind: DownloadKind) -> None:
         """Send the current fit (or the animation) to this browser only."""
         result = self.result
         if result is None:
@@ -478,11 +456,6 @@ class Session:
     # ------------------------------------------------------------- effects
     def rank_effects(self) -> None:
         """Rank the candidate effects for the current trace and settings (issue 4)."""
-        if not diagnose_available():
-            self.notify("Not available yet", "Effect ranking arrives with cilia_core.diagnose.")
-            return
-        from cilia_core.diagnose import ErrorHistory, diagnose
-
         params = self.settings_from_gui()
         trace = self.trace
         with self._lock:
