@@ -78,6 +78,15 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--effects", default="", help="effects already included, comma-separated (default: none)")
     d.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law (default: 2)")
 
+    bt = sub.add_parser("batch", help="fit many traces and write one summary table (CSV)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    bt.add_argument("traces", nargs="+", help="trace files or ImageJ folders/zips")
+    bt.add_argument("--out", type=Path, required=True, help="directory for summary.csv")
+    bt.add_argument("--scheduler", default=None, help="Dask scheduler address (default: fit locally)")
+    bt.add_argument("--rods", "-N", type=int, default=None, help="number of rods N (default: each trace's own)")
+    bt.add_argument("--intervals", "-L", type=int, default=_DEFAULTS["intervals"], help="control intervals L")
+    bt.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"], help="damping b")
+
     s = sub.add_parser("serve", help="start the browser app",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     s.add_argument("trace", nargs="?", default=None, help="trace to open (default: the shipped sample beat)")
@@ -155,6 +164,18 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import SUMMARY_NAME, run_batch
+
+    rows = run_batch(args.traces, out_dir=args.out, scheduler=args.scheduler, n_rods=args.rods,
+                     n_intervals=args.intervals, damping=args.damping)
+    failed = [r for r in rows if not r.ok]
+    print(f"{len(rows) - len(failed)} of {len(rows)} traces fitted; wrote {args.out / SUMMARY_NAME}")
+    for r in failed:
+        print(f"  {r.error}" if r.error.startswith(r.trace) else f"  {r.trace}: {r.error}")
+    return 1 if failed else 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     from app import serve
 
@@ -170,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_fit(args)
         if args.command == "diagnose":
             return _cmd_diagnose(args)
+        if args.command == "batch":
+            return _cmd_batch(args)
         return _cmd_serve(args)
     except CiliaInputError as exc:
         print(f"cilia: error: {exc}", file=sys.stderr)

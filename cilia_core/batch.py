@@ -1,0 +1,295 @@
+"""Fit many traces and write one summary table, locally or on a Dask distributed cluster.
+
+Each trace is loaded here (so workers need no access to the files), fitted by
+:func:`cilia_core.pipeline.fit` wherever the work runs, and summarised in one row:
+K_mean, force residual, period, per-stage timings, or the error that stopped it. A bad
+trace never aborts the batch; it gets a row with its error message.
+
+    rows = run_batch(["a.csv", "b.csv"], out_dir="out")            # in this process
+    rows = run_batch(paths, out_dir="out", scheduler="tcp://host:8786")  # on a cluster
+
+The cluster path needs ``dask[distributed]`` (in the ``test`` extra), imported only then.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import socket
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from .errors import CiliaInputError
+
+SUMMARY_NAME = "summary.csv"
+STAGES = ("prepare", "smoothing", "inverse_dynamics", "identification", "verification", "total")
+
+
+@dataclass
+class BatchOptions:
+    """Fit options applied to every trace of a batch."""
+
+    n_rods: int | None = None  # None: each trace's own (20 for polylines)
+    n_intervals: int = 50
+    damping: float = 5000.0
+    stiffness_max: float = float("inf")
+    verify: bool = True
+
+    def fit_kwargs(self) -> dict[str, Any]:
+        return {"n_rods": self.n_rods, "n_intervals": self.n_intervals, "damping": self.damping,
+                "stiffness_max": self.stiffness_max, "verify": self.verify}
+
+
+@dataclass
+class BatchRow:
+    """One line of the summary table: a fitted trace, or the error that stopped it."""
+
+    trace: str
+    status: str = "ok"  # "ok" or "error"
+    error: str = ""
+    n_frames: int | None = None
+    n_rods: int | None = None
+    n_intervals: int | None = None
+    damping: float | None = None
+    period_s: float | None = None
+    K_mean: float | None = None
+    K_max: float | None = None
+    residual_rms_rel: float | None = None
+    verified: bool | None = None
+    t_prepare: float | None = None
+    t_smoothing: float | None = None
+    t_inverse_dynamics: float | None = None
+    t_identification: float | None = None
+    t_verification: float | None = None
+    t_total: float | None = None
+    wall_s: float | None = None  # time for this trace where it ran, loading included
+    worker: str = ""
+    extra: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+CSV_COLUMNS = tuple(f.name for f in fields(BatchRow) if f.name != "extra")
+
+
+def _message(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, CiliaInputError | FileNotFoundError | IsADirectoryError | PermissionError):
+        return text
+    return f"{type(exc).__name__}: {text}"
+
+
+def _load(path: str, n_rods: int | None):
+    from .formats import load_trace
+
+    return load_trace(path, n_rods=n_rods)
+
+
+def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
+    """Fit one loaded trace and summarise it; every exception becomes an error row.
+
+    This is the unit of work shipped to Dask workers, so it is a plain module-level
+    function of picklable arguments.
+    """
+    from .pipeline import fit
+
+    t0 = time.perf_counter()
+    row = BatchRow(trace=name, worker=f"{socket.gethostname()}:{os.getpid()}")
+    try:
+        res = fit(trace, **options.fit_kwargs())
+    except Exception as exc:  # a bad trace is reported, never raised
+        row.status, row.error = "error", _message(exc)
+        row.n_frames = int(getattr(trace, "n_frames", 0)) or None
+        row.wall_s = time.perf_counter() - t0
+        return row
+    row.n_frames = int(trace.n_frames)
+    row.n_rods, row.n_intervals = res.n_rods, res.n_intervals
+    row.damping = float(options.damping)
+    row.period_s = float(res.period)
+    row.K_mean = float(res.K_mean)
+    row.K_max = float(np.max(res.K)) if res.K.size else None
+    row.residual_rms_rel = float(res.residual_rms_rel)
+    row.verified = bool(res.verified)
+    for stage in STAGES:
+        if stage in res.timings:
+            setattr(row, f"t_{stage}", float(res.timings[stage]))
+    if res.verified and not res.solver_stats.get("success", True):
+        row.status = "error"
+        row.error = f"verification failed: {res.solver_stats.get('message', '')}"
+    row.wall_s = time.perf_counter() - t0
+    return row
+
+
+def _load_and_fit(path: str, options: BatchOptions) -> BatchRow:
+    t0 = time.perf_counter()
+    try:
+        trace = _load(path, options.n_rods)
+    except Exception as exc:
+        return BatchRow(trace=path, status="error", error=_message(exc),
+                        wall_s=time.perf_counter() - t0)
+    row = fit_trace(path, trace, options)
+    row.wall_s = time.perf_counter() - t0
+    return row
+
+
+class Progress:
+    """A one-line text progress bar on a stream (stderr): ``[#####.....] 5/10 name``."""
+
+    def __init__(self, total: int, *, stream: TextIO | None = None, width: int = 30) -> None:
+        self.total, self.done, self.failed = total, 0, 0
+        self.stream = sys.stderr if stream is None else stream
+        self.width = width
+        self.t0 = time.perf_counter()
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def update(self, row: BatchRow) -> None:
+        self.done += 1
+        self.failed += not row.ok
+        frac = self.done / max(self.total, 1)
+        bar = "#" * int(round(frac * self.width))
+        name = Path(row.trace).name
+        tail = f" ({self.failed} failed)" if self.failed else ""
+        line = (f"[{bar:<{self.width}}] {self.done}/{self.total} "
+                f"{time.perf_counter() - self.t0:6.1f}s {name}: {row.status}{tail}")
+        if self.tty:
+            end = "\n" if self.done == self.total else ""
+            self.stream.write("\r\033[K" + line + end)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def write_summary(rows: Sequence[BatchRow], path: str | Path) -> Path:
+    """Write the rows as one CSV table (empty cells where a value is unknown)."""
+    path = Path(path)
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            d = asdict(r)
+            d.pop("extra", None)
+            w.writerow({k: ("" if v is None else v) for k, v in d.items()})
+    return path
+
+
+def read_summary(path: str | Path) -> list[dict[str, str]]:
+    """The summary table back as a list of string dicts (for tests and scripts)."""
+    with Path(path).open(newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _dask_client(scheduler: str | Any, timeout: float):
+    """A dask.distributed Client for an address (or pass a Client through)."""
+    try:
+        from dask.distributed import Client, as_completed  # noqa: F401  (both needed later)
+    except ImportError:
+        raise CiliaInputError(
+            "--scheduler needs dask.distributed, which is not installed; "
+            "install it with: pip install 'dask[distributed]'"
+        ) from None
+    if not isinstance(scheduler, str):
+        return scheduler, False
+    try:
+        return Client(scheduler, timeout=timeout, set_as_default=False), True
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise CiliaInputError(f"cannot reach the Dask scheduler at {scheduler!r}: {exc}") from None
+
+
+def _run_dask(
+    paths: Sequence[str], options: BatchOptions, scheduler: str | Any, on_row: Callable[[BatchRow], None],
+    timeout: float,
+) -> list[BatchRow]:
+    client, own = _dask_client(scheduler, timeout)
+    from dask.distributed import as_completed
+
+    rows: list[BatchRow | None] = [None] * len(paths)
+    try:
+        futures = {}
+        for k, p in enumerate(paths):
+            t0 = time.perf_counter()
+            try:  # load here: the workers need not see the files
+                trace = _load(p, options.n_rods)
+            except Exception as exc:
+                rows[k] = BatchRow(trace=p, status="error", error=_message(exc),
+                                   wall_s=time.perf_counter() - t0)
+                on_row(rows[k])
+                continue
+            fut = client.submit(fit_trace, p, trace, options, pure=False, key=f"cilia-fit-{k}-{os.getpid()}")
+            futures[fut] = k
+        for fut in as_completed(list(futures), loop=client.loop):
+            k = futures[fut]
+            try:
+                row = fut.result()
+            except Exception as exc:  # a worker died or the task could not run
+                row = BatchRow(trace=paths[k], status="error", error=f"on the cluster: {_message(exc)}")
+            rows[k] = row
+            on_row(row)
+    finally:
+        if own:
+            client.close()
+    return [r for r in rows if r is not None]
+
+
+def run_batch(
+    traces: Sequence[str | Path],
+    *,
+    out_dir: str | Path,
+    scheduler: str | Any | None = None,
+    n_rods: int | None = None,
+    n_intervals: int = 50,
+    damping: float = 5000.0,
+    stiffness_max: float = float("inf"),
+    verify: bool = True,
+    progress: bool | TextIO = True,
+    timeout: float = 30.0,
+) -> list[BatchRow]:
+    """Fit every trace, write ``out_dir/summary.csv`` (one row per trace, input order).
+
+    ``scheduler`` is a Dask scheduler address (``tcp://host:8786``) or a
+    ``dask.distributed.Client``; ``None`` fits in this process, one trace after another.
+    ``progress`` is True for a bar on stderr, False for none, or a text stream.
+    Option errors (L, N, b, C out of range) are raised before any work starts, since they
+    would fail every trace alike.
+    """
+    from .pipeline import check_params
+
+    paths = [str(p) for p in traces]
+    if not paths:
+        raise CiliaInputError("no traces given")
+    check_params(n_rods=20 if n_rods is None else n_rods, n_intervals=n_intervals, damping=damping,
+                 stiffness_max=stiffness_max, smoothing=None)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise CiliaInputError(f"{out}: --out must be a directory, and this is a file")
+    out.mkdir(parents=True, exist_ok=True)
+    options = BatchOptions(n_rods=n_rods, n_intervals=n_intervals, damping=float(damping),
+                           stiffness_max=float(stiffness_max), verify=verify)
+    bar = None
+    if progress:
+        bar = Progress(len(paths), stream=None if progress is True else progress)
+
+    def on_row(row: BatchRow) -> None:
+        if bar is not None:
+            bar.update(row)
+
+    if scheduler is not None:
+        rows = _run_dask(paths, options, scheduler, on_row, timeout)
+        write_summary(rows, out / SUMMARY_NAME)
+        return rows
+    rows = []
+    try:
+        for p in paths:
+            row = _load_and_fit(p, options)
+            rows.append(row)
+            on_row(row)
+    finally:  # an interrupted batch still leaves the rows it finished
+        write_summary(rows, out / SUMMARY_NAME)
+    return rows
