@@ -18,12 +18,16 @@ _PER_INTERVAL = ("c", "psi0")
 
 
 def fit_csv(result: Any) -> bytes:
-    """All arrays of a fit in long form: ``quantity, rod, phase, value``.
+    """All arrays of a fit in long form: ``quantity, rod, phase, value``; settings as ``#`` lines.
 
     One table holds quantities sampled on different grids (G phases, L intervals, one
     value per rod) without padding; spreadsheets and pandas pivot it back easily.
     """
     out = io.StringIO()
+    out.write("# Cilia Beat Lab fit; read with pandas.read_csv(path, comment='#')\n")
+    for key, value in dict(result.params).items():
+        out.write(f"# {key}: {value}\n")
+    out.write(f"# period_s: {float(result.period):.10g}\n")
     out.write("quantity,rod,phase,value\n")
     t = np.asarray(result.t, float)
     for name in _PER_PHASE:
@@ -35,9 +39,6 @@ def fit_csv(result: Any) -> bytes:
         _write_block(out, name, np.broadcast_to(starts[:, None], arr.shape), arr)
     for i, k in enumerate(np.asarray(result.K, float), start=1):
         out.write(f"K,{i},,{k:.10g}\n")
-    for key, value in dict(result.params).items():
-        out.write(f"param:{key},,,{value}\n")
-    out.write(f"period_s,,,{float(result.period):.10g}\n")
     return out.getvalue().encode()
 
 

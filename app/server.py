@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import threading
+import traceback
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -75,7 +76,12 @@ class CiliaApp:
             warnings.warn(f"fitting the start trace failed: {exc}", stacklevel=1)
 
     def _connect(self, client: viser.ClientHandle) -> None:
-        session = Session(client, self)
+        try:
+            session = Session(client, self)
+        except Exception as exc:  # tell the tab instead of leaving it blank
+            traceback.print_exc()
+            client.add_notification("Cilia Beat Lab failed to start", f"{type(exc).__name__}: {exc}")
+            return
         with self._lock:
             self.sessions[client.client_id] = session
 

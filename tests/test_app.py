@@ -324,12 +324,29 @@ def test_downloads(session):
     session.send_download("csv")
     name, payload = session.downloads[-1]
     text = payload.decode()
-    assert name.endswith(".csv") and text.startswith("quantity,rod,phase,value")
+    assert name.endswith(".csv") and "\nquantity,rod,phase,value\n" in text
+    assert "# n_intervals: " in text
     assert "\nc,1," in text and "\nK,1,," in text
     session.send_download("html")
     name, payload = session.downloads[-1]
     assert name.endswith(".html") and b"__VISER_EMBED_DATA__" in payload
     assert len(payload) > 100_000
+
+
+def test_csv_download_round_trips(session):
+    import io
+
+    import pandas as pd
+
+    session.send_download("csv")
+    table = pd.read_csv(io.BytesIO(session.downloads[-1][1]), comment="#")
+    r = session.result
+    c = table[table.quantity == "c"].pivot(index="phase", columns="rod", values="value")
+    np.testing.assert_allclose(c.to_numpy(), r.c, rtol=1e-8)
+    k = table[table.quantity == "K"].sort_values("rod")["value"].to_numpy()
+    np.testing.assert_allclose(k, r.K, rtol=1e-8)
+    sim = table[table.quantity == "phi_sim"].pivot(index="phase", columns="rod", values="value")
+    assert sim.shape == r.phi_sim.shape
 
 
 def test_playback_moves_phase_and_slider(session):

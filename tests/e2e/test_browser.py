@@ -104,7 +104,7 @@ def test_downloads(app_page: AppPage):
     assert len(data["K"]) == 10 and "c" in data
     with page.expect_download(timeout=30_000) as info:
         page.get_by_role("button", name="Download fit (CSV)").click()
-    assert Path(info.value.path()).read_text().startswith("quantity,rod,phase,value")
+    assert "\nquantity,rod,phase,value\n" in Path(info.value.path()).read_text()
     with page.expect_download(timeout=60_000) as info:
         page.get_by_role("button", name="Export animation (HTML)").click()
     html = artifacts_dir() / info.value.suggested_filename
