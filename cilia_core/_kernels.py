@@ -26,6 +26,85 @@ except ImportError:  # pragma: no cover - exercised only where numba is absent
 
 
 @njit(cache=True)
+def _chol_solve(a, rhs):
+    """Solve A X = rhs for SPD A (Cholesky in plain loops: quick to compile, no LAPACK glue)."""
+    n = a.shape[0]
+    lo = np.zeros((n, n))
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= lo[j, k] * lo[j, k]
+        lo[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s -= lo[i, k] * lo[j, k]
+            lo[i, j] = s / lo[j, j]
+    x = rhs.copy()
+    m = x.shape[1]
+    for c in range(m):
+        for i in range(n):
+            s = x[i, c]
+            for k in range(i):
+                s -= lo[i, k] * x[k, c]
+            x[i, c] = s / lo[i, i]
+        for i in range(n - 1, -1, -1):
+            s = x[i, c]
+            for k in range(i + 1, n):
+                s -= lo[k, i] * x[k, c]
+            x[i, c] = s / lo[i, i]
+    return x
+
+
+@njit(cache=True)
+def _lu(a):
+    """LU with partial pivoting of a copy of ``a``; returns (lu, pivots)."""
+    n = a.shape[0]
+    lu = a.copy()
+    piv = np.arange(n)
+    for k in range(n):
+        p = k
+        big = abs(lu[k, k])
+        for i in range(k + 1, n):
+            if abs(lu[i, k]) > big:
+                big = abs(lu[i, k])
+                p = i
+        if p != k:
+            for j in range(n):
+                tmp = lu[k, j]
+                lu[k, j] = lu[p, j]
+                lu[p, j] = tmp
+            tmp2 = piv[k]
+            piv[k] = piv[p]
+            piv[p] = tmp2
+        for i in range(k + 1, n):
+            lu[i, k] /= lu[k, k]
+            f = lu[i, k]
+            for j in range(k + 1, n):
+                lu[i, j] -= f * lu[k, j]
+    return lu, piv
+
+
+@njit(cache=True)
+def _lu_solve(lu, piv, b):
+    n = b.size
+    x = np.empty(n)
+    for i in range(n):
+        x[i] = b[piv[i]]
+    for i in range(n):
+        s = x[i]
+        for k in range(i):
+            s -= lu[i, k] * x[k]
+        x[i] = s
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= lu[i, k] * x[k]
+        x[i] = s / lu[i, i]
+    return x
+
+
+@njit(cache=True)
 def _ab(phi, m, adiag):
     n = phi.size
     cs = np.cos(phi)
@@ -54,10 +133,14 @@ def _rhs(y, m, adiag, c, psi0, damping):
     rhs = np.empty(n)
     for i in range(n):
         rhs[i] = q_rel[i] - (q_rel[i + 1] if i < n - 1 else 0.0)
-    rhs -= b @ (w * w)
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += b[i, j] * w[j] * w[j]
+        rhs[i] -= acc
     out = np.empty(2 * n)
     out[:n] = w
-    out[n:] = np.linalg.solve(a, rhs)
+    out[n:] = _chol_solve(a, rhs.reshape(n, 1))[:, 0]
     return out
 
 
@@ -72,8 +155,12 @@ def _jac(y, m, adiag, c, psi0, damping):
     c0 = a.copy()
     for i in range(n):
         c0[i, i] = 0.0
-    c0v = c0 @ v
-    balpha = b @ acc
+    c0v = np.zeros(n)
+    balpha = np.zeros(n)
+    for i in range(n):
+        for j in range(n):
+            c0v[i] += c0[i, j] * v[j]
+            balpha[i] += b[i, j] * acc[j]
     rhs = np.zeros((n, 2 * n))
     # elastic part: -Pᵀ diag(c) P ; damping part: -b PᵀP
     for i in range(n):
@@ -95,7 +182,7 @@ def _jac(y, m, adiag, c, psi0, damping):
     jac = np.zeros((2 * n, 2 * n))
     for i in range(n):
         jac[i, n + i] = 1.0
-    jac[n:, :] = np.linalg.solve(a, rhs)
+    jac[n:, :] = _chol_solve(a, rhs)
     return jac
 
 
@@ -124,14 +211,14 @@ def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping):
         jm = _jac(y, m, adiag, c, psi0, damping)
         njev += 1
         while True:
-            winv = np.linalg.inv(eye / (h * gamma) - jm)
-            k1 = winv @ f0
-            k2 = winv @ (f0 + (4.0 / h) * k1)
+            lu, piv = _lu(eye / (h * gamma) - jm)
+            k1 = _lu_solve(lu, piv, f0)
+            k2 = _lu_solve(lu, piv, f0 + (4.0 / h) * k1)
             f3 = _rhs(y + 2.0 * k1, m, adiag, c, psi0, damping)
-            k3 = winv @ (f3 + (k1 - k2) / h)
+            k3 = _lu_solve(lu, piv, f3 + (k1 - k2) / h)
             y4 = y + 2.0 * k1 + k3
             f4 = _rhs(y4, m, adiag, c, psi0, damping)
-            k4 = winv @ (f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
+            k4 = _lu_solve(lu, piv, f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
             y_new = y4 + k4
             nfev += 2
             scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))
@@ -243,3 +330,15 @@ def pava_bounded(spp, spy, n, mp, my, lo, hi, c_max):
         for l in range(start[j], stop):
             out[l] = val[j]
     return out
+
+
+def warm_up() -> None:
+    """Compile every kernel now (or load it from numba's on-disk cache): ~10-20 s cold."""
+    if not HAVE_NUMBA:
+        return
+    n = 2
+    m = np.array([[1.5, 0.5], [0.5, 0.5]])
+    adiag = np.array([4.0 / 3.0, 1.0 / 3.0])
+    y = np.zeros(2 * n)
+    rodas3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0)
+    pava_bounded(np.ones(3), np.ones(3), np.ones(3), np.zeros(3), np.ones(3), -1.0, 1.0, np.inf)

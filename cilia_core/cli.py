@@ -179,6 +179,11 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     from app import serve
 
+    from ._kernels import warm_up
+
+    print("cilia: preparing compiled kernels (about 15 s on the first run only)…", flush=True)
+    warm_up()
+
     serve(args.trace, host=args.host, port=args.port)
     return 0
 

@@ -7,6 +7,18 @@ import pytest
 from cilia_core.synthetic import base_model_beat, generate_beat
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_kernels():
+    """Compile (or load from numba's cache) the kernels once, before any test or server.
+
+    The first compile takes ~10-20 s; the browser tests' app subprocesses then load the
+    cached machine code instead of compiling while a test waits for its first fit.
+    """
+    from cilia_core._kernels import warm_up
+
+    warm_up()
+
+
 @pytest.fixture(scope="session")
 def truth_beat():
     """A periodic base-model beat (N = 5, L = 10, 100 frames per beat, no noise)."""
