@@ -256,14 +256,17 @@ def test_length_variation_2x_does_not_break(tmp_path):
 
 
 def test_fit_rediscretised_sample():
-    pipeline = pytest.importorskip("cilia_core.pipeline")
-    if not hasattr(pipeline, "fit"):
-        pytest.skip("cilia_core.pipeline.fit not written yet")
-    for n in (10, 20):
-        result = pipeline.fit(load_trace(SAMPLE, n_rods=n))
-        assert np.isfinite(result.K).all()
-        assert result.K_mean < 1.0
+    """The same traced beat at N = 10, 20 and 40 fits sensibly, with K for every rod."""
+    from cilia_core.pipeline import fit
+
+    k_mean = {}
+    for n in (10, 20, 40):
+        result = fit(load_trace(SAMPLE, n_rods=n))
+        assert result.K.shape == (n,) and np.isfinite(result.K).all()
         assert result.period == pytest.approx(0.040, rel=0.005)
+        k_mean[n] = result.K_mean
+    # measured: 5.2e-05, 2.5e-04, 8.3e-04 (finer chains have lighter, stiffer tips)
+    assert k_mean[10] < 2e-4 and k_mean[20] < 1e-3 and k_mean[40] < 3e-3
 
 
 # --------------------------------------------------------------------------- bad input
