@@ -94,9 +94,9 @@ class Session:
         with self.changed:
             if kind == "GuiSliderMessage" and m["props"].get("label") == "L intervals":
                 self.slider = m["uuid"]
-            elif kind == "GuiMarkdownMessage" and "mean K" in m["props"].get("_markdown", ""):
-                self.status_uuid, self.status = m["uuid"], m["props"]["_markdown"]
-            elif kind == "GuiMarkdownMessage" and "fitting" in m["props"].get("_markdown", ""):
+            elif (
+                kind == "GuiMarkdownMessage" and self.status_uuid is None and m.get("container_uuid") == "root"
+            ):  # the status line is the first markdown of the panel
                 self.status_uuid, self.status = m["uuid"], m["props"]["_markdown"]
             elif kind == "GuiUpdateMessage" and m["uuid"] == self.status_uuid:
                 self.status = m["updates"].get("_markdown", self.status)
