@@ -93,6 +93,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default: %(default)s); anything but loopback is public")
     s.add_argument("--port", type=int, default=8080, help="port (default: %(default)s)")
+    s.add_argument("--rods", "-N", type=int, default=None, help="starting number of rods (default: the trace's)")
+    s.add_argument("--intervals", "-L", type=int, default=50,
+                   help="starting number of intervals (default: %(default)s)")
     return ap
 
 
@@ -184,7 +187,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     print("cilia: preparing compiled kernels (about 15 s on the first run only)…", flush=True)
     warm_up()
 
-    serve(args.trace, host=args.host, port=args.port)
+    serve(args.trace, host=args.host, port=args.port, n_rods=args.rods, n_intervals=args.intervals)
     return 0
 
 
