@@ -1,0 +1,293 @@
+"""Scaling of each stage of a fit with rods N, intervals L and frames; peak memory; RHS cost per step.
+
+Run: .venv/bin/python benchmarks/bench_scaling.py [--repeat 3] [--quick]
+(prints markdown tables, writes benchmarks/out/scaling.svg and scaling.csv; nothing is
+asserted; one core, a few minutes)
+
+Traces: the shipped sample beat's smooth fit, resampled to N rods and to F frames spread
+over 3.1 beats (so phases do not repeat), with 0.5° noise; the period is given. Each
+sweep holds the other two at N = 20, L = 50, F = 300. Times are the best of ``--repeat``
+fits; peak memory is a separate run under tracemalloc (numpy's buffers are traced; the
+compiled integrator's few (2N)² work arrays are not).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_v] = "1"
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import cilia_core.pipeline as _pipeline  # noqa: E402
+from cilia_core import fit, load_trace, make_trace  # noqa: E402
+from cilia_core.chain import resample_chain  # noqa: E402
+from cilia_core.forward import ChainDynamics  # noqa: E402
+from cilia_core.pipeline import WEAK_SAMPLES_PER_INTERVAL  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "benchmarks" / "out"
+STAGES = ("smoothing", "inverse_dynamics", "identification", "verification", "total")
+BASE = {"N": 20, "L": 50, "F": 300}
+SWEEPS = {"N": [5, 10, 20, 40, 80], "L": [5, 10, 25, 50, 100, 250, 500], "F": [50, 150, 500, 1500, 5000]}
+QUICK = {"N": [5, 20, 80], "L": [5, 50, 500], "F": [50, 500, 5000]}
+# Expected exponents from the algorithms, for the upper end of each sweep (see the notes printed below).
+EXPECTED = {
+    "N": {"smoothing": 1, "inverse_dynamics": 2, "identification": 2, "verification": 3, "total": 3},
+    "L": {"smoothing": 1, "inverse_dynamics": 1, "identification": 1, "verification": 1, "total": 1},
+    "F": {"smoothing": 1, "inverse_dynamics": 0, "identification": 0, "verification": 0, "total": 0},
+}
+LABEL = {"N": "rods N", "L": "intervals L", "F": "frames"}
+
+
+class _CpuClock:
+    """Stands in for ``time`` in the pipeline so its stage timers read this process's CPU time.
+
+    The machine is shared; everything here runs on one thread, so CPU time is what a
+    dedicated core would take, without the noise of the neighbours' load.
+    """
+
+    perf_counter = staticmethod(time.process_time)
+
+    def __getattr__(self, name: str):
+        return getattr(time, name)
+
+
+def grid_size(n_intervals: int) -> int:
+    return n_intervals * max(WEAK_SAMPLES_PER_INTERVAL, int(np.ceil(400 / n_intervals)))
+
+
+class Source:
+    """Smooth angles of the sample beat, to draw traces of any N and frame count from."""
+
+    def __init__(self) -> None:
+        src = load_trace(ROOT / "sample_data" / "ciliary_beat.csv", n_rods=20)
+        self.warm = fit(src, n_intervals=50, verify=False)
+        self.rng = np.random.default_rng(0)
+
+    def trace(self, n_rods: int, frames: int, beats: float = 3.1):
+        ph = np.arange(frames) * beats / frames
+        phi = resample_chain(self.warm.smooth(ph % 1.0), n_rods)
+        phi = phi + np.deg2rad(0.5) * self.rng.standard_normal(phi.shape)
+        return make_trace(ph * self.warm.period, phi, period=self.warm.period, source=f"N{n_rods}_F{frames}")
+
+
+def measure(tr, n_intervals: int, repeat: int) -> dict:
+    best: dict[str, float] = {}
+    res = None
+    for k_rep in range(repeat):
+        t0 = time.perf_counter()
+        res = fit(tr, n_intervals=n_intervals)
+        for k in STAGES:
+            best[k] = min(best.get(k, np.inf), res.timings[k])
+        best["wall"] = min(best.get("wall", np.inf), time.perf_counter() - t0)
+        if k_rep == 0 and res.timings["total"] > 5.0:  # slow points: one timing is enough
+            break
+    tracemalloc.start()
+    fit(tr, n_intervals=n_intervals)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return {**best, "peak_mb": peak / 2**20, "steps": res.solver_stats["n_steps"], "nfev": res.solver_stats["nfev"],
+            "K_mean": res.K_mean, "fit": res}
+
+
+def slope(x, y) -> float:
+    lx, ly = np.log(np.asarray(x, float)), np.log(np.asarray(y, float))
+    return float(np.polyfit(lx, ly, 1)[0]) if len(lx) > 1 else float("nan")
+
+
+def rhs_cost(n: int, res) -> tuple[float, float, float]:
+    """Seconds per right-hand side at N rods: compiled (in a compiled loop) and numpy; and per Jacobian."""
+    from numba import njit
+
+    from cilia_core import _kernels
+
+    @njit(cache=False)
+    def loop(k, y, m, adiag, c, psi0, b, jac):
+        s = 0.0
+        for _ in range(k):
+            if jac:
+                s += _kernels._jac(y, m, adiag, c, psi0, b)[0, 0]
+            else:
+                s += _kernels._rhs(y, m, adiag, c, psi0, b)[0]
+        return s
+
+    dyn = ChainDynamics(n, 5000.0)
+    dyn.set_control(res.c[0], res.psi0[0])
+    y = np.concatenate([res.phi_smooth[0], res.dphi_smooth[0]])
+    args = (y, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b)
+    loop(1, *args, False)
+    loop(1, *args, True)
+    reps = max(200, int(2e6 / n**3))
+    out = []
+    clock = time.process_time
+    for jac in (False, True):
+        t0 = clock()
+        loop(reps, *args, jac)
+        out.append((clock() - t0) / reps)
+    t0 = clock()
+    for _ in range(reps):
+        dyn.rhs(0.0, y)
+    t_np = (clock() - t0) / reps
+    return out[0], t_np, out[1]
+
+
+# ---------------------------------------------------------------- a hand-written log-log SVG
+COLORS = {"smoothing": "#1f77b4", "inverse_dynamics": "#ff7f0e", "identification": "#2ca02c",
+          "verification": "#d62728", "total": "#444444", "peak_mb": "#9467bd"}
+
+
+def svg_plot(results: dict, path: Path) -> None:
+    w, h, pad_l, pad_b, pad_t, gap = 330, 270, 58, 42, 28, 24
+    panels = list(results)
+    width = len(panels) * (w + gap) + 20
+    height = h + 60
+    all_t = [r[k] for p in panels for r in results[p].values() for k in STAGES if r[k] > 0]
+    ymin = 10 ** np.floor(np.log10(min(all_t)))
+    ymax = 10 ** np.ceil(np.log10(max(all_t)))
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+             f'font-family="sans-serif" font-size="11">', '<rect width="100%" height="100%" fill="white"/>']
+    for pi, p in enumerate(panels):
+        ox = 10 + pi * (w + gap)
+        xs = sorted(results[p])
+        xmin, xmax = min(xs) / 1.3, max(xs) * 1.3
+        x0, x1, y0, y1 = ox + pad_l, ox + w, pad_t + h - pad_b, pad_t
+
+        def fx(x, xmin=xmin, xmax=xmax, x0=x0, x1=x1):
+            return x0 + (np.log(x) - np.log(xmin)) / (np.log(xmax) - np.log(xmin)) * (x1 - x0)
+
+        def fy(y, y0=y0, y1=y1):
+            return y0 + (np.log(y) - np.log(ymin)) / (np.log(ymax) - np.log(ymin)) * (y1 - y0)
+
+        parts.append(f'<rect x="{x0}" y="{y1}" width="{x1 - x0}" height="{y0 - y1}" fill="none" stroke="#999"/>')
+        for e in range(int(np.log10(ymin)), int(np.log10(ymax)) + 1):
+            yy = fy(10.0**e)
+            parts.append(f'<line x1="{x0}" x2="{x1}" y1="{yy:.1f}" y2="{yy:.1f}" stroke="#eee"/>')
+            parts.append(f'<text x="{x0 - 4}" y="{yy + 4:.1f}" text-anchor="end">1e{e}</text>')
+        for x in xs:
+            xx = fx(x)
+            parts.append(f'<line x1="{xx:.1f}" x2="{xx:.1f}" y1="{y0}" y2="{y1}" stroke="#f3f3f3"/>')
+            parts.append(f'<text x="{xx:.1f}" y="{y0 + 14}" text-anchor="middle">{x}</text>')
+        parts.append(f'<text x="{(x0 + x1) / 2}" y="{y0 + 32}" text-anchor="middle">{LABEL[p]} '
+                     f'(others at N={BASE["N"]}, L={BASE["L"]}, F={BASE["F"]})</text>')
+        parts.append(f'<text x="{ox + 12}" y="{(y0 + y1) / 2}" text-anchor="middle" '
+                     f'transform="rotate(-90 {ox + 12} {(y0 + y1) / 2})">CPU seconds</text>')
+        for k in STAGES:
+            pts = [(fx(x), fy(results[p][x][k])) for x in xs if results[p][x][k] > 0]
+            d = " ".join(f"{a:.1f},{b:.1f}" for a, b in pts)
+            dash = ' stroke-dasharray="5,3"' if k == "total" else ""
+            parts.append(f'<polyline points="{d}" fill="none" stroke="{COLORS[k]}" stroke-width="1.6"{dash}/>')
+            for a, b in pts:
+                parts.append(f'<circle cx="{a:.1f}" cy="{b:.1f}" r="2.5" fill="{COLORS[k]}"/>')
+    lx = 20
+    for k in STAGES:
+        parts.append(f'<rect x="{lx}" y="8" width="12" height="4" fill="{COLORS[k]}"/>')
+        parts.append(f'<text x="{lx + 16}" y="14">{k}</text>')
+        lx += 16 + 7 * len(k) + 18
+    parts.append("</svg>")
+    path.write_text("\n".join(parts))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="three points per sweep")
+    args = ap.parse_args()
+    sweeps = QUICK if args.quick else SWEEPS
+    OUT.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    load = os.getloadavg()[0]
+    _pipeline.time = _CpuClock()  # type: ignore[assignment]
+    source = Source()
+    fit(source.trace(20, 300), n_intervals=50)  # compile / load the numba cache, not timed
+    results: dict[str, dict[int, dict]] = {}
+    for p, values in sweeps.items():
+        results[p] = {}
+        for v in values:
+            cfg = {**BASE, p: v}
+            tr = source.trace(cfg["N"], cfg["F"])
+            r = measure(tr, cfg["L"], args.repeat)
+            r.update(cfg)
+            results[p][v] = r
+            print(f"# {p}={v}: total {r['total']:.3f} s, peak {r['peak_mb']:.1f} MB, steps {r['steps']}", flush=True)
+
+    rows = []
+    print(f"\n## Cost of each stage (CPU seconds, best of {args.repeat}; one thread; load average at start "
+          f"{load:.1f})\n")
+    print("| sweep | N | L | F | grid G | smoothing | inverse dynamics | identification | verification "
+          "| Rodas3 steps | total | wall (best) | peak MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for p, rs in results.items():
+        for r in rs.values():
+            print(f"| {p} | {r['N']} | {r['L']} | {r['F']} | {grid_size(r['L'])} | {r['smoothing']:.4f} "
+                  f"| {r['inverse_dynamics']:.4f} | {r['identification']:.4f} | {r['verification']:.4f} "
+                  f"| {r['steps']} | {r['total']:.4f} | {r['wall']:.4f} | {r['peak_mb']:.1f} |")
+            rows.append({k: r[k] for k in ("N", "L", "F", *STAGES, "steps", "peak_mb", "K_mean")} | {"sweep": p})
+    with (OUT / "scaling.csv").open("w", newline="") as fh:
+        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        wr.writeheader()
+        wr.writerows(rows)
+
+    print("\n## Fitted log-log exponent of each stage (whole sweep / upper half) against the expected one\n")
+    print("| stage | " + " | ".join(f"{LABEL[p]}: fitted | expected" for p in results) + " |")
+    print("|---|" + "---|---|" * len(results))
+    for k in STAGES:
+        cells = []
+        for p, rs in results.items():
+            xs = sorted(rs)
+            up = xs[len(xs) // 2:]
+            cells.append(f"{slope(xs, [rs[x][k] for x in xs]):.2f} / {slope(up, [rs[x][k] for x in up]):.2f}")
+            cells.append(f"{EXPECTED[p][k]}")
+        print(f"| {k} | " + " | ".join(cells) + " |")
+    print("\nExpected (upper end of each sweep): smoothing is a dense B-spline design (F × K, K = min(distinct "
+          "phases, 200) knots) plus one K×K eigenproblem, then an evaluation on the grid G ∝ L (G = L·max(16, "
+          "⌈400/L⌉)); inverse dynamics and the weak-form statistics build the (G, N, N) inertia tensors; "
+          "one Rodas3 step is an LU of the 2N×2N iteration matrix, and the integrator restarts at each of "
+          "the L interval boundaries. Small sizes sit on fixed per-call overheads, so the whole-sweep "
+          "exponents fall below the asymptotic ones. Smoothing's K×K eigenproblem (K ≤ 200) depends on "
+          "neither N nor F and dominates it at these sizes, so its measured N and F exponents stay well "
+          "below 1 (F·K² takes over only for F ≫ 10⁴); the total follows the verification, which does not "
+          "depend on F.")
+
+    print("\n## Peak memory (tracemalloc, one fit) against frames × N\n")
+    print("| sweep | N | F | L | frames × N | G·N² | peak MB | bytes per frame·rod |")
+    print("|---|---|---|---|---|---|---|---|")
+    for p in ("F", "N"):
+        for _v, r in results[p].items():
+            fn = r["F"] * r["N"]
+            print(f"| {p} | {r['N']} | {r['F']} | {r['L']} | {fn} | {grid_size(r['L']) * r['N'] ** 2} "
+                  f"| {r['peak_mb']:.1f} | {r['peak_mb'] * 2**20 / fn:,.0f} |")
+    for p in ("F", "N", "L"):
+        xs = sorted(results[p])
+        up = xs[len(xs) // 2:]
+        print(f"\nmemory exponent in {LABEL[p]}: {slope(xs, [results[p][x]['peak_mb'] for x in xs]):.2f} whole sweep, "
+              f"{slope(up, [results[p][x]['peak_mb'] for x in up]):.2f} upper half", end="")
+    print()
+
+    print("\n## Verification against the cost of its right-hand side (L = 50, F = 300)\n")
+    print("| N | Rodas3 steps | RHS evals | verification s | s per step | compiled RHS s | compiled Jacobian s "
+          "| step / RHS | verification / (steps × RHS) | numpy RHS s | step / numpy RHS |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for n, r in results["N"].items():
+        t_rhs, t_np, t_jac = rhs_cost(n, r["fit"])
+        per_step = r["verification"] / r["steps"]
+        print(f"| {n} | {r['steps']} | {r['nfev']} | {r['verification']:.4f} | {per_step:.2e} | {t_rhs:.2e} "
+              f"| {t_jac:.2e} | {per_step / t_rhs:.1f} | {r['verification'] / (r['steps'] * t_rhs):.1f} "
+              f"| {t_np:.2e} | {per_step / t_np:.2f} |")
+    print("\nA Rodas3 step is one Jacobian, one LU of the 2N×2N matrix, four triangular solves and three "
+          "right-hand sides (plus the output interpolation), so ≈ 4–5 RHS' worth is the floor for this "
+          "method at equal arithmetic.")
+    svg_plot({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
+             OUT / "scaling.svg")
+    print(f"\nwrote {OUT / 'scaling.svg'} and {OUT / 'scaling.csv'} ({time.perf_counter() - t_all:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
