@@ -273,17 +273,25 @@ def main() -> None:
 
     print("\n## Verification against the cost of its right-hand side (L = 50, F = 300)\n")
     print("| N | Rodas3 steps | RHS evals | verification s | s per step | compiled RHS s | compiled Jacobian s "
-          "| step / RHS | verification / (steps × RHS) | numpy RHS s | step / numpy RHS |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| step / RHS | of which Jacobian / RHS | 3 RHS | rest (LU, solves, output) / RHS | numpy RHS s "
+          "| step / numpy RHS |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n, r in results["N"].items():
-        t_rhs, t_np, t_jac = rhs_cost(n, r["fit"])
+        try:
+            t_rhs, t_np, t_jac = rhs_cost(n, r["fit"])
+        except (AttributeError, TypeError) as exc:  # the kernels' private helpers were renamed
+            print(f"| {n} | compiled RHS not measurable: {exc} |")
+            continue
         per_step = r["verification"] / r["steps"]
+        rest = per_step - t_jac - 3 * t_rhs
         print(f"| {n} | {r['steps']} | {r['nfev']} | {r['verification']:.4f} | {per_step:.2e} | {t_rhs:.2e} "
-              f"| {t_jac:.2e} | {per_step / t_rhs:.1f} | {r['verification'] / (r['steps'] * t_rhs):.1f} "
+              f"| {t_jac:.2e} | {per_step / t_rhs:.1f} | {t_jac / t_rhs:.1f} | 3 | {rest / t_rhs:.1f} "
               f"| {t_np:.2e} | {per_step / t_np:.2f} |")
-    print("\nA Rodas3 step is one Jacobian, one LU of the 2N×2N matrix, four triangular solves and three "
-          "right-hand sides (plus the output interpolation), so ≈ 4–5 RHS' worth is the floor for this "
-          "method at equal arithmetic.")
+    print("\nA Rodas3 step is one Jacobian, one LU of the 2N×2N iteration matrix, four triangular solves and "
+          "three right-hand sides (plus the output interpolation). The target (≤ 5 RHS' worth per step) needs "
+          "the Jacobian and the LU to cost about one RHS together: e.g. by eliminating the velocity half "
+          "of the stage equations, (s²A − sD_w − D_φ)K_φ = A r_w + (sA − D_w) r_φ with s = 1/(hγ) and "
+          "D_φ, D_w the force derivatives before the solve with A, one N×N LU per step and no A⁻¹[D_φ D_w].")
     svg_plot({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
              OUT / "scaling.svg")
     print(f"\nwrote {OUT / 'scaling.svg'} and {OUT / 'scaling.csv'} ({time.perf_counter() - t_all:.0f} s)")
