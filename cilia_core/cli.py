@@ -81,9 +81,10 @@ def _parser() -> argparse.ArgumentParser:
     bt = sub.add_parser("batch", help="fit many traces and write one summary table (CSV)",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     bt.add_argument("traces", nargs="+", help="trace files or ImageJ folders/zips")
-    bt.add_argument("--out", type=Path, required=True, help="directory for summary.csv")
-    bt.add_argument("--scheduler", default=None, help="Dask scheduler address (default: fit locally)")
-    bt.add_argument("--rods", "-N", type=int, default=None, help="number of rods N (default: each trace's own)")
+    bt.add_argument("--out", type=Path, required=True, help="directory for summary.csv", metavar="DIR")
+    bt.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="Dask scheduler address, e.g. tcp://host:8786; none: fit in this process")
+    bt.add_argument("--rods", "-N", type=int, default=None, help="number of rods N; none: each trace's own")
     bt.add_argument("--intervals", "-L", type=int, default=_DEFAULTS["intervals"], help="control intervals L")
     bt.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"], help="damping b")
 
