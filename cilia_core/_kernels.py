@@ -145,12 +145,12 @@ def _rhs(y, m, adiag, c, psi0, damping):
 
 
 @njit(cache=True)
-def _jac(y, m, adiag, c, psi0, damping):
+def _force_jac(y, acc, m, adiag, c, psi0, damping):
+    """A(φ) and D = [∂/∂φ, ∂/∂φ̇] of (Q − Bφ̇² − Aα) at fixed α = ``acc``: J = A⁻¹D."""
     n = c.size
     phi = y[:n]
     w = y[n:]
     a, b = _ab(phi, m, adiag)
-    acc = _rhs(y, m, adiag, c, psi0, damping)[n:]
     v = w * w
     c0 = a.copy()
     for i in range(n):
@@ -179,11 +179,47 @@ def _jac(y, m, adiag, c, psi0, damping):
         for j in range(n):
             rhs[i, j] += c0[i, j] * v[j] - b[i, j] * acc[j]
             rhs[i, n + j] -= 2.0 * b[i, j] * w[j]
+    return a, rhs
+
+
+@njit(cache=True)
+def _jac(y, m, adiag, c, psi0, damping):
+    n = c.size
+    acc = _rhs(y, m, adiag, c, psi0, damping)[n:]
+    a, d = _force_jac(y, acc, m, adiag, c, psi0, damping)
     jac = np.zeros((2 * n, 2 * n))
     for i in range(n):
         jac[i, n + i] = 1.0
-    jac[n:, :] = _chol_solve(a, rhs)
+    jac[n:, :] = _chol_solve(a, d)
     return jac
+
+
+@njit(cache=True)
+def _stage_matrix(a, d, s):
+    """s²A − s·D_φ̇ − D_φ: the iteration matrix with the velocity half eliminated."""
+    n = a.shape[0]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = s * s * a[i, j] - s * d[i, n + j] - d[i, j]
+    return out
+
+
+@njit(cache=True)
+def _stage_solve(lu, piv, a, d, s, r):
+    """K with (sI − J)K = r for J = [[0, I], [A⁻¹D_φ, A⁻¹D_φ̇]], by one N×N solve."""
+    n = a.shape[0]
+    rhs = np.zeros(n)
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += a[i, j] * (r[n + j] + s * r[j]) - d[i, n + j] * r[j]
+        rhs[i] = acc
+    k_phi = _lu_solve(lu, piv, rhs)
+    out = np.empty(2 * n)
+    out[:n] = k_phi
+    out[n:] = s * k_phi - r[:n]
+    return out
 
 
 @njit(cache=True)
@@ -203,22 +239,22 @@ def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping):
     d1 = np.sqrt(np.mean((f0 / scale) ** 2))
     h = 0.01 * d0 / d1 if (d0 > 1e-5 and d1 > 1e-5) else 1e-6
     h = min(h, 1e-3 * span, span)
-    eye = np.eye(size)
     err = 1.0
     while t < t1:
         if t + h > t1 or t1 - (t + h) < 1e-12 * span:
             h = t1 - t
-        jm = _jac(y, m, adiag, c, psi0, damping)
+        am, dm = _force_jac(y, f0[y.size // 2:], m, adiag, c, psi0, damping)
         njev += 1
         while True:
-            lu, piv = _lu(eye / (h * gamma) - jm)
-            k1 = _lu_solve(lu, piv, f0)
-            k2 = _lu_solve(lu, piv, f0 + (4.0 / h) * k1)
+            sg = 1.0 / (h * gamma)
+            lu, piv = _lu(_stage_matrix(am, dm, sg))
+            k1 = _stage_solve(lu, piv, am, dm, sg, f0)
+            k2 = _stage_solve(lu, piv, am, dm, sg, f0 + (4.0 / h) * k1)
             f3 = _rhs(y + 2.0 * k1, m, adiag, c, psi0, damping)
-            k3 = _lu_solve(lu, piv, f3 + (k1 - k2) / h)
+            k3 = _stage_solve(lu, piv, am, dm, sg, f3 + (k1 - k2) / h)
             y4 = y + 2.0 * k1 + k3
             f4 = _rhs(y4, m, adiag, c, psi0, damping)
-            k4 = _lu_solve(lu, piv, f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
+            k4 = _stage_solve(lu, piv, am, dm, sg, f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
             y_new = y4 + k4
             nfev += 2
             scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))
