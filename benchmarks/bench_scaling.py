@@ -109,14 +109,24 @@ def rhs_cost(n: int, res) -> tuple[float, float, float]:
 
     from cilia_core import _kernels
 
+    rhs_fn = _kernels._rhs
+    if hasattr(_kernels, "_force_jac"):  # what a step evaluates: A and D = ∂(forces), no A⁻¹D
+        force_jac = _kernels._force_jac
+
+        @njit(cache=False)
+        def jac_fn(y, m, adiag, c, psi0, b):
+            return force_jac(y, y[y.size // 2:], m, adiag, c, psi0, b)[1]
+    else:
+        jac_fn = _kernels._jac
+
     @njit(cache=False)
     def loop(k, y, m, adiag, c, psi0, b, jac):
         s = 0.0
         for _ in range(k):
             if jac:
-                s += _kernels._jac(y, m, adiag, c, psi0, b)[0, 0]
+                s += jac_fn(y, m, adiag, c, psi0, b)[0, 0]
             else:
-                s += _kernels._rhs(y, m, adiag, c, psi0, b)[0]
+                s += rhs_fn(y, m, adiag, c, psi0, b)[0]
         return s
 
     dyn = ChainDynamics(n, 5000.0)
@@ -249,7 +259,7 @@ def main() -> None:
     print("\nExpected (upper end of each sweep): smoothing is a dense B-spline design (F × K, K = min(distinct "
           "phases, 200) knots) plus one K×K eigenproblem, then an evaluation on the grid G ∝ L (G = L·max(16, "
           "⌈400/L⌉)); inverse dynamics and the weak-form statistics build the (G, N, N) inertia tensors; "
-          "one Rodas3 step is an LU of the 2N×2N iteration matrix, and the integrator restarts at each of "
+          "one Rodas3 step is O(N³) (LU and RHS solves), and the integrator restarts at each of "
           "the L interval boundaries. Small sizes sit on fixed per-call overheads, so the whole-sweep "
           "exponents fall below the asymptotic ones. Smoothing's K×K eigenproblem (K ≤ 200) depends on "
           "neither N nor F and dominates it at these sizes, so its measured N and F exponents stay well "
@@ -279,7 +289,7 @@ def main() -> None:
     for n, r in results["N"].items():
         try:
             t_rhs, t_np, t_jac = rhs_cost(n, r["fit"])
-        except (AttributeError, TypeError) as exc:  # the kernels' private helpers were renamed
+        except Exception as exc:  # noqa: BLE001 -- the kernels' private helpers were renamed
             print(f"| {n} | compiled RHS not measurable: {exc} |")
             continue
         per_step = r["verification"] / r["steps"]
@@ -287,11 +297,11 @@ def main() -> None:
         print(f"| {n} | {r['steps']} | {r['nfev']} | {r['verification']:.4f} | {per_step:.2e} | {t_rhs:.2e} "
               f"| {t_jac:.2e} | {per_step / t_rhs:.1f} | {t_jac / t_rhs:.1f} | 3 | {rest / t_rhs:.1f} "
               f"| {t_np:.2e} | {per_step / t_np:.2f} |")
-    print("\nA Rodas3 step is one Jacobian, one LU of the 2N×2N iteration matrix, four triangular solves and "
-          "three right-hand sides (plus the output interpolation). The target (≤ 5 RHS' worth per step) needs "
-          "the Jacobian and the LU to cost about one RHS together: e.g. by eliminating the velocity half "
-          "of the stage equations, (s²A − sD_w − D_φ)K_φ = A r_w + (sA − D_w) r_φ with s = 1/(hγ) and "
-          "D_φ, D_w the force derivatives before the solve with A, one N×N LU per step and no A⁻¹[D_φ D_w].")
+    print("\nA Rodas3 step is one Jacobian, one LU, four stage solves and three right-hand sides, plus the "
+          "output interpolation. With the velocity half of the stage equations eliminated, "
+          "(s²A − sD_w − D_φ)K_φ = A r_w + (sA − D_w) r_φ with s = 1/(hγ), the 'Jacobian' is just the force "
+          "derivatives D = [D_φ D_w] (no A⁻¹D) and the LU is N×N; the target is ≤ 5 RHS' worth per step. "
+          "'rest' is everything in a step that is neither the Jacobian nor the three RHS.")
     svg_plot({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
              OUT / "scaling.svg")
     print(f"\nwrote {OUT / 'scaling.svg'} and {OUT / 'scaling.csv'} ({time.perf_counter() - t_all:.0f} s)")
