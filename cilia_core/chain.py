@@ -33,6 +33,24 @@ def inertia_matrices(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
+def inertia_products(phi: np.ndarray, x: np.ndarray, v: np.ndarray | None = None):
+    """A(φ)x and, if ``v`` is given, B(φ)v, for samples (..., N) without forming A or B.
+
+    cos(φi−φj) = cicj + sisj turns each product into two (..., N)·(N, N) matrix products,
+    so memory stays linear in samples × rods (the (..., N, N) tensors would be quadratic).
+    """
+    phi = np.asarray(phi, dtype=float)
+    n = phi.shape[-1]
+    m = lever(n)
+    cs, sn = np.cos(phi), np.sin(phi)
+    ax = cs * ((cs * x) @ m) + sn * ((sn * x) @ m)  # m is symmetric
+    ax += (diagonal_inertia(n) - np.diag(m)) * x  # A_ii = ⅓ + N − i, not m_ii
+    if v is None:
+        return ax
+    bv = sn * ((cs * v) @ m) - cs * ((sn * v) @ m)
+    return ax, bv
+
+
 def relative_matrix(n_rods: int) -> np.ndarray:
     """P with ψ = Pφ: 1 on the diagonal and −1 just below it."""
     return np.eye(n_rods) - np.eye(n_rods, k=-1)

@@ -92,7 +92,7 @@ def weak_interval_stats(
     """
     from numpy.polynomial import legendre
 
-    from .chain import forces_to_relative, inertia_matrices, to_relative
+    from .chain import forces_to_relative, inertia_products, to_relative
 
     g, n_rods = phi.shape
     m = g // n_intervals
@@ -106,9 +106,9 @@ def weak_interval_stats(
     dpk = np.stack([2 * legendre.legval(x, legendre.legder(eye[k])) for k in range(n_test)])
     w = base * pk * (h / m)  # test functions times the quadrature weight dt
     dw = (dbase * pk + base * dpk) / h * (h / m)
-    a, b = inertia_matrices(phi)
-    momentum = forces_to_relative(np.einsum("gij,gj->gi", a, dphi))
-    extra = forces_to_relative(dphi * np.einsum("gij,gj->gi", b, dphi))
+    a_w, b_w = inertia_products(phi, dphi, dphi)
+    momentum = forces_to_relative(a_w)
+    extra = forces_to_relative(dphi * b_w)
     psi = to_relative(phi).reshape(n_intervals, m, n_rods)
     mom = momentum.reshape(n_intervals, m, n_rods)
     ext = extra.reshape(n_intervals, m, n_rods)

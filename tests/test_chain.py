@@ -88,3 +88,14 @@ def test_joint_positions_and_resampling_keep_shape():
     fine = resample_chain(phi, 16)
     tip = joint_positions(fine)[:, -1] * 0.5  # rods of length 1/2 of the original
     assert np.allclose(tip, joint_positions(phi)[:, -1], atol=0.05)
+
+
+def test_inertia_products_match_the_matrices():
+    from cilia_core.chain import inertia_products
+
+    rng = np.random.default_rng(5)
+    phi, x, v = rng.normal(size=(3, 7, 6))
+    a, b = inertia_matrices(phi)
+    ax, bv = inertia_products(phi, x, v)
+    assert np.allclose(ax, np.einsum("gij,gj->gi", a, x), atol=1e-12)
+    assert np.allclose(bv, np.einsum("gij,gj->gi", b, v), atol=1e-12)
