@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import re
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,26 +29,12 @@ from pathlib import Path
 import msgspec
 import viser
 import websockets.sync.client
-import zstandard
+from bench_app_load import decode, free_port  # same folder: the shared websocket helpers
 from viser import _messages
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 120.0
 STATUS = re.compile(r"^\*\*[^*]+\*\* · (N=|fitting)")  # the app's status line, not help text
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def decode(frame: bytes) -> list[dict]:
-    """Messages of one server→client frame (zstd msgpack header; binary buffers ignored)."""
-    size = int.from_bytes(frame[:8], "little")
-    compressed = int.from_bytes(frame[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + compressed], size)
-    return list(msgspec.msgpack.decode(inner)["messages"])
 
 
 class Tab:
