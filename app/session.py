@@ -43,9 +43,9 @@ MAX_UPLOAD_BYTES = 20 * 1024 * 1024
 FRAME_SECONDS = 1.0 / 25.0
 
 
-def load_trace_file(path: Path, *, fps: float | None = None) -> Trace:
+def load_trace_file(path: Path, *, fps: float | None = None, pixel_size: float | None = None) -> Trace:
     """Read a trace in any format ``cilia_core.formats`` knows."""
-    return load_trace(path, fps=fps)
+    return load_trace(path, fps=fps, pixel_size=pixel_size)
 
 
 def effect_registry() -> dict[str, Any]:
@@ -216,6 +216,12 @@ class Session:
                 initial_value=0.0,
                 min=0.0,
                 hint="Frame rate for files that number frames instead of timing them.",
+            )
+            self.pixel_size = gui.add_number(
+                "µm per pixel (0 = file)",
+                initial_value=0.0,
+                min=0.0,
+                hint="Pixel size for traces in image pixels; lengths are then shown in µm.",
             )
             self.upload = gui.add_upload_button("Upload trace", icon=viser.Icon.UPLOAD, hint=CONTROLS["upload"])
             self.download_json = gui.add_button("Download fit (JSON)", icon=viser.Icon.DOWNLOAD)
@@ -401,7 +407,8 @@ class Session:
                 path = Path(tmp) / safe
                 path.write_bytes(content)
                 fps = float(self.fps.value)
-                trace = load_trace_file(path, fps=fps if fps > 0 else None)
+                px = float(self.pixel_size.value)
+                trace = load_trace_file(path, fps=fps if fps > 0 else None, pixel_size=px if px > 0 else None)
         except CiliaInputError as exc:
             self.notify(
                 f"Could not read {safe}",
@@ -700,7 +707,15 @@ class Session:
     def _trace_summary(trace: Trace) -> str:
         period = f"{trace.period * 1e3:.1f} ms" if trace.period else "estimated"
         warn = "".join(f"\n- ⚠ {w}" for w in trace.warnings[:5])
-        return f"**Trace** `{trace_name(trace)}`: {trace.n_frames} frames, {trace.n_rods} rods, period {period}.{warn}"
+        meta = trace.meta
+        units = [f"format {meta['format']}" if meta.get("format") else "",
+                 f"units {meta['units']}" if meta.get("units") else "",
+                 f"pixel size {meta['pixel_size_um']:g} µm" if meta.get("pixel_size_um") else "pixel size: none",
+                 f"{meta['fps']:g} fps" if meta.get("fps") else "fps: times from the file",
+                 f"cilium {meta['length_um']:.3g} µm" if meta.get("length_um") else ""]
+        units_line = " · ".join(u for u in units if u)
+        return (f"**Trace** `{trace_name(trace)}`: {trace.n_frames} frames, {trace.n_rods} rods, "
+                f"period {period}.\n\n<small>{units_line}</small>{warn}")
 
 
 def trace_name(trace: Trace) -> str:

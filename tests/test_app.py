@@ -315,6 +315,24 @@ def test_good_upload_replaces_trace(session, tmp_path):
     assert session.history[-1].label.startswith("beat8.csv")
 
 
+def test_units_are_shown_and_pixel_size_is_used(session, tmp_path):
+    """Issue 3: the app shows the trace's units, pixel size and frame rate."""
+    assert "units um" in session.trace_md.content and "fps" in session.trace_md.content
+    lines = ["frame,point,x,y"]
+    for f in range(36):
+        a = 0.6 * np.sin(2 * np.pi * f / 12)
+        for p in range(6):
+            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
+    path = tmp_path / "pixels.csv"
+    path.write_text("\n".join(lines) + "\n")
+    session.fps.value = 300.0
+    session.pixel_size.value = 0.1
+    assert session.on_upload(path.name, path.read_bytes())
+    settle(session)
+    text = session.trace_md.content
+    assert "pixel size 0.1 µm" in text and "300 fps" in text and "cilium 10 µm" in text
+
+
 def test_downloads(session):
     session.send_download("json")
     name, payload = session.downloads[-1]
