@@ -47,10 +47,17 @@ def decode(frame: bytes) -> list[dict]:
     return list(msgspec.msgpack.decode(inner)["messages"])
 
 
-class Session:
-    """One browser-tab stand-in: finds the L slider and the status line, then refits."""
+class ViserClient:
+    """A browser-tab stand-in on viser's websocket; subclasses say in ``_handle`` what to track.
+
+    Subclasses set their own attributes before calling ``super().__init__``: the reader
+    thread starts here and may deliver messages at once.
+    """
 
     def __init__(self, port: int) -> None:
+        self.status_uuid: str | None = None
+        self.status = ""
+        self.changed = threading.Condition()
         self.ws = websockets.sync.client.connect(
             f"ws://127.0.0.1:{port}",
             subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
@@ -69,14 +76,7 @@ class Session:
             up_direction=(0.0, 0.0, 1.0),
         )
         self._send(camera)
-        self.slider: str | None = None
-        self.status_uuid: str | None = None
-        self.status = ""
-        self.changed = threading.Condition()
-        self.pings: list[float] = []
-        self.latencies: list[float] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+        threading.Thread(target=self._read, daemon=True).start()
 
     def _send(self, message: _messages.Message) -> None:
         self.ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
@@ -88,6 +88,36 @@ class Session:
                     self._handle(m)
         except Exception:
             return
+
+    def _handle(self, m: dict) -> None:
+        raise NotImplementedError
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        with self.changed:
+            return self.changed.wait_for(predicate, timeout)
+
+    def close(self) -> None:
+        self.ws.close()
+
+
+def stop_server(proc: subprocess.Popen) -> None:
+    """End the app subprocess: SIGINT first, then kill."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
+class Session(ViserClient):
+    """One browser-tab stand-in: finds the L slider and the status line, then refits."""
+
+    def __init__(self, port: int) -> None:
+        self.slider: str | None = None
+        self.pings: list[float] = []
+        self.latencies: list[float] = []
+        super().__init__(port)
 
     def _handle(self, m: dict) -> None:
         kind = m.get("type")
@@ -103,10 +133,6 @@ class Session:
             else:
                 return
             self.changed.notify_all()
-
-    def wait_for(self, predicate, timeout: float) -> bool:
-        with self.changed:
-            return self.changed.wait_for(predicate, timeout)
 
     def ready(self, timeout: float) -> bool:
         return self.wait_for(lambda: self.slider is not None and "mean K" in self.status, timeout)
@@ -130,9 +156,6 @@ class Session:
         t0 = time.perf_counter()
         if self.ws.ping().wait(10):
             self.pings.append(time.perf_counter() - t0)
-
-    def close(self) -> None:
-        self.ws.close()
 
 
 def pct(values: list[float], q: float) -> float:
@@ -231,12 +254,7 @@ def main() -> int:
     finally:
         for s in sessions:
             s.close()
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(5)
+        stop_server(server)
 
 
 if __name__ == "__main__":

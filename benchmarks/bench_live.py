@@ -17,19 +17,14 @@ from __future__ import annotations
 
 import argparse
 import re
-import signal
 import statistics
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 from pathlib import Path
 
-import msgspec
-import viser
-import websockets.sync.client
-from bench_app_load import decode, free_port  # same folder: the shared websocket helpers
+from bench_app_load import ViserClient, free_port, stop_server  # same folder: shared helpers
 from viser import _messages
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,34 +32,12 @@ TIMEOUT_S = 120.0
 STATUS = re.compile(r"^\*\*[^*]+\*\* · (N=|fitting)")  # the app's status line, not help text
 
 
-class Tab:
+class Tab(ViserClient):
     """A browser-tab stand-in that tracks the L slider, the b field and the status line."""
 
     def __init__(self, port: int) -> None:
-        self.ws = websockets.sync.client.connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
-            max_size=None, open_timeout=30,
-        )
-        self._send(_messages.ViewerCameraMessage(
-            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, -2.0, 0.5), fov=1.0, near=0.01, far=100.0,
-            image_height=600, image_width=800, look_at=(0.0, 0.0, 0.5), up_direction=(0.0, 0.0, 1.0),
-        ))
         self.uuids: dict[str, str] = {}
-        self.status_uuid: str | None = None
-        self.status = ""
-        self.changed = threading.Condition()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _send(self, message: _messages.Message) -> None:
-        self.ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
-
-    def _read(self) -> None:
-        try:
-            while True:
-                for m in decode(self.ws.recv()):
-                    self._handle(m)
-        except Exception:
-            return
+        super().__init__(port)
 
     def _handle(self, m: dict) -> None:
         kind, props = m.get("type"), m.get("props", {})
@@ -79,10 +52,6 @@ class Tab:
                 return
             self.changed.notify_all()
 
-    def wait_for(self, predicate, timeout: float) -> bool:
-        with self.changed:
-            return self.changed.wait_for(predicate, timeout)
-
     def change(self, label: str, value: float, expect: str) -> float:
         """Set a control; seconds until the status shows a finished fit containing ``expect``."""
         t0 = time.perf_counter()
@@ -90,9 +59,6 @@ class Tab:
         if not self.wait_for(lambda: expect in self.status and "refitting" not in self.status, TIMEOUT_S):
             raise TimeoutError(f"no fit showing {expect!r} within {TIMEOUT_S:.0f} s (status: {self.status!r})")
         return time.perf_counter() - t0
-
-    def close(self) -> None:
-        self.ws.close()
 
 
 def main() -> int:
@@ -141,12 +107,7 @@ def main() -> int:
     finally:
         if tab is not None:
             tab.close()
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(5)
+        stop_server(server)
 
     warm = lat[1:] or lat
     print("## Live budget: control change → new fit on screen (N = 20, L = 50, sample beat, one tab)\n")
