@@ -263,8 +263,22 @@ class _RFT:
         return up @ jp, up @ jw
 
 
+class _DragEffect(Effect):
+    """Resistive-force drag with coefficients (xi_t, xi_n); subclasses set ``self._rft``."""
+
+    coefficients = ("xi_t", "xi_n")
+    bounds = {"xi_t": (0.0, np.inf), "xi_n": (0.0, np.inf)}
+    _rft: _RFT
+
+    def features(self, t, phi, dphi):
+        return self._rft.features(phi, dphi)
+
+    def jacobians(self, coef, phi, dphi):
+        return self._rft.jacobians(coef[0], coef[1], phi, dphi)
+
+
 @register_effect
-class FluidDrag(Effect):
+class FluidDrag(_DragEffect):
     name = "fluid_drag"
     explanation = (
         "**Fluid drag on the rods' absolute motion** (resistive-force theory, Gray & Hancock). "
@@ -275,21 +289,12 @@ class FluidDrag(Effect):
         "hardest on the fast-moving tip. Missing drag shows up as extra force on the outer "
         "rods during the fast effective stroke."
     )
-    coefficients = ("xi_t", "xi_n")
-    bounds = {"xi_t": (0.0, np.inf), "xi_n": (0.0, np.inf)}
-
     def __init__(self):
         self._rft = _RFT(2)
 
-    def features(self, t, phi, dphi):
-        return self._rft.features(phi, dphi)
-
-    def jacobians(self, coef, phi, dphi):
-        return self._rft.jacobians(coef[0], coef[1], phi, dphi)
-
 
 @register_effect
-class WallDrag(Effect):
+class WallDrag(_DragEffect):
     name = "wall_drag"
     explanation = (
         "**Drag that grows near the cell surface** (Katz, Blake & Paveri-Fontana 1975). "
@@ -299,9 +304,6 @@ class WallDrag(Effect):
         "more. Missing wall drag shows up as extra force during the recovery stroke, when "
         "the cilium sweeps low over the surface."
     )
-    coefficients = ("xi_t", "xi_n")
-    bounds = {"xi_t": (0.0, np.inf), "xi_n": (0.0, np.inf)}
-
     def __init__(self, radius: float = 0.0125, h_min: float = 2.0):
         """``radius`` as a fraction of the cilium length; heights below h_min·a are clamped."""
         self.radius, self.h_min = float(radius), float(h_min)
@@ -317,12 +319,6 @@ class WallDrag(Effect):
         h = np.maximum(y, self.h_min * a)
         d = -np.log(2.0 * n / a) / (np.log(2.0 * h / a) ** 2 * h)
         return np.where(y > self.h_min * a, d, 0.0)
-
-    def features(self, t, phi, dphi):
-        return self._rft.features(phi, dphi)
-
-    def jacobians(self, coef, phi, dphi):
-        return self._rft.jacobians(coef[0], coef[1], phi, dphi)
 
 
 # ---------------------------------------------------------------- hinge-local effects
