@@ -17,6 +17,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .errors import CiliaInputError
+from .trace import make_trace
 
 PeriodMethod = Literal["autocorrelation", "span", "given"]
 
@@ -70,22 +71,11 @@ class FoldReport:
 
 
 def _as_arrays(time, phi) -> tuple[np.ndarray, np.ndarray]:
-    t = np.asarray(time, dtype=float)
-    x = np.asarray(phi, dtype=float)
-    if x.ndim == 1:
-        x = x[:, None]
-    if t.ndim != 1 or x.ndim != 2 or x.shape[0] != t.shape[0]:
-        raise CiliaInputError(
-            f"time has shape {t.shape} but angles have shape {x.shape}; "
-            "expected (frames,) and (frames, rods)"
-        )
-    if len(t) < 3:
-        raise CiliaInputError(f"only {len(t)} frame(s); a period needs at least 3 frames")
-    if not (np.isfinite(t).all() and np.isfinite(x).all()):
-        raise CiliaInputError("time or angles contain NaN or infinite values")
-    if (np.diff(t) <= 0).any():
-        raise CiliaInputError("time must be strictly increasing")
-    return t, x
+    """The trace checks of :func:`make_trace`, plus the 3 frames a period needs."""
+    trace = make_trace(time, phi)
+    if trace.n_frames < 3:
+        raise CiliaInputError(f"only {trace.n_frames} frame(s); a period needs at least 3 frames")
+    return trace.time, trace.phi
 
 
 def _n_harmonics(frames_per_beat: float, n_frames: int) -> int:
