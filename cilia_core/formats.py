@@ -51,18 +51,16 @@ from typing import Literal
 
 import numpy as np
 
+from .chain import resample_chain
 from .errors import CiliaInputError, CiliaWarning
 from .period import FoldReport, PeriodEstimate, estimate_period, fold_beats
 from .polyline import (
     LENGTH_TOLERANCE,
-    chain_positions,
     clean_polyline,
     estimate_wall_angle,
     polyline_length,
     polylines_to_rods,
-    resample_polyline,
     rotation_to_wall,
-    segment_angles,
     unwrap_angles,
 )
 from .trace import Trace, angle_table_from_frame, make_trace
@@ -686,10 +684,7 @@ def _angle_trace(
     n_file = base.n_rods
     phi = base.phi
     if n_rods is not None and n_rods != n_file:
-        pos = chain_positions(phi)
-        phi = np.array(
-            [segment_angles(resample_polyline(p, n_rods, policy="scale")) for p in pos]
-        )
+        phi = resample_chain(phi, n_rods)
     phi = unwrap_angles(phi)
     n = phi.shape[1]
     meta = {

@@ -17,22 +17,15 @@ from typing import Literal
 
 import numpy as np
 
+from .chain import joint_positions
+
 LengthPolicy = Literal["scale", "truncate"]
 
 #: Frames whose traced length differs from the median by more than this get a warning.
 LENGTH_TOLERANCE = 0.10
 
 
-def chain_positions(phi: np.ndarray) -> np.ndarray:
-    """Joint positions (..., N+1, 2) of unit rods with absolute angles ``phi`` (..., N).
-
-    Same convention as :func:`cilia_core.chain.joint_positions`; kept here so the
-    readers do not depend on the numerical core.
-    """
-    phi = np.asarray(phi, dtype=float)
-    xy = np.stack([np.sin(phi), np.cos(phi)], axis=-1)
-    zero = np.zeros((*phi.shape[:-1], 1, 2))
-    return np.concatenate([zero, np.cumsum(xy, axis=-2)], axis=-2)
+chain_positions = joint_positions  # joint positions (..., N+1, 2) of unit rods; one convention
 
 
 def clean_polyline(xy: np.ndarray) -> np.ndarray:
