@@ -78,8 +78,8 @@ def weak_interval_stats(
     n_intervals: int,
     damping: float,
     *,
-    n_test: int = 4,
-    power: int = 3,
+    n_test: int = 6,
+    power: int = 1,
 ) -> IntervalStats:
     """Per-interval least squares of the equations of motion in weak form.
 
@@ -88,6 +88,10 @@ def weak_interval_stats(
     parts, Q = d(Aφ̇)/dt + φ̇∘(Bφ̇) and bψ̇ need only φ and φ̇, never φ̈, so the fit
     does not rest on the spline's second derivative. That derivative is what noise and
     the unresolved transients at control switches corrupt most.
+    ``power`` = 1 keeps weight near the interval ends, where ψ moves fastest after a
+    switch and so carries most of the information on c. On the noisy base-model truth
+    (0.3°) power 1 with 6 windows halves the error of c against power 3 with 4 windows,
+    and lowers K on the sample beat at L = 50.
     ``phi`` and ``dphi`` are (L·m, N) on a uniform midpoint grid, interval by interval.
     """
     from numpy.polynomial import legendre

@@ -65,14 +65,14 @@ def two_position_control(
     n_rods: int,
     n_intervals: int = 10,
     *,
-    position_1: tuple[float, float] = (0.8, 0.4),
-    position_2: tuple[float, float] = (-0.9, -0.4),
-    effective: float = 0.5,
+    position_1: tuple[float, float] = (0.8, 1.0),
+    position_2: tuple[float, float] = (-0.9, -1.0),
+    effective: float = 0.3,
     start: float = 0.1,
     lag: float = 0.1,
-    c_low: float = 3.0e4,
-    c_high: float = 6.0e4,
-    relaxed: float = 0.4,
+    c_low: float = 2.0e4,
+    c_high: float = 4.0e4,
+    relaxed: float = 0.2,
 ) -> Control:
     """The paper's two-equilibrium hypothesis: each hinge flips between two equilibria.
 
@@ -81,6 +81,11 @@ def two_position_control(
     stiffness drops to ``c_low`` when it leaves I (where ψ_i peaks), and rises to
     ``c_high`` a fraction ``relaxed`` of the cycle later. Controls change only at a few
     boundaries, so most intervals are far from any switch.
+
+    The defaults (a short effective stroke, large hinge swings, stiffness that relaxes
+    slowly against b = 5000) keep every rod moving in most intervals, so that c is
+    determined by the data there: where ψ has settled on ψ⁰, no method can tell c.
+    ``scripts/noise_limit.py`` measures that limit (the Cramér–Rao bound).
     """
     lsz = n_intervals
     c = np.empty((lsz, n_rods))

@@ -40,14 +40,13 @@ def test_strong_form_is_worse_on_the_same_truth(truth_beat):
 
 
 def test_noisy_truth(noisy_truth_beat, truth_beat):
-    """0.3° noise: K_mean ≤ 1e-3. Parameters: measured, see README (c misses 15% in places)."""
+    """Issue 2: 0.3° noise: K_mean ≤ 1e-3, c and ψ⁰ within 15% in every interval away from switches."""
     res = fit(noisy_truth_beat.trace, n_intervals=10)
     assert res.K_mean <= 1e-3
     ok = _away_from_switches(truth_beat.control)
     c_err = np.abs(res.c / truth_beat.control.c - 1)[ok]
     p_err = np.abs(res.psi0 - truth_beat.control.psi0)[ok] / np.abs(truth_beat.control.psi0)[ok]
-    assert np.median(p_err) < 0.15
-    assert np.median(c_err) < 0.25
+    assert c_err.max() < 0.15 and p_err.max() < 0.15
 
 
 def test_sample_beat_fits_and_K_falls_with_L():
