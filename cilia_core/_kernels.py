@@ -1,10 +1,11 @@
 """Compiled kernels for the forward problem of the base model (numba, when importable).
 
 The profile of a fit is dominated by the verification's integrator: a few thousand
-Rodas3 steps, each a handful of 20×20 operations, where Python's per-call overhead is
-most of the cost. These kernels run the same method (see ``forward.rodas3``) with the
-same step control in compiled code. ``forward.simulate`` falls back to the Python
-implementation when numba is missing or the model has extra effects.
+steps, each a handful of 20×20 operations, where Python's per-call overhead is most of
+the cost. ``bdf3_base`` (the default) is scipy's variable-order BDF capped at order 3,
+the paper's method; ``rodas3_base`` is ``forward.rodas3`` with the same step control.
+``forward.simulate`` falls back to Python or scipy when numba is missing or the model
+has extra effects.
 """
 
 from __future__ import annotations
@@ -287,6 +288,369 @@ def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping):
     return y, out[:k_out], np.array([nfev, njev, nsteps, nrej, 0])
 
 
+# ---------------------------------------------------------------- BDF of order ≤ 3
+# A port of scipy.integrate._ivp.bdf (Shampine & Reichelt's quasi-constant step NDF/BDF
+# with the difference array D) capped at order 3, the paper's method. Every array a step
+# touches is preallocated; the Jacobian is the force derivatives (A, D) of _force_jac and
+# the iteration matrix (I − cJ) is factored as the N×N s²A − sD_φ̇ − D_φ with s = 1/c.
+BDF_MAX_ORDER = 3
+BDF_NEWTON_MAXITER = 4
+BDF_MIN_FACTOR = 0.2
+BDF_MAX_FACTOR = 10.0
+# Not in scipy: give up (flag −2) once 500 steps have covered so little of the interval
+# that it would take more than 20 000 -- a lightly damped, very stiff oscillation (an
+# identified stiffness of ~1e15, say), where BDF3, not A-stable, creeps at h ~ 1/ω while an
+# L-stable method steps over it; forward.simulate then hands the interval to Rodas3.
+BDF_BUDGET_MIN_STEPS = 500
+BDF_BUDGET_STEPS = 20_000
+NDF_KAPPA = np.array([0.0, -0.1850, -1.0 / 9.0, -0.0823])  # scipy's NDF coefficients, orders 0..3
+BDF_KAPPA = np.zeros(4)  # pure BDF
+
+
+@njit(cache=True)
+def _rms_scaled(x, scale, factor):
+    """RMS of factor·x/scale."""
+    s = 0.0
+    for i in range(x.size):
+        v = factor * x[i] / scale[i]
+        s += v * v
+    return np.sqrt(s / x.size)
+
+
+@njit(cache=True)
+def _lu_inplace(lu, piv):
+    """LU with partial pivoting of ``lu`` in place (as ``_lu``); ``piv`` receives the order."""
+    n = lu.shape[0]
+    for i in range(n):
+        piv[i] = i
+    for k in range(n):
+        p = k
+        big = abs(lu[k, k])
+        for i in range(k + 1, n):
+            if abs(lu[i, k]) > big:
+                big = abs(lu[i, k])
+                p = i
+        if p != k:
+            for j in range(n):
+                tmp = lu[k, j]
+                lu[k, j] = lu[p, j]
+                lu[p, j] = tmp
+            tmp2 = piv[k]
+            piv[k] = piv[p]
+            piv[p] = tmp2
+        for i in range(k + 1, n):
+            lu[i, k] /= lu[k, k]
+            f = lu[i, k]
+            for j in range(k + 1, n):
+                lu[i, j] -= f * lu[k, j]
+
+
+@njit(cache=True)
+def _stage_matrix_into(a, d, s, out):
+    n = a.shape[0]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = s * s * a[i, j] - s * d[i, n + j] - d[i, j]
+
+
+@njit(cache=True)
+def _stage_solve_into(lu, piv, a, d, s, r, out, work):
+    """``_stage_solve`` without allocations: out = K with (sI − J)K = r."""
+    n = a.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += a[i, j] * (r[n + j] + s * r[j]) - d[i, n + j] * r[j]
+        work[i] = acc
+    for i in range(n):
+        out[i] = work[piv[i]]
+    for i in range(n):
+        v = out[i]
+        for k in range(i):
+            v -= lu[i, k] * out[k]
+        out[i] = v
+    for i in range(n - 1, -1, -1):
+        v = out[i]
+        for k in range(i + 1, n):
+            v -= lu[i, k] * out[k]
+        out[i] = v / lu[i, i]
+    for i in range(n):
+        out[n + i] = s * out[i] - r[i]
+
+
+@njit(cache=True)
+def _compute_r(order, factor, out):
+    """scipy's compute_R into out[:order+1, :order+1]."""
+    for j in range(order + 1):
+        out[0, j] = 1.0
+    for i in range(1, order + 1):
+        out[i, 0] = 0.0
+        for j in range(1, order + 1):
+            out[i, j] = out[i - 1, j] * (i - 1 - factor * j) / i
+
+
+@njit(cache=True)
+def _change_d(dd, order, factor, rm, um, tmp):
+    """scipy's change_D: D[:order+1] ← (R(factor) U)ᵀ D[:order+1], in place."""
+    _compute_r(order, factor, rm)
+    _compute_r(order, 1.0, um)
+    size = dd.shape[1]
+    for i in range(order + 1):
+        for q in range(size):
+            tmp[i, q] = 0.0
+    for i in range(order + 1):
+        for k in range(order + 1):
+            ru = 0.0
+            for j in range(order + 1):
+                ru += rm[k, j] * um[j, i]
+            if ru != 0.0:
+                for q in range(size):
+                    tmp[i, q] += ru * dd[k, q]
+    for i in range(order + 1):
+        for q in range(size):
+            dd[i, q] = tmp[i, q]
+
+
+@njit(cache=True)
+def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa):
+    """Variable-order (≤ 3) BDF/NDF on one interval of constant control, as scipy's BDF.
+
+    ``kappa`` (orders 0..3): zeros give the BDF, ``NDF_KAPPA`` scipy's NDF. Returns
+    (y_end, values at the t_eval in (t0, t1], stats [nfev, njev, nsteps, nlu, flag]);
+    flag −1 is a step-size underflow, −2 the step budget (``BDF_BUDGET_STEPS``). A
+    Jacobian re-evaluated after a failed Newton iteration needs the acceleration there:
+    that right-hand side is counted in njev, as scipy counts an analytic Jacobian that
+    evaluates it internally.
+    """
+    n = c.size
+    size = y0.size
+    span = t1 - t0
+    max_order = BDF_MAX_ORDER
+    newton_maxiter = BDF_NEWTON_MAXITER
+    # method coefficients (orders 0..3)
+    gamma = np.zeros(max_order + 1)
+    for k in range(1, max_order + 1):
+        gamma[k] = gamma[k - 1] + 1.0 / k
+    alpha = np.empty(max_order + 1)
+    error_const = np.empty(max_order + 1)
+    for k in range(max_order + 1):
+        alpha[k] = (1.0 - kappa[k]) * gamma[k]
+        error_const[k] = kappa[k] * gamma[k] + 1.0 / (k + 1)
+    newton_tol = max(10.0 * np.finfo(np.float64).eps / rtol, min(0.03, rtol**0.5))
+    # work arrays
+    dd = np.zeros((max_order + 3, size))
+    rm = np.empty((max_order + 1, max_order + 1))
+    um = np.empty((max_order + 1, max_order + 1))
+    tmp = np.empty((max_order + 1, size))
+    y = y0.copy()
+    y_predict = np.empty(size)
+    y_new = np.empty(size)
+    psi = np.empty(size)
+    dsum = np.empty(size)
+    dy = np.empty(size)
+    r = np.empty(size)
+    scale = np.empty(size)
+    work = np.empty(n)
+    lu = np.empty((n, n))
+    piv = np.empty(n, np.int64)
+    out = np.empty((t_eval.size, size))
+    pw = np.empty(max_order + 1)
+    k_out = 0
+    nfev, njev, nsteps, nlu = 0, 0, 0, 0
+
+    f = _rhs(y, m, adiag, c, psi0, damping)
+    nfev += 1
+    # select_initial_step (order 1)
+    for i in range(size):
+        scale[i] = atol + abs(y[i]) * rtol
+    d0 = _rms_scaled(y, scale, 1.0)
+    d1 = _rms_scaled(f, scale, 1.0)
+    if d0 < 1e-5 or d1 < 1e-5:
+        h0 = 1e-6
+    else:
+        h0 = 0.01 * d0 / d1
+    h0 = min(h0, span)
+    for i in range(size):
+        y_new[i] = y[i] + h0 * f[i]
+    f1 = _rhs(y_new, m, adiag, c, psi0, damping)
+    nfev += 1
+    for i in range(size):
+        dy[i] = f1[i] - f[i]
+    d2 = _rms_scaled(dy, scale, 1.0) / h0
+    if d1 <= 1e-15 and d2 <= 1e-15:
+        h1 = max(1e-6, h0 * 1e-3)
+    else:
+        h1 = (0.01 / max(d1, d2)) ** 0.5
+    h_abs = min(100.0 * h0, h1, span)
+
+    am, dm = _force_jac(y, f[n:], m, adiag, c, psi0, damping)
+    njev += 1
+    for i in range(size):
+        dd[0, i] = y[i]
+        dd[1, i] = f[i] * h_abs
+    order = 1
+    n_equal_steps = 0
+    lu_valid = False
+    lu_s = 0.0
+    t = t0
+    while t < t1:
+        min_step = 10.0 * abs(np.nextafter(t, np.inf) - t)
+        if h_abs < min_step:
+            _change_d(dd, order, min_step / h_abs, rm, um, tmp)
+            h_abs = min_step
+            n_equal_steps = 0
+        current_jac = False
+        accepted = False
+        n_iter = 0
+        t_new = t
+        while not accepted:
+            if not h_abs >= min_step:  # (a NaN step too)
+                return y, out[:k_out], np.array([nfev, njev, nsteps, nlu, -1])
+            t_new = t + h_abs
+            if t_new > t1:
+                t_new = t1
+                _change_d(dd, order, abs(t_new - t) / h_abs, rm, um, tmp)
+                n_equal_steps = 0
+                lu_valid = False
+            h = t_new - t
+            h_abs = abs(h)
+            for i in range(size):
+                acc = 0.0
+                for k in range(order + 1):
+                    acc += dd[k, i]
+                y_predict[i] = acc
+                scale[i] = atol + rtol * abs(acc)
+                acc = 0.0
+                for k in range(1, order + 1):
+                    acc += dd[k, i] * gamma[k]
+                psi[i] = acc / alpha[order]
+            converged = False
+            cc = h / alpha[order]
+            s = 1.0 / cc
+            while not converged:
+                if not lu_valid:
+                    _stage_matrix_into(am, dm, s, lu)
+                    _lu_inplace(lu, piv)
+                    nlu += 1
+                    lu_valid = True
+                    lu_s = s
+                # solve_bdf_system: modified Newton on y = y_predict + d
+                for i in range(size):
+                    y_new[i] = y_predict[i]
+                    dsum[i] = 0.0
+                dy_norm_old = -1.0
+                for k in range(newton_maxiter):
+                    n_iter = k + 1
+                    fk = _rhs(y_new, m, adiag, c, psi0, damping)
+                    nfev += 1
+                    finite = True
+                    for i in range(size):
+                        if not np.isfinite(fk[i]):
+                            finite = False
+                            break
+                    if not finite:
+                        break
+                    # (I − c'J) dy = c f − ψ − d  ⇔  (s'I − J) dy = s'(c f − ψ − d), where
+                    # c' = 1/s' is the c the LU was made with (scipy keeps it after an
+                    # error-test rejection, so c' ≠ c there)
+                    for i in range(size):
+                        r[i] = lu_s * (cc * fk[i] - psi[i] - dsum[i])
+                    _stage_solve_into(lu, piv, am, dm, lu_s, r, dy, work)
+                    dy_norm = _rms_scaled(dy, scale, 1.0)
+                    if dy_norm_old >= 0.0:
+                        rate = dy_norm / dy_norm_old
+                        if rate >= 1.0 or (
+                            rate ** (newton_maxiter - k) / (1.0 - rate) * dy_norm > newton_tol
+                        ):
+                            break
+                    else:
+                        rate = -1.0
+                    for i in range(size):
+                        y_new[i] += dy[i]
+                        dsum[i] += dy[i]
+                    if dy_norm == 0.0 or (rate >= 0.0 and rate / (1.0 - rate) * dy_norm < newton_tol):
+                        converged = True
+                        break
+                    dy_norm_old = dy_norm
+                if not converged:
+                    if current_jac:
+                        break
+                    fp = _rhs(y_predict, m, adiag, c, psi0, damping)
+                    am, dm = _force_jac(y_predict, fp[n:], m, adiag, c, psi0, damping)
+                    njev += 1
+                    lu_valid = False
+                    current_jac = True
+            if not converged:
+                h_abs *= 0.5
+                _change_d(dd, order, 0.5, rm, um, tmp)
+                n_equal_steps = 0
+                lu_valid = False
+                continue
+            safety = 0.9 * (2 * newton_maxiter + 1) / (2 * newton_maxiter + n_iter)
+            for i in range(size):
+                scale[i] = atol + rtol * abs(y_new[i])
+            error_norm = _rms_scaled(dsum, scale, error_const[order])
+            if error_norm > 1.0:
+                factor = max(BDF_MIN_FACTOR, safety * error_norm ** (-1.0 / (order + 1)))
+                h_abs *= factor
+                _change_d(dd, order, factor, rm, um, tmp)
+                n_equal_steps = 0
+                # the Newton iteration converged: keep the LU (h changed, so it is stale)
+            else:
+                accepted = True
+        n_equal_steps += 1
+        nsteps += 1
+        if nsteps >= BDF_BUDGET_MIN_STEPS and nsteps * span > BDF_BUDGET_STEPS * (t_new - t0):
+            return y, out[:k_out], np.array([nfev, njev, nsteps, nlu, -2])
+        t = t_new
+        for i in range(size):
+            y[i] = y_new[i]
+        # differences: D[order+2] = d − D[order+1], D[order+1] = d, D[i] += D[i+1] downwards
+        for i in range(size):
+            dd[order + 2, i] = dsum[i] - dd[order + 1, i]
+            dd[order + 1, i] = dsum[i]
+        for k in range(order, -1, -1):
+            for i in range(size):
+                dd[k, i] += dd[k + 1, i]
+        if n_equal_steps >= order + 1:
+            if order > 1:
+                error_m_norm = _rms_scaled(dd[order], scale, error_const[order - 1])
+            else:
+                error_m_norm = np.inf
+            if order < max_order:
+                error_p_norm = _rms_scaled(dd[order + 2], scale, error_const[order + 1])
+            else:
+                error_p_norm = np.inf
+            best = -1.0
+            delta_order = 0
+            for j in range(3):
+                en = error_m_norm if j == 0 else (error_norm if j == 1 else error_p_norm)
+                fac = np.inf if en == 0.0 else en ** (-1.0 / (order + j))
+                if fac > best:
+                    best = fac
+                    delta_order = j - 1
+            order += delta_order
+            factor = min(BDF_MAX_FACTOR, safety * best)
+            h_abs *= factor
+            _change_d(dd, order, factor, rm, um, tmp)
+            n_equal_steps = 0
+            lu_valid = False
+        # dense output (BdfDenseOutput on (t_old, t] from the updated D, h and order)
+        while k_out < t_eval.size and (t_eval[k_out] <= t or t >= t1):
+            te = t_eval[k_out]
+            p = 1.0
+            for j in range(order):
+                p *= (te - (t - h_abs * j)) / (h_abs * (1 + j))
+                pw[j] = p
+            for i in range(size):
+                acc = dd[0, i]
+                for j in range(order):
+                    acc += dd[j + 1, i] * pw[j]
+                out[k_out, i] = acc
+            k_out += 1
+    return y, out[:k_out], np.array([nfev, njev, nsteps, nlu, 0])
+
+
 @njit(cache=True)
 def _deriv(cval, s2, s1, tn, ts, ta, tb, k):
     d = 2.0 * s2 * cval + 2.0 * s1
@@ -377,4 +741,6 @@ def warm_up() -> None:
     adiag = np.array([4.0 / 3.0, 1.0 / 3.0])
     y = np.zeros(2 * n)
     rodas3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0)
+    bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
+              BDF_KAPPA)
     pava_bounded(np.ones(3), np.ones(3), np.ones(3), np.zeros(3), np.ones(3), -1.0, 1.0, np.inf)

@@ -2,7 +2,9 @@
 
 The right-hand side jumps at interval boundaries, so the integration restarts at each
 one. The system is stiff (b = 5000 against inertia of order N), so it uses an implicit
-method (Radau IIA, order 5, or BDF) with the analytic Jacobian below.
+method with the analytic Jacobian below: by default "BDF3", the paper's variable-order
+BDF of order ≤ 3 (a compiled port of scipy's BDF, ``_kernels.bdf3_base``); "Rodas3" (a
+Rosenbrock method) and scipy's Radau, BDF and LSODA remain available.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.linalg.lapack import dgetrf, dgetrs, dposv
 
-from ._kernels import HAVE_NUMBA, rodas3_base
+from ._kernels import BDF_KAPPA, HAVE_NUMBA, bdf3_base, rodas3_base
 from .chain import forces_from_relative, inertia_matrices, lever, relative_matrix, to_relative
 from .errors import CiliaInputError
 
@@ -236,17 +238,29 @@ def simulate(
     t_span: tuple[float, float] = (0.0, 1.0),
     t_eval: np.ndarray | None = None,
     extras: Sequence[ExtraForce] = (),
-    method: Literal["Rodas3", "Radau", "BDF", "LSODA"] = "Rodas3",
+    method: Literal["BDF3", "Rodas3", "Radau", "BDF", "LSODA"] = "BDF3",
     rtol: float = 1e-5,
     atol: float = 1e-7,
     aux0: np.ndarray | None = None,
     use_kernel: bool = True,
+    kappa: np.ndarray | None = None,
 ) -> ForwardResult:
     """Integrate eq. 2 from (φ0, φ̇0) over t_span (phases; periodic control), by interval.
 
     A control with a method ``at(t) -> (c, ψ⁰)`` (the smooth law) is time-dependent and
     has no jumps; Rodas3 here freezes t within a step, so such controls use Radau/BDF.
     Extras with auxiliary states start from ``aux0`` (zeros by default).
+
+    "BDF3" (the default) is the compiled kernel ``_kernels.bdf3_base``, for the base model
+    only; ``use_kernel=False`` runs the same kernel's driver as plain Python (numba's
+    ``py_func``). With extras or auxiliary states "BDF3" keeps the behaviour it had
+    before it existed, the Python Rodas3 (and Radau for a smooth control); without numba
+    it is scipy's solve_ivp "BDF" (NDF of order ≤ 5), since the kernel's loops in plain
+    Python are slow. ``kappa`` (4 values, orders 0..3) selects the kernel's formula: None
+    or zeros give the pure BDF (the paper's), ``_kernels.NDF_KAPPA`` scipy's NDF. An
+    interval where BDF3 would need more than ``_kernels.BDF_BUDGET_STEPS`` steps (a stiff,
+    lightly damped oscillation, which BDF3, not A-stable, resolves at h ~ 1/ω) is redone
+    by the L-stable Rodas3, and ``message`` says how many were.
     """
     n = control.c.shape[1]
     phi0 = np.asarray(phi0, dtype=float)
@@ -261,8 +275,22 @@ def simulate(
     t_eval = np.asarray(t_eval, dtype=float)
     dyn = ChainDynamics(n, damping, extras)
     dyn.control_fn = getattr(control, "at", None)
+    base_model = not dyn.extras and not dyn.n_aux and dyn.control_fn is None
+    bdf3 = None  # the BDF3 kernel to run
+    if method == "BDF3":
+        if not base_model:
+            method = "Rodas3"  # as before BDF3: Rodas3 in Python, or Radau for a smooth control
+        elif HAVE_NUMBA:
+            bdf3 = bdf3_base if use_kernel else bdf3_base.py_func
+        elif not use_kernel:
+            bdf3 = bdf3_base  # numba missing: the kernel is plain Python already
+        else:
+            method = "BDF"  # no numba: scipy's vectorised BDF, not the kernel's Python loops
     if dyn.control_fn is not None and method == "Rodas3":
         method = "Radau"
+    kappa = BDF_KAPPA if kappa is None else np.asarray(kappa, dtype=float)
+    if kappa.shape != (4,):
+        raise CiliaInputError(f"kappa must have 4 values (orders 0..3), got {kappa.shape}")
     lsteps = 1 if dyn.control_fn is not None else control.n_intervals
     # interval boundaries inside the span
     k0, k1 = int(np.floor(t0 * lsteps + 1e-12)), int(np.ceil(t1 * lsteps - 1e-12))
@@ -274,9 +302,9 @@ def simulate(
     y = np.concatenate([phi0, dphi0, aux0])
     out = np.full((t_eval.size, 2 * n + dyn.n_aux), np.nan)
     # the base model's Rodas3 runs compiled; extras and smooth controls use the Python path
-    compiled = (method == "Rodas3" and use_kernel and HAVE_NUMBA and not dyn.extras
+    compiled = (method in ("Rodas3", "BDF3") and use_kernel and HAVE_NUMBA and not dyn.extras
                 and not dyn.n_aux and dyn.control_fn is None)
-    nfev = njev = nlu = steps = 0
+    nfev = njev = nlu = steps = handed_over = 0
     ok, msg = True, ""
     for k in range(len(edges) - 1):
         a, b = edges[k], edges[k + 1]
@@ -287,7 +315,28 @@ def simulate(
             dyn.set_control(control.c[idx], control.psi0[idx])
         last = k == len(edges) - 2
         sel = (t_eval >= a) & ((t_eval < b) if not last else (t_eval <= b))
-        if method == "Rodas3":
+        if bdf3 is not None:
+            at_start = sel & (t_eval <= a)
+            out[at_start] = y
+            inner = sel & ~at_start
+            y_end, vals, arr = bdf3(
+                y, a, b, t_eval[inner], rtol, atol, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
+                kappa,
+            )
+            nfev += int(arr[0])
+            njev += int(arr[1])
+            steps += int(arr[2])
+            nlu += int(arr[3])
+            if arr[4] == -1:
+                ok, msg = False, f"interval {idx + 1}: step size underflow"
+                break
+            if arr[4] == 0:
+                out[inner] = vals
+                y = y_end
+                continue
+            # -2: over the step budget (a stiff, lightly damped oscillation): Rodas3 redoes it
+            handed_over += 1
+        if method == "Rodas3" or bdf3 is not None:
             at_start = sel & (t_eval <= a)
             out[at_start] = y
             inner = sel & ~at_start
@@ -330,6 +379,9 @@ def simulate(
         if sel.any():
             out[sel] = sol.sol(t_eval[sel]).T
         y = sol.y[:, -1]
+    if ok and handed_over:
+        msg = (f"BDF3 handed {handed_over} of {len(edges) - 1} intervals to Rodas3 (over its step "
+               "budget: a stiff, lightly damped oscillation)")
     return ForwardResult(
         t=t_eval,
         phi=out[:, :n],

@@ -232,7 +232,7 @@ def fit(
             fw = simulate(
                 Control(ident.c, ident.psi0) if law is None else law.control, damping=damping,
                 phi0=phi0, dphi0=dphi0, t_eval=t, rtol=rtol, atol=atol,
-                extras=() if law is None else law.extras,
+                extras=() if law is None else law.extras, method="BDF3",
             )
         except (np.linalg.LinAlgError, FloatingPointError, RuntimeError, ValueError) as exc:
             # an identified model can be unphysical (e.g. infinite stiffness): report, go on
@@ -241,7 +241,8 @@ def fit(
         phi_sim = fw.phi
         k = np.mean((phi_sim - phi) ** 2, axis=0) if fw.success else np.full(n_rods, np.inf)
         solver_stats = {
-            "method": "Radau" if control == "smooth" else "Rodas3", "rtol": rtol, "atol": atol, "n_steps": fw.n_steps,
+            "method": "Radau" if control == "smooth" else ("BDF3" if law is None else "Rodas3"),
+            "rtol": rtol, "atol": atol, "n_steps": fw.n_steps,
             "nfev": fw.nfev, "njev": fw.njev, "success": fw.success, "message": fw.message,
         }
     else:

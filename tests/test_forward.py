@@ -1,4 +1,4 @@
-"""Forward problem: analytic Jacobian, Rodas3 against a tight-tolerance reference."""
+"""Forward problem: analytic Jacobian; BDF3 (the default) and Rodas3 against references."""
 
 from __future__ import annotations
 
@@ -47,10 +47,12 @@ def test_simulate_matches_tight_reference():
     phi0 = np.cumsum(ctl.psi0[0])
     ref = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, method="Radau",
                    rtol=1e-11, atol=1e-13)
-    fast = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, rtol=1e-4, atol=1e-6)
+    fast = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, rtol=1e-4, atol=1e-6,
+                    method="Rodas3")
     assert fast.success and ref.success
     assert np.abs(fast.phi - ref.phi).max() < 1e-4
-    tight = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, rtol=1e-7, atol=1e-9)
+    tight = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, rtol=1e-7, atol=1e-9,
+                     method="Rodas3")
     assert np.abs(tight.phi - ref.phi).max() < 1e-6
 
 
@@ -81,8 +83,144 @@ def test_compiled_kernel_matches_python_path():
     n, n_int = 6, 8
     ctl = travelling_bend_control(n, n_int, c_min=3e4)
     t = np.linspace(0, 1, 57)
-    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t, rtol=1e-5, atol=1e-7)
+    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t, rtol=1e-5, atol=1e-7,
+              method="Rodas3")
     a = simulate(ctl, **kw)
     b = simulate(ctl, use_kernel=False, **kw)
     assert a.n_steps == b.n_steps
     assert np.abs(a.phi - b.phi).max() < 1e-9
+
+
+# ---------------------------------------------------------------- BDF3, the default verification
+
+
+@pytest.fixture(scope="module")
+def bend_problem():
+    """An 8-rod, 20-interval travelling bend and its Radau reference at rtol 1e-10."""
+    n, n_int = 8, 20
+    ctl = travelling_bend_control(n, n_int, c_min=2e4)
+    t = np.linspace(0, 1, 101)
+    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t)
+    ref = simulate(ctl, method="Radau", rtol=1e-10, atol=1e-12, **kw)
+    assert ref.success
+    return ctl, kw, ref
+
+
+def test_bdf3_kernel_matches_scipy_bdf_step_for_step(monkeypatch):
+    """The kernel with scipy's NDF coefficients is scipy's BDF capped at order 3."""
+    from scipy.integrate import solve_ivp
+    from scipy.integrate._ivp import bdf
+
+    from cilia_core._kernels import NDF_KAPPA, bdf3_base
+
+    monkeypatch.setattr(bdf, "MAX_ORDER", 3)
+
+    class BDFOrder3(bdf.BDF):
+        # scipy's __init__ sizes its coefficient arrays from MAX_ORDER against a fixed
+        # 6-entry kappa, so it must see 5 there; the steps then read MAX_ORDER = 3
+        def __init__(self, *args, **kwargs):
+            bdf.MAX_ORDER = 5
+            try:
+                super().__init__(*args, **kwargs)
+            finally:
+                bdf.MAX_ORDER = 3
+
+    n, n_int = 10, 10
+    ctl = travelling_bend_control(n, n_int, c_min=2e4)
+    dyn = ChainDynamics(n, 5000.0)
+    y = np.concatenate([np.cumsum(ctl.psi0[0]), np.zeros(n)])
+    total_steps = 0
+    for k in range(4):
+        dyn.set_control(ctl.c[k], ctl.psi0[k])
+        a, b = k / n_int, (k + 1) / n_int
+        te = np.linspace(a, b, 9)[1:]
+        sol = solve_ivp(dyn.rhs, (a, b), y, method=BDFOrder3, jac=dyn.jac, rtol=1e-4, atol=1e-6,
+                        dense_output=True)
+        y_end, vals, st = bdf3_base(y, a, b, te, 1e-4, 1e-6, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
+                                    NDF_KAPPA)
+        assert sol.success and st[4] == 0
+        assert st[2] == sol.t.size - 1  # steps
+        assert (st[0], st[1], st[3]) == (sol.nfev, sol.njev, sol.nlu)
+        assert np.abs(y_end - sol.y[:, -1]).max() < 1e-10
+        assert np.abs(vals - sol.sol(te).T).max() < 1e-10
+        total_steps += st[2]
+        y = y_end
+    assert total_steps > 100  # the comparison covered real step-size and order changes
+
+
+def test_bdf3_matches_tight_reference(bend_problem):
+    """Pure BDF (the default) over a whole 20-interval control against Radau at rtol 1e-10."""
+    ctl, kw, ref = bend_problem
+    res = simulate(ctl, **kw)  # default method and tolerances (rtol 1e-5, atol 1e-7)
+    assert res.success
+    assert np.abs(res.phi - ref.phi).max() < 1e-4
+    n = ref.phi.shape[1]
+    assert np.abs(res.final_state[:n] - ref.final_state[:n]).max() < 1e-4  # angles at t = 1
+    # modified Newton: about two right-hand sides per step and an LU every few steps
+    assert res.nfev < 2.5 * res.n_steps
+    assert res.nlu < 0.4 * res.n_steps
+    assert res.njev < 0.05 * res.n_steps
+    # the fit's tolerances (rtol 1e-4, atol 1e-6): the global error is 1.6e-4 rad here,
+    # against 1.8e-5 for Rodas3 -- far below the fit's misfit (K ~ 2.5e-4 rad², ~0.016 rad)
+    fit_tol = simulate(ctl, rtol=1e-4, atol=1e-6, **kw)
+    assert np.abs(fit_tol.phi - ref.phi).max() < 3e-4
+
+
+def test_bdf3_error_falls_as_a_third_order_method(bend_problem):
+    ctl, kw, ref = bend_problem
+    n = ref.phi.shape[1]
+    errs, steps = [], []
+    for tol in (1e-5, 1e-6, 1e-7, 1e-8):
+        res = simulate(ctl, rtol=tol, atol=tol * 1e-2, **kw)
+        errs.append(np.abs(res.phi - ref.phi).max())  # worst over the cycle
+        steps.append(res.n_steps)
+    assert all(np.diff(np.log(errs)) < 0)
+    # global error against steps: ~ steps^-3 for order 3 (measured 3.0); order 2 gives ~2
+    order = np.log(errs[0] / errs[-1]) / np.log(steps[-1] / steps[0])
+    assert 2.5 < order < 3.8
+    # NDF coefficients are also accepted, and take fewer steps at the same tolerance
+    from cilia_core._kernels import NDF_KAPPA
+
+    ndf = simulate(ctl, rtol=1e-6, atol=1e-8, kappa=NDF_KAPPA, **kw)
+    bdf_ = simulate(ctl, rtol=1e-6, atol=1e-8, **kw)
+    assert ndf.n_steps < bdf_.n_steps
+    assert np.abs(ndf.final_state[:n] - ref.final_state[:n]).max() < 1e-5
+
+
+def test_bdf3_compiled_kernel_matches_its_python_path():
+    from cilia_core._kernels import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba not installed: only the Python path exists")
+    n, n_int = 6, 8
+    ctl = travelling_bend_control(n, n_int, c_min=3e4)
+    t = np.linspace(0, 1, 57)
+    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t, rtol=1e-5, atol=1e-7)
+    a = simulate(ctl, **kw)
+    b = simulate(ctl, use_kernel=False, **kw)  # bdf3_base.py_func drives the step
+    assert a.success and b.success
+    assert (a.n_steps, a.nfev, a.nlu, a.njev) == (b.n_steps, b.nfev, b.nlu, b.njev)
+    assert np.abs(a.phi - b.phi).max() < 1e-12
+    assert np.abs(a.final_state - b.final_state).max() < 1e-12
+
+
+def test_bdf3_rejects_bad_kappa():
+    from cilia_core.errors import CiliaInputError
+
+    ctl = Control(c=np.ones((2, 3)), psi0=np.zeros((2, 3)))
+    with pytest.raises(CiliaInputError):
+        simulate(ctl, damping=1.0, phi0=np.zeros(3), dphi0=np.zeros(3), kappa=np.zeros(6))
+
+
+def test_bdf3_hands_a_stiff_oscillation_to_rodas3():
+    """A nearly undamped 1e11 stiffness: BDF3 (not A-stable) would creep; Rodas3 redoes it."""
+    n = 3
+    base = travelling_bend_control(n, 4, c_min=2e4)
+    ctl = Control(c=np.full_like(base.c, 1e11), psi0=base.psi0)
+    kw = dict(damping=5000.0, phi0=np.zeros(n), dphi0=np.zeros(n), t_span=(0.0, 0.002),
+              t_eval=np.linspace(0.0, 0.002, 11), rtol=1e-4, atol=1e-6)
+    bdf = simulate(ctl, **kw)
+    ros = simulate(ctl, method="Rodas3", **kw)
+    assert bdf.success and "handed 1 of 1 intervals to Rodas3" in bdf.message
+    assert np.array_equal(bdf.phi, ros.phi)
+    assert 0 < bdf.n_steps - ros.n_steps <= 1000  # what BDF3 spent before handing over
