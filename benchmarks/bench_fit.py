@@ -51,7 +51,7 @@ def main() -> None:
     print("| stage | seconds |\n|---|---|")
     for k, v in stages.items():
         print(f"| {k} | {min(v):.4f} |")
-    print(f"\nK_mean = {res.K_mean:.3e}, Rodas3 steps = {res.solver_stats['n_steps']}")
+    print(f"\nK_mean = {res.K_mean:.3e}, {res.solver_stats['method']} steps = {res.solver_stats['n_steps']}")
 
     # identification alone, and the SLSQP baseline on the same problem
     y = res.q_rel + 5000.0 * to_relative(res.dphi_smooth)
@@ -86,7 +86,8 @@ def main() -> None:
     print(f"| SLSQP on 2NL variables | {t_slsqp:.2f} | {gap:.2e} |")
     print(f"\nspeed ratio: {t_slsqp / t_ident:.0f}x")
 
-    # verification: Rodas3 + analytic Jacobian against Radau with a finite-difference Jacobian
+    # verification: BDF3 (the default) and Rodas3, analytic Jacobian, against Radau with a
+    # finite-difference Jacobian
     ctl = Control(ident.c, ident.psi0)
     phi0, dphi0 = res.smooth(np.array([0.0]), 0)[0], res.smooth(np.array([0.0]), 1)[0]
     dyn = ChainDynamics(20, 5000.0)
@@ -99,20 +100,29 @@ def main() -> None:
 
     from cilia_core.forward import simulate
 
-    t_ours = _best(lambda: simulate(ctl, damping=5000.0, phi0=phi0, dphi0=dphi0, t_eval=res.t, rtol=1e-4,
-                                    atol=1e-6), repeat=3)
+    def ours(method):
+        return simulate(ctl, damping=5000.0, phi0=phi0, dphi0=dphi0, t_eval=res.t, rtol=1e-4, atol=1e-6,
+                        method=method)
+
+    t_ours = _best(lambda: ours("BDF3"), repeat=3)
+    t_rodas = _best(lambda: ours("Rodas3"), repeat=3)
+    fw_bdf, fw_rodas = ours("BDF3"), ours("Rodas3")
     t0 = time.perf_counter()
     radau_fd()
     t_fd = time.perf_counter() - t0
     y = np.concatenate([phi0, dphi0])
     t_rhs = _best(lambda: [dyn.rhs(0.0, y) for _ in range(1000)]) / 1000
-    steps = res.solver_stats["n_steps"]
+    steps = fw_bdf.n_steps
     print("\n## verification (forward problem, one cycle)\n")
-    print("| method | seconds |\n|---|---|")
-    print(f"| Rodas3, analytic Jacobian | {t_ours:.3f} |")
-    print(f"| solve_ivp Radau, finite-difference Jacobian | {t_fd:.3f} |")
-    print(f"\nspeed ratio: {t_fd / t_ours:.1f}x; one right-hand side = {t_rhs * 1e6:.1f} µs; "
-          f"{steps} steps -> {t_ours / (steps * t_rhs):.1f} right-hand sides' worth per step")
+    print("| method | seconds | steps | RHS evals | K |\n|---|---|---|---|---|")
+    for name, t_m, fw in (("BDF3 (default), analytic Jacobian", t_ours, fw_bdf),
+                          ("Rodas3, analytic Jacobian", t_rodas, fw_rodas)):
+        k_m = np.mean((fw.phi - res.phi_smooth) ** 2)
+        print(f"| {name} | {t_m:.3f} | {fw.n_steps} | {fw.nfev} | {k_m:.4e} |")
+    print(f"| solve_ivp Radau, finite-difference Jacobian | {t_fd:.3f} | | | |")
+    print(f"\nspeed ratio: {t_fd / t_ours:.1f}x; one numpy right-hand side = {t_rhs * 1e6:.1f} µs; "
+          f"{steps} BDF3 steps -> {t_ours / (steps * t_rhs):.2f} numpy right-hand sides' worth per step "
+          "(benchmarks/bench_scaling.py compares with the compiled one)")
 
 
 if __name__ == "__main__":

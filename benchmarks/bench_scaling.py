@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 import cilia_core.pipeline as _pipeline  # noqa: E402
 from cilia_core import fit, load_trace, make_trace  # noqa: E402
 from cilia_core.chain import resample_chain  # noqa: E402
-from cilia_core.forward import ChainDynamics  # noqa: E402
+from cilia_core.forward import ChainDynamics, Control, simulate  # noqa: E402
 from cilia_core.pipeline import WEAK_SAMPLES_PER_INTERVAL  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -149,6 +149,22 @@ def rhs_cost(n: int, res) -> tuple[float, float, float]:
     return out[0], t_np, out[1]
 
 
+def verification_cost(res, method: str, repeat: int = 3) -> dict:
+    """The fit's verification re-run alone with ``method``: best CPU seconds and solver counts."""
+    st = res.solver_stats
+    kw = dict(damping=5000.0, phi0=res.smooth(np.array([0.0]), 0)[0], dphi0=res.smooth(np.array([0.0]), 1)[0],
+              t_eval=res.t, rtol=st["rtol"], atol=st["atol"], method=method)
+    ctl = Control(res.c, res.psi0)
+    fw = simulate(ctl, **kw)
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.process_time()
+        simulate(ctl, **kw)
+        best = min(best, time.process_time() - t0)
+    return {"s": best, "steps": fw.n_steps, "nfev": fw.nfev, "nlu": fw.nlu, "njev": fw.njev,
+            "K": float(np.mean((fw.phi - res.phi_smooth) ** 2))}
+
+
 # ---------------------------------------------------------------- a hand-written log-log SVG
 COLORS = {"smoothing": "#1f77b4", "inverse_dynamics": "#ff7f0e", "identification": "#2ca02c",
           "verification": "#d62728", "total": "#444444", "peak_mb": "#9467bd"}
@@ -232,7 +248,7 @@ def main() -> None:
     print(f"\n## Cost of each stage (CPU seconds, best of {args.repeat}; one thread; load average at start "
           f"{load:.1f})\n")
     print("| sweep | N | L | F | grid G | smoothing | inverse dynamics | identification | verification "
-          "| Rodas3 steps | total | wall (best) | peak MB |")
+          "| BDF3 steps | total | wall (best) | peak MB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for p, rs in results.items():
         for r in rs.values():
@@ -259,7 +275,7 @@ def main() -> None:
     print("\nExpected (upper end of each sweep): smoothing is a dense B-spline design (F × K, K = min(distinct "
           "phases, 200) knots) plus one K×K eigenproblem, then an evaluation on the grid G ∝ L (G = L·max(16, "
           "⌈400/L⌉)); inverse dynamics and the weak-form statistics build the (G, N, N) inertia tensors; "
-          "one Rodas3 step is O(N³) (LU and RHS solves), and the integrator restarts at each of "
+          "one BDF3 step is O(N³) (RHS and LU solves), and the integrator restarts at each of "
           "the L interval boundaries. Small sizes sit on fixed per-call overheads, so the whole-sweep "
           "exponents fall below the asymptotic ones. Smoothing's K×K eigenproblem (K ≤ 200) depends on "
           "neither N nor F and dominates it at these sizes, so its measured N and F exponents stay well "
@@ -282,26 +298,37 @@ def main() -> None:
     print()
 
     print("\n## Verification against the cost of its right-hand side (L = 50, F = 300)\n")
-    print("| N | Rodas3 steps | RHS evals | verification s | s per step | compiled RHS s | compiled Jacobian s "
-          "| step / RHS | of which Jacobian / RHS | 3 RHS | rest (LU, solves, output) / RHS | numpy RHS s "
-          "| step / numpy RHS |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("The fit's verification re-run alone (best CPU seconds of 3) with the default BDF3 and, for "
+          "comparison, Rodas3; the RHS is the compiled one, timed in a compiled loop.\n")
+    print("| N | BDF3 steps | RHS evals | LUs | Jacobians | BDF3 s | s per step | compiled RHS s "
+          "| step / RHS | RHS per step | rest / RHS | Rodas3 steps | Rodas3 s | Rodas3 step / RHS "
+          "| K BDF3 | K Rodas3 |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n, r in results["N"].items():
         try:
-            t_rhs, t_np, t_jac = rhs_cost(n, r["fit"])
+            t_rhs, _, _ = rhs_cost(n, r["fit"])
         except Exception as exc:  # noqa: BLE001 -- the kernels' private helpers were renamed
             print(f"| {n} | compiled RHS not measurable: {exc} |")
             continue
-        per_step = r["verification"] / r["steps"]
-        rest = per_step - t_jac - 3 * t_rhs
-        print(f"| {n} | {r['steps']} | {r['nfev']} | {r['verification']:.4f} | {per_step:.2e} | {t_rhs:.2e} "
-              f"| {t_jac:.2e} | {per_step / t_rhs:.1f} | {t_jac / t_rhs:.1f} | 3 | {rest / t_rhs:.1f} "
-              f"| {t_np:.2e} | {per_step / t_np:.2f} |")
-    print("\nA Rodas3 step is one Jacobian, one LU, four stage solves and three right-hand sides, plus the "
-          "output interpolation. With the velocity half of the stage equations eliminated, "
-          "(s²A − sD_w − D_φ)K_φ = A r_w + (sA − D_w) r_φ with s = 1/(hγ), the 'Jacobian' is just the force "
-          "derivatives D = [D_φ D_w] (no A⁻¹D) and the LU is N×N; the target is ≤ 5 RHS' worth per step. "
-          "'rest' is everything in a step that is neither the Jacobian nor the three RHS.")
+        bd = verification_cost(r["fit"], "BDF3")
+        ro = verification_cost(r["fit"], "Rodas3")
+        per_step = bd["s"] / bd["steps"]
+        rhs_per_step = bd["nfev"] / bd["steps"]
+        print(f"| {n} | {bd['steps']} | {bd['nfev']} | {bd['nlu']} | {bd['njev']} | {bd['s']:.4f} "
+              f"| {per_step:.2e} | {t_rhs:.2e} | {per_step / t_rhs:.1f} | {rhs_per_step:.2f} "
+              f"| {per_step / t_rhs - rhs_per_step:.1f} | {ro['steps']} | {ro['s']:.4f} "
+              f"| {ro['s'] / ro['steps'] / t_rhs:.1f} | {bd['K']:.4e} | {ro['K']:.4e} |")
+    print("\nBDF3 (the default, the paper's method) is scipy's variable-order BDF capped at order 3, "
+          "compiled: each step is a modified Newton iteration, about two right-hand sides and two "
+          "N×N back-substitutions, with the LU of the iteration matrix reused until the step size or "
+          "order changes (every few steps) and the Jacobian re-evaluated only when Newton fails with "
+          "a stale one (a few times per interval; the integrator restarts at each of the L boundaries). "
+          "With the velocity half eliminated, (I − cJ)dy = r is (s²A − sD_w − D_φ)dy_φ = s[A r_w + "
+          "(sA − D_w) r_φ] with s = 1/c: one N×N LU. 'rest' is everything in a step that is not a right-hand side "
+          "(LUs, solves, the error estimate and order selection, the difference-array updates, the "
+          "dense output). Rodas3 needs a Jacobian, an LU, four solves and three RHS at every step, "
+          "about 7 RHS' worth, but takes fewer steps. The target is ≤ 5 RHS' worth per step. K is the "
+          "mean squared angle misfit against the smooth fit on the grid (the fit's K_mean).")
     svg_plot({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
              OUT / "scaling.svg")
     print(f"\nwrote {OUT / 'scaling.svg'} and {OUT / 'scaling.csv'} ({time.perf_counter() - t_all:.0f} s)")
