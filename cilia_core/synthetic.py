@@ -84,8 +84,8 @@ def two_position_control(
 
     The defaults (a short effective stroke, large hinge swings, stiffness that relaxes
     slowly against b = 5000) keep every rod moving in most intervals, so that c is
-    determined by the data there: where ψ has settled on ψ⁰, no method can tell c.
-    ``scripts/noise_limit.py`` measures that limit (the Cramér–Rao bound).
+    determined by the data there: where ψ has settled on ψ⁰, the data cannot tell c.
+    ``scripts/noise_recovery.py`` measures the recovery under noise.
     """
     lsz = n_intervals
     c = np.empty((lsz, n_rods))

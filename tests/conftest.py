@@ -27,7 +27,7 @@ def truth_beat():
 
 @pytest.fixture(scope="session")
 def noisy_truth_beat(truth_beat):
-    """The same control with 0.3° angle noise, 10 beats (3 cannot do: scripts/noise_limit.py)."""
+    """The same control with 0.3° angle noise, 10 beats (at 3 beats not every draw is within 15%)."""
     return generate_beat(
         truth_beat.control, frames_per_beat=100, n_beats=10, noise_deg=0.3, seed=3,
         phi_start=truth_beat.phi_clean[0],
