@@ -327,7 +327,9 @@ def main() -> None:
           "(sA − D_w) r_φ] with s = 1/c: one N×N LU. 'rest' is everything in a step that is not a right-hand side "
           "(LUs, solves, the error estimate and order selection, the difference-array updates, the "
           "dense output). Rodas3 needs a Jacobian, an LU, four solves and three RHS at every step, "
-          "about 7 RHS' worth, but takes fewer steps. The target is ≤ 5 RHS' worth per step. K is the "
+          "about 7 RHS' worth, but takes fewer steps. The reference RHS is the allocating _rhs; BDF3 "
+          "evaluates the same arithmetic in place (_rhs_into, bit-identical), so its RHS share of a "
+          "step is a little cheaper than the reference. The target is ≤ 5 RHS' worth per step. K is the "
           "mean squared angle misfit against the smooth fit on the grid (the fit's K_mean).")
     svg_plot({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
              OUT / "scaling.svg")

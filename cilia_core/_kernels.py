@@ -146,6 +146,56 @@ def _rhs(y, m, adiag, c, psi0, damping):
 
 
 @njit(cache=True)
+def _rhs_into(y, m, adiag, c, psi0, damping, out, a, b, lo, v1, v2, v3):
+    """``_rhs`` without allocations (same arithmetic): out = f(y); a, b, lo (N×N) and
+    v1, v2, v3 (N) are work arrays."""
+    n = c.size
+    for i in range(n):
+        v1[i] = np.cos(y[i])
+        v2[i] = np.sin(y[i])
+    for i in range(n):
+        for j in range(n):
+            a[i, j] = m[i, j] * (v1[i] * v1[j] + v2[i] * v2[j])
+            b[i, j] = m[i, j] * (v2[i] * v1[j] - v1[i] * v2[j])
+        a[i, i] = adiag[i]
+    for i in range(n):
+        psi = y[i] - (y[i - 1] if i > 0 else 0.0)
+        dpsi = y[n + i] - (y[n + i - 1] if i > 0 else 0.0)
+        v1[i] = -c[i] * (psi - psi0[i]) - damping * dpsi
+    for i in range(n):
+        v2[i] = v1[i] - (v1[i + 1] if i < n - 1 else 0.0)
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += b[i, j] * y[n + j] * y[n + j]
+        v2[i] -= acc
+    # Cholesky of a into lo, then the two triangular solves, as _chol_solve
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= lo[j, k] * lo[j, k]
+        lo[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s -= lo[i, k] * lo[j, k]
+            lo[i, j] = s / lo[j, j]
+    for i in range(n):
+        s = v2[i]
+        for k in range(i):
+            s -= lo[i, k] * v3[k]
+        v3[i] = s / lo[i, i]
+    for i in range(n - 1, -1, -1):
+        s = v3[i]
+        for k in range(i + 1, n):
+            s -= lo[k, i] * v3[k]
+        v3[i] = s / lo[i, i]
+    for i in range(n):
+        out[i] = y[n + i]
+        out[n + i] = v3[i]
+
+
+@njit(cache=True)
 def _force_jac(y, acc, m, adiag, c, psi0, damping):
     """A(φ) and D = [∂/∂φ, ∂/∂φ̇] of (Q − Bφ̇² − Aα) at fixed α = ``acc``: J = A⁻¹D."""
     n = c.size
@@ -455,10 +505,18 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
     piv = np.empty(n, np.int64)
     out = np.empty((t_eval.size, size))
     pw = np.empty(max_order + 1)
+    f = np.empty(size)
+    fk = np.empty(size)
+    wa = np.empty((n, n))
+    wb = np.empty((n, n))
+    wl = np.empty((n, n))
+    v1 = np.empty(n)
+    v2 = np.empty(n)
+    v3 = np.empty(n)
     k_out = 0
     nfev, njev, nsteps, nlu = 0, 0, 0, 0
 
-    f = _rhs(y, m, adiag, c, psi0, damping)
+    _rhs_into(y, m, adiag, c, psi0, damping, f, wa, wb, wl, v1, v2, v3)
     nfev += 1
     # select_initial_step (order 1)
     for i in range(size):
@@ -472,10 +530,10 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
     h0 = min(h0, span)
     for i in range(size):
         y_new[i] = y[i] + h0 * f[i]
-    f1 = _rhs(y_new, m, adiag, c, psi0, damping)
+    _rhs_into(y_new, m, adiag, c, psi0, damping, fk, wa, wb, wl, v1, v2, v3)
     nfev += 1
     for i in range(size):
-        dy[i] = f1[i] - f[i]
+        dy[i] = fk[i] - f[i]
     d2 = _rms_scaled(dy, scale, 1.0) / h0
     if d1 <= 1e-15 and d2 <= 1e-15:
         h1 = max(1e-6, h0 * 1e-3)
@@ -541,7 +599,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
                 dy_norm_old = -1.0
                 for k in range(newton_maxiter):
                     n_iter = k + 1
-                    fk = _rhs(y_new, m, adiag, c, psi0, damping)
+                    _rhs_into(y_new, m, adiag, c, psi0, damping, fk, wa, wb, wl, v1, v2, v3)
                     nfev += 1
                     finite = True
                     for i in range(size):
@@ -575,8 +633,8 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
                 if not converged:
                     if current_jac:
                         break
-                    fp = _rhs(y_predict, m, adiag, c, psi0, damping)
-                    am, dm = _force_jac(y_predict, fp[n:], m, adiag, c, psi0, damping)
+                    _rhs_into(y_predict, m, adiag, c, psi0, damping, fk, wa, wb, wl, v1, v2, v3)
+                    am, dm = _force_jac(y_predict, fk[n:], m, adiag, c, psi0, damping)
                     njev += 1
                     lu_valid = False
                     current_jac = True
