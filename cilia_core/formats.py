@@ -578,6 +578,13 @@ def _frames_to_trace(
         wall += np.pi
         polys = [-p for p in polys]
     rods = polylines_to_rods(polys, n_rods, length_policy=length_policy)  # type: ignore[arg-type]
+    segments = int(np.median([len(p) - 1 for p in polys]))
+    if n_rods > segments:
+        warn.append(
+            f"{source}: N = {n_rods} rods is more than the {segments} traced segments per "
+            "frame; hinges that fall inside a traced segment hardly bend, so their c and ψ⁰ "
+            "are not determined by the data"
+        )
     action = {
         "scale": "rescaled to the median length",
         "truncate": "cut at the tip or extended along its tip direction to the median length",
