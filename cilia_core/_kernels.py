@@ -721,35 +721,48 @@ def _deriv(cval, s2, s1, tn, ts, ta, tb, k):
 
 @njit(cache=True)
 def _block_min(s2, s1, tn, ts, ta, tb, k, c_max):
-    """argmin on [0, c_max] of s2 c² + 2 s1 c + Σ n·relu(s(a + b c))² (see identify)."""
+    """argmin on [0, c_max] of s2 c² + 2 s1 c + Σ n·relu(s(a + b c))² (see identify).
+
+    The derivative is α + βc between kinks, and each hinge term switches on or off at its
+    kink, so one sweep over the sorted kinks finds the root in O(k log k) (the Python
+    reference evaluates the derivative afresh at every kink, O(k²)).
+    """
     if _deriv(0.0, s2, s1, tn, ts, ta, tb, k) >= 0.0:
         return 0.0
     finite = np.isfinite(c_max)
     if finite and _deriv(c_max, s2, s1, tn, ts, ta, tb, k) <= 0.0:
         return c_max
+    alpha = 2.0 * s1
+    beta = 2.0 * s2
     kinks = np.empty(k)
+    idx = np.empty(k, np.int64)
     nk = 0
     for j in range(k):
-        if tb[j] != 0.0:
-            x = -ta[j] / tb[j]
-            if x > 0.0 and (not finite or x < c_max):
-                kinks[nk] = x
-                nk += 1
-    kinks = np.sort(kinks[:nk])
-    c_prev, d_prev = 0.0, _deriv(0.0, s2, s1, tn, ts, ta, tb, k)
-    for j in range(nk):
-        d = _deriv(kinks[j], s2, s1, tn, ts, ta, tb, k)
-        if d >= 0.0:
-            if d == d_prev:
-                return kinks[j]
-            return c_prev - d_prev * (kinks[j] - c_prev) / (d - d_prev)
-        c_prev, d_prev = kinks[j], d
-    c1 = c_prev + 1.0 + abs(c_prev)
-    d1 = _deriv(c1, s2, s1, tn, ts, ta, tb, k)
-    if d1 <= d_prev:
+        if tb[j] == 0.0:
+            continue  # contributes nothing to the derivative
+        on = ts[j] * ta[j] > 0.0 or (ta[j] == 0.0 and ts[j] * tb[j] > 0.0)  # just above 0
+        if on:
+            alpha += 2.0 * tn[j] * tb[j] * ta[j]
+            beta += 2.0 * tn[j] * tb[j] * tb[j]
+        x = -ta[j] / tb[j]
+        if x > 0.0 and (not finite or x < c_max):
+            kinks[nk] = x
+            idx[nk] = j
+            nk += 1
+    order = np.argsort(kinks[:nk])
+    c_prev = 0.0
+    for q in range(nk):
+        j = idx[order[q]]
+        x = kinks[order[q]]
+        if alpha + beta * x >= 0.0:
+            return max(c_prev, -alpha / beta) if beta > 0.0 else x
+        sign = 1.0 if ts[j] * tb[j] > 0.0 else -1.0  # switches on (+) or off (−) past x
+        alpha += sign * 2.0 * tn[j] * tb[j] * ta[j]
+        beta += sign * 2.0 * tn[j] * tb[j] * tb[j]
+        c_prev = x
+    if beta <= 0.0:
         return c_max if finite else c_prev
-    root = c_prev - d_prev * (c1 - c_prev) / (d1 - d_prev)
-    return min(root, c_max)
+    return min(-alpha / beta, c_max)
 
 
 @njit(cache=True)

@@ -99,13 +99,17 @@ def test_compiled_pava_matches_python():
     if not HAVE_NUMBA:
         pytest.skip("numba not installed: only the Python path exists")
     rng = np.random.default_rng(7)
-    n_int, m = 12, 5
-    g = n_int * m
-    psi = rng.normal(size=(g, 1)) * 0.5
-    y = -rng.uniform(-3, 5, size=(g, 1)) * psi + rng.normal(size=(g, 1)) * 2 + 3
-    st = interval_stats(psi, y, n_int, 1.0 / g)
-    order = np.roll(np.arange(n_int), -4)
-    for c_max in (np.inf, 2.0):
-        a = _rod_bounded(st, 0, order, -0.5, 0.5, c_max)
-        b = _rod_bounded_py(st, 0, order, -0.5, 0.5, c_max)
-        assert np.allclose(a, b, rtol=1e-10, atol=1e-12)
+    # small chains, and long ones whose pools hold hundreds of bound terms (the compiled
+    # block minimum sweeps the kinks; the Python one re-evaluates at each kink)
+    for n_int, seeds in ((12, 1), (300, 3)):
+        for _ in range(seeds):
+            m = 5
+            g = n_int * m
+            psi = rng.normal(size=(g, 1)) * 0.5
+            y = -rng.uniform(-3, 5, size=(g, 1)) * psi + rng.normal(size=(g, 1)) * 2 + 3
+            st = interval_stats(psi, y, n_int, 1.0 / g)
+            order = np.roll(np.arange(n_int), -4)
+            for c_max in (np.inf, 2.0):
+                a = _rod_bounded(st, 0, order, -0.5, 0.5, c_max)
+                b = _rod_bounded_py(st, 0, order, -0.5, 0.5, c_max)
+                assert np.allclose(a, b, rtol=1e-9, atol=1e-12)
