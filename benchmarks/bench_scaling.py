@@ -109,7 +109,7 @@ def rhs_cost(n: int, res) -> tuple[float, float, float]:
 
     from cilia_core import _kernels
 
-    rhs_fn = _kernels._rhs
+    rhs_into = _kernels._rhs_into
     if hasattr(_kernels, "_force_jac"):  # what a step evaluates: A and D = ∂(forces), no A⁻¹D
         force_jac = _kernels._force_jac
 
@@ -121,12 +121,17 @@ def rhs_cost(n: int, res) -> tuple[float, float, float]:
 
     @njit(cache=False)
     def loop(k, y, m, adiag, c, psi0, b, jac):
+        # the RHS as the integrators evaluate it: in place, into preallocated work arrays
+        n = c.size
+        out, v1, v2, v3 = np.empty(2 * n), np.empty(n), np.empty(n), np.empty(n)
+        wa, wb, lo = np.empty((n, n)), np.empty((n, n)), np.zeros((n, n))
         s = 0.0
         for _ in range(k):
             if jac:
                 s += jac_fn(y, m, adiag, c, psi0, b)[0, 0]
             else:
-                s += rhs_fn(y, m, adiag, c, psi0, b)[0]
+                rhs_into(y, m, adiag, c, psi0, b, out, wa, wb, lo, v1, v2, v3)
+                s += out[n]
         return s
 
     dyn = ChainDynamics(n, 5000.0)
@@ -327,10 +332,10 @@ def main() -> None:
           "(sA − D_w) r_φ] with s = 1/c: one N×N LU. 'rest' is everything in a step that is not a right-hand side "
           "(LUs, solves, the error estimate and order selection, the difference-array updates, the "
           "dense output). Rodas3 needs a Jacobian, an LU, four solves and three RHS at every step, "
-          "about 7 RHS' worth, but takes fewer steps. The reference RHS is the allocating _rhs; BDF3 "
-          "evaluates the same arithmetic in place (_rhs_into, bit-identical), so its RHS share of a "
-          "step is a little cheaper than the reference. The target is ≤ 5 RHS' worth per step. K is the "
-          "mean squared angle misfit against the smooth fit on the grid (the fit's K_mean).")
+          "about 7 RHS' worth, but takes fewer steps. The reference RHS is the in-place _rhs_into "
+          "with preallocated work arrays, exactly what BDF3's Newton loop calls. The target is "
+          "≤ 5 RHS' worth per step. K is the mean squared angle misfit against the smooth fit "
+          "on the grid (the fit's K_mean).")
     svg_plot({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
              OUT / "scaling.svg")
     print(f"\nwrote {OUT / 'scaling.svg'} and {OUT / 'scaling.csv'} ({time.perf_counter() - t_all:.0f} s)")

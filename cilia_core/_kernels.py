@@ -60,49 +60,10 @@ def _chol_solve(a, rhs):
 @njit(cache=True)
 def _lu(a):
     """LU with partial pivoting of a copy of ``a``; returns (lu, pivots)."""
-    n = a.shape[0]
     lu = a.copy()
-    piv = np.arange(n)
-    for k in range(n):
-        p = k
-        big = abs(lu[k, k])
-        for i in range(k + 1, n):
-            if abs(lu[i, k]) > big:
-                big = abs(lu[i, k])
-                p = i
-        if p != k:
-            for j in range(n):
-                tmp = lu[k, j]
-                lu[k, j] = lu[p, j]
-                lu[p, j] = tmp
-            tmp2 = piv[k]
-            piv[k] = piv[p]
-            piv[p] = tmp2
-        for i in range(k + 1, n):
-            lu[i, k] /= lu[k, k]
-            f = lu[i, k]
-            for j in range(k + 1, n):
-                lu[i, j] -= f * lu[k, j]
+    piv = np.empty(a.shape[0], np.int64)
+    _lu_inplace(lu, piv)
     return lu, piv
-
-
-@njit(cache=True)
-def _lu_solve(lu, piv, b):
-    n = b.size
-    x = np.empty(n)
-    for i in range(n):
-        x[i] = b[piv[i]]
-    for i in range(n):
-        s = x[i]
-        for k in range(i):
-            s -= lu[i, k] * x[k]
-        x[i] = s
-    for i in range(n - 1, -1, -1):
-        s = x[i]
-        for k in range(i + 1, n):
-            s -= lu[i, k] * x[k]
-        x[i] = s / lu[i, i]
-    return x
 
 
 @njit(cache=True)
@@ -122,26 +83,11 @@ def _ab(phi, m, adiag):
 
 @njit(cache=True)
 def _rhs(y, m, adiag, c, psi0, damping):
+    """f(y) of the base model (allocating; the integrators' loops use ``_rhs_into``)."""
     n = c.size
-    phi = y[:n]
-    w = y[n:]
-    a, b = _ab(phi, m, adiag)
-    q_rel = np.empty(n)
-    for i in range(n):
-        psi = phi[i] - (phi[i - 1] if i > 0 else 0.0)
-        dpsi = w[i] - (w[i - 1] if i > 0 else 0.0)
-        q_rel[i] = -c[i] * (psi - psi0[i]) - damping * dpsi
-    rhs = np.empty(n)
-    for i in range(n):
-        rhs[i] = q_rel[i] - (q_rel[i + 1] if i < n - 1 else 0.0)
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += b[i, j] * w[j] * w[j]
-        rhs[i] -= acc
     out = np.empty(2 * n)
-    out[:n] = w
-    out[n:] = _chol_solve(a, rhs.reshape(n, 1))[:, 0]
+    _rhs_into(y, m, adiag, c, psi0, damping, out, np.empty((n, n)), np.empty((n, n)),
+              np.zeros((n, n)), np.empty(n), np.empty(n), np.empty(n))
     return out
 
 
@@ -250,9 +196,7 @@ def _stage_matrix(a, d, s):
     """s²A − s·D_φ̇ − D_φ: the iteration matrix with the velocity half eliminated."""
     n = a.shape[0]
     out = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            out[i, j] = s * s * a[i, j] - s * d[i, n + j] - d[i, j]
+    _stage_matrix_into(a, d, s, out)
     return out
 
 
@@ -260,16 +204,8 @@ def _stage_matrix(a, d, s):
 def _stage_solve(lu, piv, a, d, s, r):
     """K with (sI − J)K = r for J = [[0, I], [A⁻¹D_φ, A⁻¹D_φ̇]], by one N×N solve."""
     n = a.shape[0]
-    rhs = np.zeros(n)
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += a[i, j] * (r[n + j] + s * r[j]) - d[i, n + j] * r[j]
-        rhs[i] = acc
-    k_phi = _lu_solve(lu, piv, rhs)
     out = np.empty(2 * n)
-    out[:n] = k_phi
-    out[n:] = s * k_phi - r[:n]
+    _stage_solve_into(lu, piv, a, d, s, r, out, np.empty(n))
     return out
 
 
