@@ -27,10 +27,9 @@ except ImportError:  # pragma: no cover - exercised only where numba is absent
 
 
 @njit(cache=True)
-def _chol_solve(a, rhs):
-    """Solve A X = rhs for SPD A (Cholesky in plain loops: quick to compile, no LAPACK glue)."""
+def _cholesky_into(a, lo):
+    """Lower Cholesky factor of SPD ``a`` into ``lo`` (plain loops: quick to compile, no LAPACK glue)."""
     n = a.shape[0]
-    lo = np.zeros((n, n))
     for j in range(n):
         s = a[j, j]
         for k in range(j):
@@ -41,19 +40,38 @@ def _chol_solve(a, rhs):
             for k in range(j):
                 s -= lo[i, k] * lo[j, k]
             lo[i, j] = s / lo[j, j]
+
+
+@njit(cache=True)
+def _cholesky_solve_into(lo, b, x):
+    """x with (lo loᵀ) x = b, by the two triangular solves (x may be b)."""
+    n = lo.shape[0]
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= lo[i, k] * x[k]
+        x[i] = s / lo[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= lo[k, i] * x[k]
+        x[i] = s / lo[i, i]
+
+
+@njit(cache=True)
+def _chol_solve(a, rhs):
+    """Solve A X = rhs for SPD A, column by column."""
+    n = a.shape[0]
+    lo = np.zeros((n, n))
+    _cholesky_into(a, lo)
     x = rhs.copy()
-    m = x.shape[1]
-    for c in range(m):
+    col = np.empty(n)
+    for c in range(x.shape[1]):
         for i in range(n):
-            s = x[i, c]
-            for k in range(i):
-                s -= lo[i, k] * x[k, c]
-            x[i, c] = s / lo[i, i]
-        for i in range(n - 1, -1, -1):
-            s = x[i, c]
-            for k in range(i + 1, n):
-                s -= lo[k, i] * x[k, c]
-            x[i, c] = s / lo[i, i]
+            col[i] = x[i, c]
+        _cholesky_solve_into(lo, col, col)
+        for i in range(n):
+            x[i, c] = col[i]
     return x
 
 
@@ -115,27 +133,8 @@ def _rhs_into(y, m, adiag, c, psi0, damping, out, a, b, lo, v1, v2, v3):
         for j in range(n):
             acc += b[i, j] * y[n + j] * y[n + j]
         v2[i] -= acc
-    # Cholesky of a into lo, then the two triangular solves, as _chol_solve
-    for j in range(n):
-        s = a[j, j]
-        for k in range(j):
-            s -= lo[j, k] * lo[j, k]
-        lo[j, j] = np.sqrt(s)
-        for i in range(j + 1, n):
-            s = a[i, j]
-            for k in range(j):
-                s -= lo[i, k] * lo[j, k]
-            lo[i, j] = s / lo[j, j]
-    for i in range(n):
-        s = v2[i]
-        for k in range(i):
-            s -= lo[i, k] * v3[k]
-        v3[i] = s / lo[i, i]
-    for i in range(n - 1, -1, -1):
-        s = v3[i]
-        for k in range(i + 1, n):
-            s -= lo[k, i] * v3[k]
-        v3[i] = s / lo[i, i]
+    _cholesky_into(a, lo)
+    _cholesky_solve_into(lo, v2, v3)
     for i in range(n):
         out[i] = y[n + i]
         out[n + i] = v3[i]
