@@ -100,6 +100,19 @@ class ViserClient:
         self.ws.close()
 
 
+def wait_until_serving(url: str, server: subprocess.Popen, timeout_s: float = 60) -> None:
+    """Poll ``url`` until the app answers; fail early if the server process died."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            urllib.request.urlopen(url, timeout=1).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline or server.poll() is not None:
+                raise RuntimeError("app did not start") from None
+            time.sleep(0.2)
+
+
 def stop_server(proc: subprocess.Popen) -> None:
     """End the app subprocess: SIGINT first, then kill."""
     proc.send_signal(signal.SIGINT)
@@ -182,15 +195,7 @@ def main() -> int:
     )
     sessions: list[Session] = []
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                urllib.request.urlopen(url, timeout=1).close()
-                break
-            except OSError:
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise RuntimeError("app did not start") from None
-                time.sleep(0.2)
+        wait_until_serving(url, server)
 
         t0 = time.perf_counter()
         sessions = [Session(port) for _ in range(args.clients)]

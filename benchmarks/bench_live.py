@@ -21,10 +21,9 @@ import statistics
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
-from bench_app_load import ViserClient, free_port, stop_server  # same folder: shared helpers
+from bench_app_load import ViserClient, free_port, stop_server, wait_until_serving  # same folder: shared helpers
 from viser import _messages
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,15 +85,7 @@ def main() -> int:
     )
     tab = None
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                urllib.request.urlopen(url, timeout=1).close()
-                break
-            except OSError:
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise RuntimeError("app did not start") from None
-                time.sleep(0.2)
+        wait_until_serving(url, server)
         tab = Tab(port)
         if not tab.wait_for(lambda: len(tab.uuids) == 2 and "mean K" in tab.status, TIMEOUT_S):
             raise TimeoutError("the session never showed its first fit")
