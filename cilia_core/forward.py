@@ -79,6 +79,7 @@ class ForwardResult:
     message: str = ""
     final_state: np.ndarray = field(default_factory=lambda: np.zeros(0))
     aux: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (len(t), n_aux)
+    method: str = ""  # the method simulate actually ran (it may replace the one asked for)
 
 
 class ChainDynamics:
@@ -394,6 +395,7 @@ def simulate(
         message=msg,
         final_state=y,
         aux=out[:, 2 * n :],
+        method=method,
     )
 
 

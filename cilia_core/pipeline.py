@@ -241,7 +241,7 @@ def fit(
         phi_sim = fw.phi
         k = np.mean((phi_sim - phi) ** 2, axis=0) if fw.success else np.full(n_rods, np.inf)
         solver_stats = {
-            "method": "Radau" if control == "smooth" else ("BDF3" if law is None else "Rodas3"),
+            "method": fw.method,
             "rtol": rtol, "atol": atol, "n_steps": fw.n_steps,
             "nfev": fw.nfev, "njev": fw.njev, "success": fw.success, "message": fw.message,
         }

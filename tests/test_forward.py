@@ -75,7 +75,9 @@ def test_bad_initial_state():
         simulate(ctl, damping=1.0, phi0=np.zeros(2), dphi0=np.zeros(3))
 
 
-def test_compiled_kernel_matches_python_path():
+@pytest.mark.parametrize("method", ["Rodas3", "BDF3"])
+def test_compiled_kernel_matches_python_path(method):
+    """The compiled step (rodas3_base, bdf3_base) against the same method in plain Python."""
     from cilia_core._kernels import HAVE_NUMBA
 
     if not HAVE_NUMBA:
@@ -84,11 +86,18 @@ def test_compiled_kernel_matches_python_path():
     ctl = travelling_bend_control(n, n_int, c_min=3e4)
     t = np.linspace(0, 1, 57)
     kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t, rtol=1e-5, atol=1e-7,
-              method="Rodas3")
+              method=method)
     a = simulate(ctl, **kw)
-    b = simulate(ctl, use_kernel=False, **kw)
+    b = simulate(ctl, use_kernel=False, **kw)  # forward.rodas3, or bdf3_base.py_func
+    assert a.method == b.method == method
     assert a.n_steps == b.n_steps
-    assert np.abs(a.phi - b.phi).max() < 1e-9
+    if method == "Rodas3":
+        assert np.abs(a.phi - b.phi).max() < 1e-9
+    else:  # the same driver, so every counter and the state agree to rounding
+        assert a.success and b.success
+        assert (a.nfev, a.nlu, a.njev) == (b.nfev, b.nlu, b.njev)
+        assert np.abs(a.phi - b.phi).max() < 1e-12
+        assert np.abs(a.final_state - b.final_state).max() < 1e-12
 
 
 # ---------------------------------------------------------------- BDF3, the default verification
@@ -185,23 +194,6 @@ def test_bdf3_error_falls_as_a_third_order_method(bend_problem):
     bdf_ = simulate(ctl, rtol=1e-6, atol=1e-8, **kw)
     assert ndf.n_steps < bdf_.n_steps
     assert np.abs(ndf.final_state[:n] - ref.final_state[:n]).max() < 1e-5
-
-
-def test_bdf3_compiled_kernel_matches_its_python_path():
-    from cilia_core._kernels import HAVE_NUMBA
-
-    if not HAVE_NUMBA:
-        pytest.skip("numba not installed: only the Python path exists")
-    n, n_int = 6, 8
-    ctl = travelling_bend_control(n, n_int, c_min=3e4)
-    t = np.linspace(0, 1, 57)
-    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t, rtol=1e-5, atol=1e-7)
-    a = simulate(ctl, **kw)
-    b = simulate(ctl, use_kernel=False, **kw)  # bdf3_base.py_func drives the step
-    assert a.success and b.success
-    assert (a.n_steps, a.nfev, a.nlu, a.njev) == (b.n_steps, b.nfev, b.nlu, b.njev)
-    assert np.abs(a.phi - b.phi).max() < 1e-12
-    assert np.abs(a.final_state - b.final_state).max() < 1e-12
 
 
 def test_bdf3_rejects_bad_kappa():
