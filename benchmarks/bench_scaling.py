@@ -115,7 +115,7 @@ def rhs_cost(n: int, res) -> tuple[float, float, float]:
 
         @njit(cache=False)
         def jac_fn(y, m, adiag, c, psi0, b):
-            return force_jac(y, y[y.size // 2:], m, adiag, c, psi0, b)[1]
+            return force_jac(y, y[y.size // 2:], m, adiag, c, psi0, b, np.zeros(_kernels.N_EXTRA))[1]
     else:
         jac_fn = _kernels._jac
 
@@ -125,12 +125,13 @@ def rhs_cost(n: int, res) -> tuple[float, float, float]:
         n = c.size
         out, v1, v2, v3 = np.empty(2 * n), np.empty(n), np.empty(n), np.empty(n)
         wa, wb, lo = np.empty((n, n)), np.empty((n, n)), np.zeros((n, n))
+        ex = np.zeros(5)
         s = 0.0
         for _ in range(k):
             if jac:
                 s += jac_fn(y, m, adiag, c, psi0, b)[0, 0]
             else:
-                rhs_into(y, m, adiag, c, psi0, b, out, wa, wb, lo, v1, v2, v3)
+                rhs_into(y, m, adiag, c, psi0, b, ex, out, wa, wb, lo, v1, v2, v3)
                 s += out[n]
         return s
 

@@ -100,17 +100,92 @@ def _ab(phi, m, adiag):
 
 
 @njit(cache=True)
-def _rhs(y, m, adiag, c, psi0, damping):
+def _rhs(y, m, adiag, c, psi0, damping, ex):
     """f(y) of the base model (allocating; the integrators' loops use ``_rhs_into``)."""
     n = c.size
     out = np.empty(2 * n)
-    _rhs_into(y, m, adiag, c, psi0, damping, out, np.empty((n, n)), np.empty((n, n)),
+    _rhs_into(y, m, adiag, c, psi0, damping, ex, out, np.empty((n, n)), np.empty((n, n)),
               np.zeros((n, n)), np.empty(n), np.empty(n), np.empty(n))
     return out
 
 
+# Compiled extra effects: ex = [b2, k3, k_nb, xi_t, xi_n] (the effects of the same names in
+# effects.py: quadratic damping, cubic stiffness, neighbour coupling, fluid drag). Zeros
+# leave the base model. The tests check each against the Python effect.
+N_EXTRA = 5
+_GAUSS_S = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
+
+
 @njit(cache=True)
-def _rhs_into(y, m, adiag, c, psi0, damping, out, a, b, lo, v1, v2, v3):
+def _extra_qrel_add(y, ex, qrel):
+    """qrel += Q^rel of the compiled extra effects at state y = (φ, φ̇)."""
+    n = qrel.size
+    b2, k3, knb, xt, xn = ex[0], ex[1], ex[2], ex[3], ex[4]
+    if b2 != 0.0 or k3 != 0.0 or knb != 0.0:
+        for i in range(n):
+            psi = y[i] - (y[i - 1] if i > 0 else 0.0)
+            w = y[n + i] - (y[n + i - 1] if i > 0 else 0.0)
+            qrel[i] -= b2 * abs(w) * w + k3 * psi * psi * psi
+            if knb != 0.0:  # −k_nb (DᵀD ψ)_i, D the forward difference along the chain
+                acc = 0.0
+                if i > 0:
+                    acc += psi - (y[i - 1] - (y[i - 2] if i > 1 else 0.0))
+                if i < n - 1:
+                    acc -= (y[i + 1] - y[i]) - psi
+                qrel[i] -= knb * acc
+    if xt != 0.0 or xn != 0.0:
+        # resistive-force theory, two Gauss points per rod (exact for uniform ξ): see _RFT
+        cs = np.cos(y[:n])
+        sn = np.sin(y[:n])
+        q = np.zeros(n)
+        for k in range(n):
+            for g in range(2):
+                sg = _GAUSS_S[g]
+                ut = 0.0
+                un = 0.0
+                for j in range(k):
+                    ptj = sn[k] * cs[j] - cs[k] * sn[j]  # n_j·e_k
+                    pnj = cs[j] * cs[k] + sn[j] * sn[k]  # n_j·n_k
+                    ut += y[n + j] * ptj
+                    un += y[n + j] * pnj
+                un += sg * y[n + k]
+                for i in range(k + 1):
+                    bi = 1.0 if i < k else sg
+                    pti = sn[k] * cs[i] - cs[k] * sn[i]
+                    pni = cs[i] * cs[k] + sn[i] * sn[k]
+                    q[i] -= 0.5 * bi * (xt * pti * ut + xn * pni * un)
+        acc = 0.0
+        for i in range(n - 1, -1, -1):
+            acc += q[i]
+            qrel[i] += acc
+
+
+@njit(cache=True)
+def _has_extra(ex):
+    for k in range(ex.size):
+        if ex[k] != 0.0:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _set_psi0(harm, t, p0):
+    """ψ⁰(t) of a smooth control from its harmonics (rows 1, cos 2πt, sin 2πt, …)."""
+    kk = harm.shape[0]
+    if kk == 0:
+        return
+    n = p0.size
+    for i in range(n):
+        p0[i] = harm[0, i]
+    for mh in range(1, (kk - 1) // 2 + 1):
+        cm = np.cos(2.0 * np.pi * mh * t)
+        sm = np.sin(2.0 * np.pi * mh * t)
+        for i in range(n):
+            p0[i] += harm[2 * mh - 1, i] * cm + harm[2 * mh, i] * sm
+
+
+@njit(cache=True)
+def _rhs_into(y, m, adiag, c, psi0, damping, ex, out, a, b, lo, v1, v2, v3):
     """``_rhs`` without allocations (same arithmetic): out = f(y); a, b, lo (N×N) and
     v1, v2, v3 (N) are work arrays."""
     n = c.size
@@ -126,6 +201,8 @@ def _rhs_into(y, m, adiag, c, psi0, damping, out, a, b, lo, v1, v2, v3):
         psi = y[i] - (y[i - 1] if i > 0 else 0.0)
         dpsi = y[n + i] - (y[n + i - 1] if i > 0 else 0.0)
         v1[i] = -c[i] * (psi - psi0[i]) - damping * dpsi
+    if _has_extra(ex):
+        _extra_qrel_add(y, ex, v1)
     for i in range(n):
         v2[i] = v1[i] - (v1[i + 1] if i < n - 1 else 0.0)
     for i in range(n):
@@ -141,7 +218,7 @@ def _rhs_into(y, m, adiag, c, psi0, damping, out, a, b, lo, v1, v2, v3):
 
 
 @njit(cache=True)
-def _force_jac(y, acc, m, adiag, c, psi0, damping):
+def _force_jac(y, acc, m, adiag, c, psi0, damping, ex):
     """A(φ) and D = [∂/∂φ, ∂/∂φ̇] of (Q − Bφ̇² − Aα) at fixed α = ``acc``: J = A⁻¹D."""
     n = c.size
     phi = y[:n]
@@ -175,14 +252,29 @@ def _force_jac(y, acc, m, adiag, c, psi0, damping):
         for j in range(n):
             rhs[i, j] += c0[i, j] * v[j] - b[i, j] * acc[j]
             rhs[i, n + j] -= 2.0 * b[i, j] * w[j]
+    if _has_extra(ex):  # the extra effects' derivatives by forward differences
+        e0 = np.zeros(n)
+        _extra_qrel_add(y, ex, e0)
+        yp = y.copy()
+        e1 = np.empty(n)
+        for col in range(2 * n):
+            hh = 1e-7 * max(1.0, abs(y[col]))
+            yp[col] = y[col] + hh
+            e1[:] = 0.0
+            _extra_qrel_add(yp, ex, e1)
+            yp[col] = y[col]
+            for i in range(n):
+                d_i = (e1[i] - e0[i]) / hh
+                d_n = (e1[i + 1] - e0[i + 1]) / hh if i < n - 1 else 0.0
+                rhs[i, col] += d_i - d_n
     return a, rhs
 
 
 @njit(cache=True)
-def _jac(y, m, adiag, c, psi0, damping):
+def _jac(y, m, adiag, c, psi0, damping, ex):
     n = c.size
-    acc = _rhs(y, m, adiag, c, psi0, damping)[n:]
-    a, d = _force_jac(y, acc, m, adiag, c, psi0, damping)
+    acc = _rhs(y, m, adiag, c, psi0, damping, ex)[n:]
+    a, d = _force_jac(y, acc, m, adiag, c, psi0, damping, ex)
     jac = np.zeros((2 * n, 2 * n))
     for i in range(n):
         jac[i, n + i] = 1.0
@@ -209,14 +301,14 @@ def _stage_solve(lu, piv, a, d, s, r):
 
 
 @njit(cache=True)
-def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping):
+def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, ex):
     """Rodas3 on one interval of constant control; returns (y_end, values at t_eval, stats)."""
     gamma = 0.5
     y = y0.copy()
     t = t0
     span = t1 - t0
     size = y.size
-    f0 = _rhs(y, m, adiag, c, psi0, damping)
+    f0 = _rhs(y, m, adiag, c, psi0, damping, ex)
     out = np.empty((t_eval.size, size))
     k_out = 0
     nfev, njev, nsteps, nrej = 1, 0, 0, 0
@@ -229,17 +321,17 @@ def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping):
     while t < t1:
         if t + h > t1 or t1 - (t + h) < 1e-12 * span:
             h = t1 - t
-        am, dm = _force_jac(y, f0[y.size // 2:], m, adiag, c, psi0, damping)
+        am, dm = _force_jac(y, f0[y.size // 2:], m, adiag, c, psi0, damping, ex)
         njev += 1
         while True:
             sg = 1.0 / (h * gamma)
             lu, piv = _lu(_stage_matrix(am, dm, sg))
             k1 = _stage_solve(lu, piv, am, dm, sg, f0)
             k2 = _stage_solve(lu, piv, am, dm, sg, f0 + (4.0 / h) * k1)
-            f3 = _rhs(y + 2.0 * k1, m, adiag, c, psi0, damping)
+            f3 = _rhs(y + 2.0 * k1, m, adiag, c, psi0, damping, ex)
             k3 = _stage_solve(lu, piv, am, dm, sg, f3 + (k1 - k2) / h)
             y4 = y + 2.0 * k1 + k3
-            f4 = _rhs(y4, m, adiag, c, psi0, damping)
+            f4 = _rhs(y4, m, adiag, c, psi0, damping, ex)
             k4 = _stage_solve(lu, piv, am, dm, sg, f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
             y_new = y4 + k4
             nfev += 2
@@ -254,7 +346,7 @@ def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping):
                 h *= 0.2
             if h < 1e-14 * max(1.0, abs(t)):
                 return y, out[:k_out], np.array([nfev, njev, nsteps, nrej, -1])
-        f_new = _rhs(y_new, m, adiag, c, psi0, damping)
+        f_new = _rhs(y_new, m, adiag, c, psi0, damping, ex)
         nfev += 1
         nsteps += 1
         t_new = t + h
@@ -397,7 +489,7 @@ def _change_d(dd, order, factor, rm, um, tmp):
 
 
 @njit(cache=True)
-def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa):
+def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa, ex, harm):
     """Variable-order (≤ 3) BDF/NDF on one interval of constant control, as scipy's BDF.
 
     ``kappa`` (orders 0..3): zeros give the BDF, ``NDF_KAPPA`` scipy's NDF. Returns
@@ -405,7 +497,9 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
     flag −1 is a step-size underflow, −2 the step budget (``BDF_BUDGET_STEPS``). A
     Jacobian re-evaluated after a failed Newton iteration needs the acceleration there:
     that right-hand side is counted in njev, as scipy counts an analytic Jacobian that
-    evaluates it internally.
+    evaluates it internally. ``ex`` holds the compiled extra effects (``N_EXTRA``
+    values, zeros for none); ``harm`` (K, N), if it has rows, makes ψ⁰ the smooth law's
+    ψ⁰(t) (harmonics as in ``_set_psi0``), set at the time of every evaluation.
     """
     n = c.size
     size = y0.size
@@ -450,8 +544,10 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
     v3 = np.empty(n)
     k_out = 0
     nfev, njev, nsteps, nlu = 0, 0, 0, 0
+    psi0 = psi0.copy()  # ψ⁰(t) when harm has rows
+    _set_psi0(harm, t0, psi0)
 
-    _rhs_into(y, m, adiag, c, psi0, damping, f, wa, wb, wl, v1, v2, v3)
+    _rhs_into(y, m, adiag, c, psi0, damping, ex, f, wa, wb, wl, v1, v2, v3)
     nfev += 1
     # select_initial_step (order 1)
     for i in range(size):
@@ -465,7 +561,8 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
     h0 = min(h0, span)
     for i in range(size):
         y_new[i] = y[i] + h0 * f[i]
-    _rhs_into(y_new, m, adiag, c, psi0, damping, fk, wa, wb, wl, v1, v2, v3)
+    _set_psi0(harm, t0 + h0, psi0)
+    _rhs_into(y_new, m, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3)
     nfev += 1
     for i in range(size):
         dy[i] = fk[i] - f[i]
@@ -476,7 +573,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
         h1 = (0.01 / max(d1, d2)) ** 0.5
     h_abs = min(100.0 * h0, h1, span)
 
-    am, dm = _force_jac(y, f[n:], m, adiag, c, psi0, damping)
+    am, dm = _force_jac(y, f[n:], m, adiag, c, psi0, damping, ex)
     njev += 1
     for i in range(size):
         dd[0, i] = y[i]
@@ -507,6 +604,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
                 lu_valid = False
             h = t_new - t
             h_abs = abs(h)
+            _set_psi0(harm, t_new, psi0)
             for i in range(size):
                 acc = 0.0
                 for k in range(order + 1):
@@ -534,7 +632,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
                 dy_norm_old = -1.0
                 for k in range(newton_maxiter):
                     n_iter = k + 1
-                    _rhs_into(y_new, m, adiag, c, psi0, damping, fk, wa, wb, wl, v1, v2, v3)
+                    _rhs_into(y_new, m, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3)
                     nfev += 1
                     finite = True
                     for i in range(size):
@@ -568,8 +666,8 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa)
                 if not converged:
                     if current_jac:
                         break
-                    _rhs_into(y_predict, m, adiag, c, psi0, damping, fk, wa, wb, wl, v1, v2, v3)
-                    am, dm = _force_jac(y_predict, fk[n:], m, adiag, c, psi0, damping)
+                    _rhs_into(y_predict, m, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3)
+                    am, dm = _force_jac(y_predict, fk[n:], m, adiag, c, psi0, damping, ex)
                     njev += 1
                     lu_valid = False
                     current_jac = True
@@ -746,7 +844,11 @@ def warm_up() -> None:
     m = np.array([[1.5, 0.5], [0.5, 0.5]])
     adiag = np.array([4.0 / 3.0, 1.0 / 3.0])
     y = np.zeros(2 * n)
-    rodas3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0)
+    ex = np.zeros(N_EXTRA)
+    rodas3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
+                ex)
     bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
-              BDF_KAPPA)
+              BDF_KAPPA, ex, np.zeros((0, n)))
+    bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
+              BDF_KAPPA, np.ones(N_EXTRA), np.zeros((3, n)))
     pava_bounded(np.ones(3), np.ones(3), np.ones(3), np.zeros(3), np.ones(3), -1.0, 1.0, np.inf)

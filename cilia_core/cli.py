@@ -74,9 +74,19 @@ def _parser() -> argparse.ArgumentParser:
     d = sub.add_parser("diagnose", help="rank the physical effects the model is missing",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_trace_options(d)
-    d.add_argument("--control", default="smooth", help="control law used for the ranking (default: %(default)s)")
+    d.add_argument("--control", choices=["auto", "free", "smooth"], default="auto",
+                   help="control law family: auto chooses law and size by the information criterion "
+                   "(default: %(default)s)")
+    d.add_argument("--law-size", type=int, default=None,
+                   help="fix the law's size: L intervals (free) or M harmonics (smooth) (default: chosen)")
     d.add_argument("--effects", default="", help="effects already included, comma-separated (default: none)")
-    d.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law (default: 2)")
+    d.add_argument("--min-delta-ic", type=_number, default=10.0,
+                   help="information-criterion drop an effect needs to be significant (default: %(default)g)")
+    d.add_argument("--jobs", type=int, default=None,
+                   help="worker processes for the candidates (default: every core)")
+    d.add_argument("--functional", choices=["weak", "strong"], default="weak",
+                   help="criterion of the control identification (default: %(default)s)")
+    d.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     bt = sub.add_parser("batch", help="fit many traces and write one summary table (CSV)",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -154,18 +164,33 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
     from .diagnose import diagnose
 
     trace = _load(args)
-    kw = {}
-    if args.harmonics is not None:
-        kw["n_harmonics"] = args.harmonics
-    dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
-                  effects=_effects(args.effects), **kw)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=100, desc="diagnosis", unit="%", file=sys.stderr, leave=False,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining} {postfix}")
+
+    def progress(frac: float, text: str) -> None:
+        if bar is not None:
+            bar.update(int(round(100 * frac)) - bar.n)
+            bar.set_postfix_str(text, refresh=True)
+
+    try:
+        dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
+                      law_size=args.law_size, effects=_effects(args.effects),
+                      min_delta_ic=args.min_delta_ic, n_jobs=args.jobs,
+                      functional=args.functional, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
     out = dg.to_json()
     print(f"{trace.source}: {trace.n_frames} frames")
     print(dg.summary())
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
         print(f"wrote {args.json}")
-    return 0
+    return 0 if dg.ok else 1
 
 
 def _cmd_batch(args: argparse.Namespace) -> int:

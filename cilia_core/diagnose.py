@@ -1,82 +1,134 @@
 """Missing physics: where the model fails, which effect is missing, and the error as effects are added.
 
-MODEL.md §6: free equilibria absorb almost any missing force, so the ranking here rests
-on evidence the control cannot absorb:
+Free equilibria absorb almost any missing force (docs/model.md, "Missing physics"), and a
+force residual depends on the control law assumed. So every candidate is scored in
+**trajectory space** (:mod:`cilia_core.trajectory`): the forward motion of the model,
+identified on the other beats, against the held-out beat's measured angles.
 
-- a **parsimonious law** (``smooth``: constant c_i, ψ⁰_i(t) with M harmonics), so a missing
-  effect is left in the residual instead of being hidden in c(t) and ψ⁰(t);
-- a **held-out** error: each recorded beat is smoothed on its own, the model is fitted to
-  the other beats and predicts the force of the one left out (leave-one-beat-out; with a
-  single beat, contiguous phase blocks are held out). Extra parameters that fit noise
-  make the prediction worse, so the criterion does not reward them;
-- the residual is compared in harmonics ≤ K of the beat (K = 2M by default). The smooth
-  law absorbs every effect's harmonics ≤ M, so the evidence is in harmonics M+1…K, where
-  the derivative noise of the spline is still small.
-
-An effect is *significant* when adding it lowers the held-out error by at least
-``min_gain`` and in every held-out beat.
+1. **The control law is part of the model.** A ladder of laws (smooth with M harmonics,
+   free with L intervals) is scored by the same criterion, and the one with the lowest
+   information criterion IC = n_eff·log(RSS/n) + p·log(n_eff) on the held-out angle
+   residuals is the base. n_eff discounts residuals that are correlated in phase (model
+   error rather than noise), from their lag-1 correlation. Laws richer than the base
+   stay in the ranking as candidate explanations.
+2. **Each effect** gets the coefficients θ that minimise the held-out trajectory error,
+   with the control re-identified exactly at every θ.
+3. **Significant** means ΔIC ≤ −``min_delta_ic`` against the base (10 by default: "very
+   strong" evidence on the usual scale), a lower error in every held-out fold, and a
+   gain of at least ``min_gain`` (2%) in held-out RMS error. Each effect is scored with
+   the base law and with the simpler laws of its family (the base may have grown to
+   absorb the very effect), and its best pair (law, effect) stands for it.
+4. **Multiple shooting.** Each quarter cycle is simulated from the training spline's
+   state at its start, so a slow drift of the whole chain over a cycle does not count
+   as a dynamical error that any dissipative effect could "explain".
+   Candidates whose IC lies within ``min_delta_ic`` of a significant one are listed in
+   each other's ``confounded_with``: the data do not separate them.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+import multiprocessing as mp
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
-from .chain import resample_chain, to_relative
-from .effects import EFFECTS, Effect, extras_for, feature_stack, make_effect, make_effects
-from .errors import CiliaInputError
+from .chain import resample_chain
+from .effects import EFFECTS, Effect, make_effect, make_effects
+from .errors import CiliaCancelled, CiliaInputError
 from .forward import simulate
 from .identify import identify_free, psi0_bounds
-from .inverse import inverse_dynamics
-from .laws import (
-    LAWS,
-    ControlLaw,
-    LawFit,
-    band_limit,
-    default_band,
-    harmonic_basis,
-    identify_law,
-    positional_target,
-)
-from .pipeline import check_params, phase_grid, resolve_period
-from .smoothing import fold_phase, smooth_periodic
+from .laws import LAWS, LawFit
+from .pipeline import check_params, resolve_period
+from .problems import Problem
+from .smoothing import fold_phase
 from .trace import Trace
+from .trajectory import (
+    EffectFit,
+    Fold,
+    LawSpec,
+    effective_count,
+    fit_effect,
+    force_space_start,
+    heldout_residual,
+    information_criterion,
+    make_folds,
+    split_folds,
+)
 
 ERROR_METRIC = (
-    "held-out RMS force residual (harmonics ≤ {band} of the beat), relative to the RMS "
-    "active force Q^rel + bψ̇; {cv}"
+    "held-out trajectory error: RMS of forward-simulated (from the training spline's state "
+    "at each quarter cycle) minus measured angles over the held-out frames, relative to the "
+    "RMS of the measured angles about their mean (1 = explains none of the motion); {cv}; "
+    "models compared by IC = n_eff·log(RSS/n) + p·log(n_eff), n_eff the residuals counted "
+    "as independent (lag-1 correlation)"
 )
+GRID_OFFSETS = (0.0, 1 / 3, 2 / 3)  # a free law's switch grid need not start at frame 0
+DEFAULT_LADDER: tuple[LawSpec, ...] = (
+    LawSpec("smooth", 1), LawSpec("smooth", 2), LawSpec("smooth", 3), LawSpec("smooth", 4),
+    *(LawSpec("free", size, off) for size in (5, 10, 20) for off in GRID_OFFSETS),
+)
+ControlChoice = Literal["auto", "free", "smooth"]
+HELD_OUT_LIMIT = 1.0  # a held-out error above this: the model explains none of the motion
+EFFECT_LAW_WINDOW = 10.0  # effects are also tried on simpler laws whose error is within this factor
 
 
 # ------------------------------------------------------------------ results
 @dataclass(frozen=True)
 class EffectScore:
-    """One candidate effect added alone to the model and refitted."""
+    """One candidate explanation (an effect, or a richer control law) scored against the base."""
 
     effect: str
     error_before: float
     error_after: float
     coefficients: dict[str, float]
-    uncertainty: dict[str, float]  # jackknife standard error over the held-out folds
+    uncertainty: dict[str, float]  # Gauss-Newton standard error (white-noise assumption)
     significant: bool
+    kind: Literal["effect", "control"] = "effect"
+    confounded_with: tuple[str, ...] = ()
+    delta_ic: float = 0.0  # IC(candidate) − IC(base); negative favours the candidate
+    n_params: int = 0  # parameters the candidate adds to the base
     gain: float = 0.0  # 1 − after/before
+    law: str = ""  # the control law this candidate was scored under
     folds_improved: int = 0
     n_folds: int = 0
     explanation: str = ""
+    p_value: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "effect": self.effect, "error_before": _f(self.error_before),
+            "effect": self.effect, "kind": self.kind, "error_before": _f(self.error_before),
             "error_after": _f(self.error_after), "gain": _f(self.gain),
             "coefficients": {k: _f(v) for k, v in self.coefficients.items()},
             "uncertainty": {k: _f(v) for k, v in self.uncertainty.items()},
-            "significant": bool(self.significant), "folds_improved": int(self.folds_improved),
-            "n_folds": int(self.n_folds), "explanation": self.explanation,
+            "significant": bool(self.significant), "confounded_with": list(self.confounded_with),
+            "delta_ic": _f(self.delta_ic), "n_params": int(self.n_params), "law": self.law,
+            "folds_improved": int(self.folds_improved), "n_folds": int(self.n_folds),
+            "p_value": self.p_value, "explanation": self.explanation,
         }
+
+
+@dataclass(frozen=True)
+class LawScore:
+    """One rung of the control-law ladder, scored with the effects already in the model."""
+
+    label: str
+    law: str
+    size: int
+    n_params: int
+    error: float
+    ic: float
+    failed_runs: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"label": self.label, "law": self.law, "size": self.size,
+                "n_params": self.n_params, "error": _f(self.error), "ic": _f(self.ic),
+                "failed_runs": self.failed_runs}
 
 
 @dataclass(frozen=True)
@@ -132,16 +184,21 @@ class ErrorHistory:
                 for e in self.entries]
 
 
+
+
 @dataclass
 class Diagnosis:
-    """The base model's failure and the candidate effects ranked best first."""
+    """The base model's failure and the candidate explanations ranked best first."""
 
     ranking: list[EffectScore]
     error_metric: str
     law: str
+    control: dict[str, Any]  # the law chosen: label, law, size, n_params, reason
+    laws: list[LawScore]
     effects: tuple[str, ...]  # already in the model
-    coefficients: dict[str, dict[str, float]]  # of the included effects (all beats)
+    coefficients: dict[str, dict[str, float]]  # of the included effects
     base_error: float  # held-out error of the model as it stands
+    base_error_deg: float
     n_params: int
     phase_bins: np.ndarray  # (B+1,) bin edges in phase
     force_residual: np.ndarray  # (B, N) RMS force residual / RMS active force, by phase bin
@@ -149,24 +206,39 @@ class Diagnosis:
     flags: list[ImplausibleFlag]
     history: ErrorHistory
     params: dict[str, Any]
+    problems: list[Problem] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
     _trace: Trace | None = field(default=None, repr=False)
     _options: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    @property
     def model_label(self) -> str:
-        return f"{self.law} + {','.join(self.effects) or 'none'}"
+        return f"{self.control['label']} + {','.join(self.effects) or 'none'}"
 
     @property
     def best(self) -> EffectScore | None:
-        """The top-ranked effect if it is significant."""
-        return self.ranking[0] if self.ranking and self.ranking[0].significant else None
+        """The top-ranked effect if it is significant and not confounded with another."""
+        for s in self.ranking:
+            if s.kind == "effect":
+                return s if s.significant and not s.confounded_with else None
+        return None
 
     def add(self, effect: str | Effect) -> Diagnosis:
-        """Add an effect to the model, refit, re-rank the rest; the history grows by one."""
+        """Add an effect to the model, refit, re-rank the rest; the history grows by one.
+
+        The control law chosen for this model is kept, so the errors stay comparable.
+        """
         if self._trace is None:
             raise ValueError("this diagnosis has no trace attached")
         opts = dict(self._options)
         opts["effects"] = tuple(self._options.get("effects", ())) + (effect,)
+        opts["control"] = self.control["law"]
+        opts["law_size"] = self.control["size"]
+        opts["law_offset"] = self.control.get("offset", 0.0)
         return diagnose(self._trace, history=self.history, **opts)
 
     def flags_by_kind(self) -> dict[str, int]:
@@ -180,12 +252,17 @@ class Diagnosis:
             return None if x is None else np.where(np.isfinite(x), x, None).tolist()
 
         return {
+            "ok": self.ok,
+            "problems": [p.to_json() for p in self.problems],
             "ranking": [s.to_json() for s in self.ranking],
             "error_metric": self.error_metric,
+            "control": self.control,
+            "laws": [x.to_json() for x in self.laws],
             "law": self.law,
             "effects": list(self.effects),
             "coefficients": self.coefficients,
             "base_error": _f(self.base_error),
+            "base_error_deg": _f(self.base_error_deg),
             "n_params": self.n_params,
             "best": self.best.effect if self.best else None,
             "phase_bins": self.phase_bins.tolist(),
@@ -195,279 +272,473 @@ class Diagnosis:
             "implausible_counts": self.flags_by_kind(),
             "history": self.history.to_json(),
             "params": self.params,
+            "timings_s": {k: float(v) for k, v in self.timings.items()},
         }
 
     def summary(self) -> str:
         """Plain-text table of the ranking, as the CLI prints it."""
-        lines = [f"model: {self.model_label}   held-out error {self.base_error:.4g}",
-                 f"{'effect':22s} {'before':>9s} {'after':>9s} {'gain':>7s}  sig  coefficients"]
+        lines = [f"control law: {self.control['label']} ({self.control['reason']})",
+                 f"model: {self.model_label}   held-out error {self.base_error:.4g} "
+                 f"({self.base_error_deg:.3g}°)",
+                 f"{'candidate':26s} {'before':>8s} {'after':>8s} {'gain':>7s} {'ΔIC':>8s}  sig  "
+                 "coefficients"]
         for s in self.ranking:
             co = ", ".join(f"{k}={v:.4g}±{s.uncertainty.get(k, np.nan):.2g}"
                            for k, v in s.coefficients.items())
-            lines.append(f"{s.effect:22s} {s.error_before:9.4g} {s.error_after:9.4g} "
-                         f"{s.gain:+7.1%}  {'yes' if s.significant else ' no'}  {co}")
+            name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
+            sig = "yes" if s.significant else " no"
+            extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""
+            lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
+                         f"{s.delta_ic:8.1f}  {sig}  {co}{extra}")
+        if self.problems:
+            lines.append("problems:")
+            lines += [f"  - {p.kind}: {p.message}" for p in self.problems]
         return "\n".join(lines)
 
 
-def _f(x: float) -> float | None:
+def _f(x: float | None) -> float | None:
+    if x is None:
+        return None
     x = float(x)
     return x if np.isfinite(x) else None
 
 
-# ------------------------------------------------------------------ data
-@dataclass
-class _Samples:
-    """Smoothed motion and inverse-dynamics target on the phase grid."""
-
-    t: np.ndarray
-    phi: np.ndarray
-    dphi: np.ndarray
-    psi: np.ndarray
-    y: np.ndarray  # Q^rel + bψ̇
-    feats: dict[tuple[str, int | None], np.ndarray] = field(default_factory=dict)
+# ------------------------------------------------------------------ parallel map
+_WORKER: dict[str, Any] = {}
 
 
-_band = band_limit
+def _init_worker(payload: dict[str, Any]) -> None:
+    _WORKER.clear()
+    _WORKER.update(payload)
 
 
-def _samples(phase, phi, t, damping, smoothing) -> _Samples:
-    sb = smooth_periodic(phase, phi, lam=smoothing)
-    p, dp, ddp = sb(t, 0), sb(t, 1), sb(t, 2)
-    _, q_rel = inverse_dynamics(p, dp, ddp)
-    return _Samples(t=t, phi=p, dphi=dp, psi=to_relative(p), y=positional_target(q_rel, dp, damping))
+def _run_task(task: tuple) -> tuple:
+    kind, key, kw = task
+    folds = _WORKER["folds"]
+    if kind == "law":
+        r, failed = heldout_residual(folds, kw.pop("spec"), **kw)
+        return key, (r, failed)
+    return key, fit_effect(folds, kw.pop("spec"), kw.pop("effect"), **kw)
 
 
+def _map_tasks(tasks: list[tuple], folds: list[Fold], *, n_jobs: int,
+               on_done: Callable[[Any, Any], None], cancel: threading.Event | None) -> None:
+    """Run tasks (in worker processes when n_jobs > 1); call on_done(key, result) as each ends."""
+    def check() -> None:
+        if cancel is not None and cancel.is_set():
+            raise CiliaCancelled("diagnosis cancelled")
+
+    if n_jobs <= 1 or len(tasks) <= 1:
+        _init_worker({"folds": folds})
+        for t in tasks:
+            check()
+            key, res = _run_task(t)
+            on_done(key, res)
+        return
+    # fork is cheapest and works from unguarded scripts; with other threads alive (the
+    # app) a fork could copy a held lock, so a fork server (preloaded with us) is used
+    if threading.active_count() == 1 and "fork" in mp.get_all_start_methods():
+        ctx = mp.get_context("fork")
+    else:
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["cilia_core.diagnose"])
+    pool = ctx.Pool(min(n_jobs, len(tasks)), initializer=_init_worker,
+                    initargs=({"folds": folds},))
+    try:
+        pending = pool.imap_unordered(_run_task, tasks)
+        for _ in range(len(tasks)):
+            while True:
+                check()
+                try:
+                    key, res = pending.next(timeout=0.2)
+                    break
+                except mp.TimeoutError:
+                    continue
+            on_done(key, res)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+
+
+# ------------------------------------------------------------------ diagnosis
 def beat_index(time: np.ndarray, period: float) -> tuple[np.ndarray, list[int]]:
     """Beat number of each frame and the beats that are complete (enough frames)."""
     idx = np.floor((time - time[0]) / period + 1e-9).astype(int)
     counts = np.bincount(idx)
-    need = max(8, int(0.9 * np.median(counts[counts > 0])))
+    need = max(4, int(0.9 * np.median(counts[counts > 0])))
     return idx, [int(k) for k in np.flatnonzero(counts >= need)]
 
 
-class _Fitter:
-    """Fits one law + effects to stacks of samples, band-limited, and predicts held-out ones."""
-
-    def __init__(self, law, n_harmonics, n_intervals, stiffness_max, band):
-        self.law, self.m, self.l, self.cmax, self.band = (
-            law, n_harmonics, n_intervals, stiffness_max, band)
-
-    def _feats(self, s: _Samples, effects: Sequence[Effect]) -> np.ndarray:
-        for e in effects:
-            if (e.name, self.band) not in s.feats:
-                s.feats[e.name, self.band] = _band(
-                    feature_stack([e], s.t, s.phi, s.dphi)[0], self.band)
-        if not effects:
-            return np.zeros(s.psi.shape + (0,))
-        return np.concatenate([s.feats[e.name, self.band] for e in effects], axis=-1)
-
-    def fit(self, data: Sequence[_Samples], effects: Sequence[Effect]) -> LawFit:
-        lo = np.concatenate([e.coef_bounds()[0] for e in effects]) if effects else np.zeros(0)
-        hi = np.concatenate([e.coef_bounds()[1] for e in effects]) if effects else np.zeros(0)
-        labels = [(e.name, c) for e in effects for c in e.coefficients]
-        psi = [_band(s.psi, self.band) for s in data]
-        y = [_band(s.y, self.band) for s in data]
-        f = [self._feats(s, effects) for s in data]
-        if self.law == "free":  # the grid layout is per interval: fit the mean beat
-            t, psi, y, f = data[0].t, np.mean(psi, 0), np.mean(y, 0), np.mean(f, 0)
-        else:
-            t = np.concatenate([s.t for s in data])
-            psi, y, f = np.concatenate(psi), np.concatenate(y), np.concatenate(f)
-        return identify_law(self.law, t, psi, y, features=f, theta_bounds=(lo, hi),
-                            labels=labels, n_intervals=self.l, n_harmonics=self.m,
-                            stiffness_max=self.cmax)
-
-    def predict_residual(self, fit: LawFit, s: _Samples, effects: Sequence[Effect],
-                         rows: np.ndarray | None = None) -> np.ndarray:
-        psi, y = _band(s.psi, self.band), _band(s.y, self.band)
-        if fit.law == "smooth":
-            ctl = fit.control
-            model = -ctl.stiffness * psi + harmonic_basis(s.t, ctl.n_harmonics) @ ctl.d_coef
-        else:
-            m = s.t.size // self.l
-            model = (-np.repeat(fit.control.c, m, 0) * psi
-                     + np.repeat(fit.control.c * fit.control.psi0, m, 0))
-        if effects:
-            model = model + self._feats(s, effects) @ fit.theta
-        r = model - y
-        return r if rows is None else r[rows]
+def _ladder(control: str, law_size: int | None) -> list[LawSpec]:
+    if law_size is not None and control == "smooth":
+        return [LawSpec("smooth", int(law_size))]
+    if law_size is not None and control == "free":
+        return [LawSpec("free", int(law_size), off) for off in GRID_OFFSETS]
+    if control == "auto":
+        return list(DEFAULT_LADDER)
+    return [s for s in DEFAULT_LADDER if s.law == control]
 
 
-# ------------------------------------------------------------------ diagnosis
 def diagnose(
     trace: Trace,
     *,
     n_rods: int | None = None,
     damping: float = 5000.0,
-    control: ControlLaw = "smooth",
+    control: ControlChoice = "auto",
+    law_size: int | None = None,
+    law_offset: float | None = None,
     effects: Iterable[str | Effect] = (),
-    n_harmonics: int = 2,
     candidates: Iterable[str | Effect] | None = None,
-    n_intervals: int = 50,
     stiffness_max: float = np.inf,
     smoothing: float | None = None,
     period: float | None = None,
-    band: int | None = None,
-    min_gain: float = 0.05,
+    functional: Literal["weak", "strong"] = "weak",
+    min_delta_ic: float = 10.0,
+    min_gain: float = 0.02,
     n_bins: int = 20,
     simulate_angles: bool = True,
     history: ErrorHistory | None = None,
+    n_jobs: int | None = None,
+    max_nfev: int = 6,
+    progress: Callable[[float, str], None] | None = None,
+    cancel: threading.Event | None = None,
 ) -> Diagnosis:
-    """Rank every effect not yet in the model by how much of its held-out error it explains.
+    """Rank every effect not yet in the model, and richer control laws, in trajectory space.
 
-    ``effects`` are already in the model; ``candidates`` defaults to every registered
-    effect. ``band`` is K (harmonics compared; default 2·M for the smooth law, all for the
-    free law). ``history`` receives the model as it stands.
+    ``control`` "auto" chooses the law from :data:`DEFAULT_LADDER` by the information
+    criterion; "free" or "smooth" restricts the ladder to that family, and ``law_size``
+    (L or M) fixes it. ``effects`` are already in the model (their θ is fitted the same
+    way); ``candidates`` defaults to every registered effect. ``n_jobs`` worker processes
+    (default: every core) score the candidates; ``progress(fraction, text)`` is called as
+    work ends, and setting ``cancel`` stops the work with :class:`CiliaCancelled`.
     """
+    t_start = time.perf_counter()
     n_rods = trace.n_rods if n_rods is None else n_rods
-    check_params(n_rods=n_rods, n_intervals=n_intervals, damping=damping,
+    check_params(n_rods=n_rods, n_intervals=10, damping=damping,
                  stiffness_max=stiffness_max, smoothing=smoothing)
-    if control not in LAWS:
-        raise CiliaInputError(f"unknown control law {control!r}; choose from {', '.join(LAWS)}")
-    if not (isinstance(n_harmonics, int | np.integer) and 0 <= n_harmonics <= 50):
-        raise CiliaInputError(f"number of harmonics M must be an integer in 0…50, got {n_harmonics}")
+    if control not in ("auto", *LAWS):
+        raise CiliaInputError(f"unknown control law {control!r}; choose auto, free or smooth")
+    if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
+        raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")
+    if functional not in ("weak", "strong"):
+        raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
     if not 0 <= min_gain < 1:
         raise CiliaInputError(f"min_gain must be in [0, 1), got {min_gain}")
+    if not (np.isfinite(min_delta_ic) and min_delta_ic >= 0):
+        raise CiliaInputError(f"min_delta_ic must be a number ≥ 0, got {min_delta_ic}")
     effects_in = tuple(effects)
     included = make_effects(effects_in)
     names_in = {e.name for e in included}
-    cand = make_effects(EFFECTS if candidates is None else candidates)
-    cand = [e for e in cand if e.name not in names_in]
-    options = dict(n_rods=n_rods, damping=damping, control=control, effects=effects_in,
-                   n_harmonics=n_harmonics, candidates=candidates, n_intervals=n_intervals,
-                   stiffness_max=stiffness_max, smoothing=smoothing, period=period, band=band,
-                   min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles)
+    cand = [e for e in make_effects(EFFECTS if candidates is None else candidates)
+            if e.name not in names_in]
+    options = dict(n_rods=n_rods, damping=damping, control=control, law_size=law_size,
+                   law_offset=law_offset,
+                   effects=effects_in, candidates=candidates, stiffness_max=stiffness_max,
+                   smoothing=smoothing, period=period, functional=functional,
+                   min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
+                   n_jobs=n_jobs, max_nfev=max_nfev)
+    jobs = os.cpu_count() or 1 if n_jobs is None else max(1, int(n_jobs))
+    timings: dict[str, float] = {}
+    say = progress or (lambda frac, text: None)
 
     phi_frames = resample_chain(trace.phi, n_rods)
-    per, _ = resolve_period(trace, period)
+    per, per_info = resolve_period(trace, period)
     phase = fold_phase(trace.time, per)
-    t = phase_grid(n_intervals)
-    if control == "smooth":
-        k_band = band if band is not None else default_band(n_harmonics, t.size)
-    else:
-        k_band = None
-    fitter = _Fitter(control, n_harmonics, n_intervals, stiffness_max, k_band)
-    full = _samples(phase, phi_frames, t, damping, smoothing)
     bidx, complete = beat_index(trace.time, per)
-    if len(complete) >= 2:
-        beats = [_samples(phase[bidx == k], phi_frames[bidx == k], t, damping, smoothing)
-                 for k in complete]
-        folds = [([b for j, b in enumerate(beats) if j != k], beats[k], None)
-                 for k in range(len(beats))]
-        cv_text = f"leave-one-beat-out over {len(beats)} beats"
-    else:  # one beat: hold out contiguous phase blocks
-        n_f = 5
-        block = np.minimum((t * n_f).astype(int), n_f - 1)
-        folds = [(None, full, block == k) for k in range(n_f)]
-        cv_text = f"{n_f} held-out phase blocks (one beat)"
-    metric = ERROR_METRIC.format(band=k_band if k_band is not None else "all", cv=cv_text)
+    folds, cv_text = make_folds(phase, phi_frames, bidx, complete, damping=damping,
+                                smoothing=smoothing)
+    n_obs = int(sum(f.test_phi.size for f in folds))
+    scale = float(np.sqrt(np.mean(np.concatenate(
+        [(f.test_phi - f.test_phi.mean(axis=0)).ravel() for f in folds]) ** 2))) or 1.0
+    timings["prepare"] = time.perf_counter() - t_start
+    say(0.02, f"smoothed {len(folds)} folds ({cv_text})")
 
-    def held_out(effs: Sequence[Effect]) -> tuple[float, np.ndarray, np.ndarray]:
-        num, per_fold, thetas, den = 0.0, [], [], 0.0
-        for train, test, rows in folds:
-            if train is None:
-                f = _fit_rows(fitter, full, effs, ~rows)
-            else:
-                f = fitter.fit(train, effs)
-            r = fitter.predict_residual(f, test, effs, rows)
-            yb = _band(test.y, k_band)
-            yb = yb if rows is None else yb[rows]
-            num += float(np.sum(r**2))
-            den += float(np.sum(yb**2))
-            per_fold.append(float(np.sum(r**2)))
-            thetas.append(f.theta)
-        return float(np.sqrt(num / max(den, 1e-300))), np.array(per_fold), np.array(thetas)
+    common = dict(stiffness_max=stiffness_max, functional=functional)
+    ladder = _ladder(control, law_size)
+    if law_offset is not None and law_size is not None:
+        ladder = [LawSpec(control, int(law_size), float(law_offset))]
+    n_units = (len(ladder) if not included else 1) + len(included) + len(cand)
+    done = [0]
 
-    base_err, base_folds, _ = held_out(included)
-    base_fit = fitter.fit([full], included)
-    ranking = []
-    for e in cand:
-        err, folds_e, thetas = held_out(included + [e])
-        fit_e = fitter.fit([full], included + [e])
-        sl = slice(len(base_fit.theta), None)
-        th = fit_e.theta[sl]
-        jk = _jackknife(thetas[:, sl])
-        gain = 1.0 - err / base_err if base_err > 0 else 0.0
-        improved = int(np.sum(folds_e < base_folds * (1 - 1e-9)))
+    def step(text: str) -> None:
+        done[0] += 1
+        say(min(0.98, 0.02 + 0.96 * done[0] / max(n_units, 1)), text)
+
+    def rel(rss: float) -> float:
+        return float(np.sqrt(rss / n_obs)) / scale
+
+    # 1. the base law (with included effects at θ = 0 while the law is chosen)
+    t0 = time.perf_counter()
+    law_res: dict[Any, Any] = {}
+
+    def law_done(key, res):
+        law_res[key] = res
+        step(f"control law {ladder[key].label}")
+
+    inc_theta = np.zeros(sum(e.n_coef for e in included))
+    if included and law_size is not None and control != "auto":
+        law_specs = ladder
+    else:
+        law_specs = ladder
+    _map_tasks([("law", k, dict(spec=sp, effects=(), theta=None, **common))
+                for k, sp in enumerate(law_specs)], folds, n_jobs=jobs, on_done=law_done,
+               cancel=cancel)
+    # independent residuals: from the best-fitting law's held-out residual
+    k_fit = min(range(len(law_specs)), key=lambda k: float(np.sum(law_res[k][0] ** 2))
+                + 1e12 * law_res[k][1])
+    n_eff, rho = effective_count(folds, law_res[k_fit][0])
+
+    def ic(rss: float, p: int) -> float:
+        return information_criterion(rss, n_obs, p, n_eff)
+
+    scores = []
+    for k, sp in enumerate(law_specs):
+        r, failed = law_res[k]
+        rss = float(np.sum(r**2))
+        scores.append(LawScore(sp.label, sp.law, sp.size, sp.n_params(n_rods), rel(rss),
+                               ic(rss, sp.n_params(n_rods)), failed))
+    ok_laws = [k for k, sc in enumerate(scores) if sc.failed_runs == 0] or list(range(len(scores)))
+    kbest = min(ok_laws, key=lambda k: scores[k].ic)
+    spec = law_specs[kbest]
+    reason = (f"lowest IC of {len(scores)} laws scored" if len(scores) > 1
+              else "given")
+    timings["laws"] = time.perf_counter() - t0
+
+    # 2. the included effects' θ, one at a time in the order added
+    t0 = time.perf_counter()
+    base_r = law_res[kbest][0]
+    coefs_in: dict[str, dict[str, float]] = {}
+    k0 = 0
+    for j, e in enumerate(included):
+        if cancel is not None and cancel.is_set():
+            raise CiliaCancelled("diagnosis cancelled")
+        ef = fit_effect(folds, spec, e, fixed=included[:j], fixed_theta=inc_theta[:k0],
+                        max_nfev=max_nfev, **common)
+        inc_theta[k0 : k0 + e.n_coef] = ef.theta
+        k0 += e.n_coef
+        coefs_in[e.name] = {c: float(v) for c, v in zip(e.coefficients, ef.theta, strict=True)}
+        base_r = ef.residual
+        step(f"effect already in the model: {e.name}")
+    base_rss = float(np.sum(base_r**2))
+    p_base = spec.n_params(n_rods) + len(inc_theta)
+    base_ic = ic(base_rss, p_base)
+    base_fold_rss = np.array([float(np.sum(x**2)) for x in split_folds(folds, base_r)])
+    timings["included"] = time.perf_counter() - t0
+
+    # 3. every candidate effect on top of the base, and on top of the simpler laws of the
+    # base's family (the base law may have grown to absorb the very effect): the model is
+    # the pair (law, effect), and the pair with the lowest IC stands for the effect
+    t0 = time.perf_counter()
+    base_err_k = scores[kbest].error
+    rungs = [spec] + [
+        sp for k2, sp in enumerate(law_specs)
+        if sp.law == spec.law and sp.offset == spec.offset and sp != spec
+        and sp.n_params(n_rods) < spec.n_params(n_rods) and not included
+        and scores[k2].failed_runs == 0 and scores[k2].error <= EFFECT_LAW_WINDOW * base_err_k]
+    pairs = [(k, r) for k in range(len(cand)) for r in range(len(rungs))]
+    eff_res: dict[tuple[int, int], EffectFit] = {}
+    n_units += len(pairs) - len(cand)
+
+    def eff_done(key, res):
+        eff_res[key] = res
+        step(f"effect {cand[key[0]].name} with {rungs[key[1]].label}")
+
+    tasks = []
+    for k, r in pairs:
+        e, sp = cand[k], rungs[r]
+        start = force_space_start(folds[0], sp, e, fixed=included, fixed_theta=inc_theta,
+                                  stiffness_max=stiffness_max)
+        tasks.append(("effect", (k, r), dict(spec=sp, effect=e, fixed=included,
+                                             fixed_theta=inc_theta, start=start,
+                                             max_nfev=max_nfev, **common)))
+    _map_tasks(tasks, folds, n_jobs=jobs, on_done=eff_done, cancel=cancel)
+    chosen: dict[int, tuple[LawSpec, EffectFit]] = {}
+    for k, e in enumerate(cand):
+        def ic_of(r: int, e=e, k=k) -> float:
+            ef = eff_res[k, r]
+            return ic(float(np.sum(ef.residual**2)),
+                      rungs[r].n_params(n_rods) + len(inc_theta) + e.n_coef) + 1e12 * ef.failed_runs
+        r_best = min(range(len(rungs)), key=ic_of)
+        chosen[k] = (rungs[r_best], eff_res[k, r_best])
+    timings["effects"] = time.perf_counter() - t0
+
+    ranking: list[EffectScore] = []
+    ics: dict[str, float] = {}
+    for k, e in enumerate(cand):
+        sp_e, ef = chosen[k]
+        rss = float(np.sum(ef.residual**2))
+        ic_e = ic(rss, sp_e.n_params(n_rods) + len(inc_theta) + e.n_coef)
+        ics[e.name] = ic_e
+        improved = int(np.sum(ef.fold_rss < base_fold_rss * (1 - 1e-9)))
+        gain = float(1.0 - np.sqrt(rss / base_rss)) if base_rss > 0 else 0.0
+        sig = bool(ic_e - base_ic <= -min_delta_ic and improved == len(folds)
+                   and ef.failed_runs == 0 and gain >= min_gain)
         ranking.append(EffectScore(
-            effect=e.name, error_before=base_err, error_after=err,
-            coefficients={c: float(v) for c, v in zip(e.coefficients, th, strict=True)},
-            uncertainty={c: float(v) for c, v in zip(e.coefficients, jk, strict=True)},
-            significant=bool(gain >= min_gain and improved == len(folds)),
-            gain=float(gain), folds_improved=improved, n_folds=len(folds),
-            explanation=e.explanation,
-        ))
-    ranking.sort(key=lambda s: s.error_after)
+            effect=e.name, kind="effect", error_before=rel(base_rss), error_after=rel(rss),
+            coefficients={c: float(v) for c, v in zip(e.coefficients, ef.theta, strict=True)},
+            uncertainty={c: float(v) for c, v in zip(e.coefficients, ef.stderr, strict=True)},
+            significant=sig, delta_ic=float(ic_e - base_ic),
+            n_params=sp_e.n_params(n_rods) + len(inc_theta) + e.n_coef - p_base,
+            gain=gain, law=sp_e.label, folds_improved=improved, n_folds=len(folds),
+            explanation=e.explanation))
+    # richer control laws (only while no effect is included: their θ would need refitting)
+    if not included:
+        for k, sc in enumerate(scores):
+            sp = law_specs[k]
+            if sp.n_params(n_rods) <= spec.n_params(n_rods) or sc.failed_runs:
+                continue
+            r = law_res[k][0]
+            rss = float(np.sum(r**2))
+            ics[sp.label] = sc.ic
+            improved = int(np.sum(np.array([float(np.sum(x**2)) for x in split_folds(folds, r)])
+                                  < base_fold_rss * (1 - 1e-9)))
+            ranking.append(EffectScore(
+                effect=sp.label, kind="control", error_before=rel(base_rss), error_after=sc.error,
+                coefficients={}, uncertainty={}, significant=False,
+                delta_ic=float(sc.ic - base_ic), n_params=sp.n_params(n_rods) - p_base,
+                gain=float(1.0 - np.sqrt(rss / base_rss)) if base_rss > 0 else 0.0,
+                law=sp.label, folds_improved=improved, n_folds=len(folds),
+                explanation=f"More control instead of a new effect: the {sp.label} law."))
+    # confounding: candidates within min_delta_ic of a significant one that also beat the base
+    out = []
+    for sc in ranking:
+        conf = ()
+        if sc.significant:
+            conf = tuple(o.effect for o in ranking if o.effect != sc.effect
+                         and o.delta_ic <= -min_delta_ic
+                         and abs(ics[o.effect] - ics[sc.effect]) < min_delta_ic)
+        out.append(_replace(sc, confounded_with=conf))
+    ranking = sorted(out, key=lambda x: (x.delta_ic, x.effect))
 
-    # where it fails: the full-data fit, unfiltered, by rod × phase bin
-    fit_raw = _Fitter(control, n_harmonics, n_intervals, stiffness_max, None).fit(
-        [full], included)
-    resid = fit_raw.residual
-    scale = float(np.sqrt(np.mean(full.y**2))) or 1.0
-    edges = np.linspace(0.0, 1.0, n_bins + 1)
-    bins = np.minimum((t * n_bins).astype(int), n_bins - 1)
-    force_map = np.array([np.sqrt(np.mean(resid[bins == b] ** 2, axis=0)) for b in range(n_bins)])
-    angle_map = None
-    if simulate_angles:
-        angle_map = _angle_map(fit_raw, full, included, damping, bins, n_bins, n_rods)
-    flags = _flags(fit_raw, full, included, n_intervals, stiffness_max, control)
+    # where it fails: the whole recording, the chosen law, by rod × phase bin
+    t0 = time.perf_counter()
+    full = make_folds(phase, phi_frames, np.zeros(phase.size, int), [0], damping=damping,
+                      smoothing=smoothing)[0][0] if len(complete) < 2 else None
+    force_map, angle_map, flags = _where_it_fails(
+        folds, phase, phi_frames, spec, included, inc_theta, damping=damping,
+        stiffness_max=stiffness_max, n_bins=n_bins, simulate_angles=simulate_angles,
+        smoothing=smoothing, full=full)
+    timings["maps"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+
+    base_err = rel(base_rss)
+    problems: list[Problem] = []
+    if base_err > HELD_OUT_LIMIT:
+        problems.append(Problem("heldout_error_high", (
+            f"held-out trajectory error {base_err:.3g} > {HELD_OUT_LIMIT:g}: the model predicts "
+            "the motion worse than the mean shape does; its ranking is not evidence")))
+    if scores[kbest].failed_runs:
+        problems.append(Problem("forward_failed", (
+            f"the forward simulation failed in {scores[kbest].failed_runs} held-out fold(s) "
+            f"under every law tried")))
+    if per_info.get("method") not in ("given", "trace") and per_info.get("confidence", 1.0) < 0.5:
+        problems.append(Problem("period_uncertain", (
+            f"the period ({per:g}) was estimated with low confidence "
+            f"{per_info.get('confidence', 0):.2f} ({per_info.get('method')})")))
+    if len(complete) < 2:
+        problems.append(Problem("single_beat", (
+            "one complete beat only: the folds are even and odd frames of the same beat, "
+            "which cannot show beat-to-beat differences")))
     hist = ErrorHistory() if history is None else history
     diag = Diagnosis(
-        ranking=ranking, error_metric=metric, law=control,
-        effects=tuple(e.name for e in included), coefficients=base_fit.coefficients(),
-        base_error=base_err, n_params=int(base_fit.n_params), phase_bins=edges,
-        force_residual=force_map / scale, angle_error=angle_map, flags=flags, history=hist,
+        ranking=ranking, error_metric=ERROR_METRIC.format(cv=cv_text), law=spec.law,
+        control={"label": spec.label, "law": spec.law, "size": spec.size,
+                 "offset": spec.offset, "n_params": spec.n_params(n_rods), "reason": reason},
+        laws=scores, effects=tuple(e.name for e in included), coefficients=coefs_in,
+        base_error=base_err, base_error_deg=float(np.rad2deg(np.sqrt(base_rss / n_obs))),
+        n_params=int(p_base), phase_bins=np.linspace(0.0, 1.0, n_bins + 1),
+        force_residual=force_map, angle_error=angle_map, flags=flags, history=hist,
         params={"n_rods": int(n_rods), "damping": float(damping), "control": control,
-                "n_harmonics": int(n_harmonics), "band": k_band, "n_intervals": int(n_intervals),
-                "min_gain": float(min_gain), "period_s": float(per), "cv": cv_text,
-                "source": trace.source},
-        _trace=trace, _options=options,
+                "law_size": law_size, "functional": functional,
+                "min_delta_ic": float(min_delta_ic), "period": float(per),
+                "period_method": per_info.get("method"), "cv": cv_text,
+                "n_observations": n_obs, "n_effective": float(n_eff), "residual_lag1": rho,
+                "n_jobs": jobs, "source": trace.source},
+        problems=problems, timings=timings, _trace=trace, _options=options,
     )
     hist.add(diag)
+    say(1.0, "done")
     return diag
 
 
-def _fit_rows(fitter: _Fitter, s: _Samples, effects, rows: np.ndarray) -> LawFit:
-    """Fit on a subset of grid rows (phase-block hold-out, smooth law only)."""
-    if fitter.law != "smooth":
-        raise CiliaInputError("holding out phases needs the smooth law; record two beats or more")
-    sub = _Samples(t=s.t[rows], phi=s.phi[rows], dphi=s.dphi[rows], psi=s.psi[rows], y=s.y[rows])
-    feats = fitter._feats(s, effects)
-    lo = np.concatenate([e.coef_bounds()[0] for e in effects]) if effects else np.zeros(0)
-    hi = np.concatenate([e.coef_bounds()[1] for e in effects]) if effects else np.zeros(0)
-    return identify_law("smooth", sub.t, _band(s.psi, fitter.band)[rows],
-                        _band(s.y, fitter.band)[rows], features=feats[rows],
-                        theta_bounds=(lo, hi), n_intervals=fitter.l, n_harmonics=fitter.m,
-                        stiffness_max=fitter.cmax)
+def _replace(score: EffectScore, **kw) -> EffectScore:
+    from dataclasses import replace
+
+    return replace(score, **kw)
 
 
-def _jackknife(thetas: np.ndarray) -> np.ndarray:
-    k = thetas.shape[0]
-    if k < 2:
-        return np.full(thetas.shape[1], np.nan)
-    return np.sqrt((k - 1) / k * np.sum((thetas - thetas.mean(axis=0)) ** 2, axis=0))
+def _where_it_fails(folds, phase, phi_frames, spec: LawSpec, included, theta, *, damping,
+                    stiffness_max, n_bins, simulate_angles, smoothing, full):
+    """Force residual and forward angle error by rod × phase bin, and implausible parameters.
+
+    Uses the first fold's training smoothing (all beats but one), or the whole beat.
+    """
+    from .chain import to_relative
+    from .laws import identify_smooth
+    from .smoothing import smooth_periodic
+    from .trajectory import bound_effects, effect_force
+
+    sb = smooth_periodic(phase, phi_frames, lam=smoothing)
+    fold = Fold(sb, phase, phi_frames, damping)
+    g = spec.grid()
+    s = fold.on_grid(g, spec.shift)
+    force = effect_force(fold, g, included, theta if len(theta) else None, spec.shift)
+    y = s["y"] if force is None else s["y"] - force
+    if spec.law == "free":
+        ident = identify_free(s["psi"], y, spec.size, stiffness_max=stiffness_max)
+        m = g // spec.size
+        model = -np.repeat(ident.c, m, 0) * s["psi"] + np.repeat(ident.d, m, 0)
+        from .forward import Control
+
+        ctl = Control(ident.c, ident.psi0)
+        lawfit = None
+    else:
+        lawfit = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size,
+                                 stiffness_max=stiffness_max)
+        model = lawfit.model
+        ctl = lawfit.control
+    resid = model - y
+    scale = float(np.sqrt(np.mean(s["y"] ** 2))) or 1.0
+    bins = np.minimum((np.mod(s["t"] + spec.shift, 1.0) * n_bins).astype(int), n_bins - 1)
+    force_map = np.array([np.sqrt(np.mean(resid[bins == b] ** 2, axis=0))
+                          for b in range(n_bins)]) / scale
+    angle_map = None
+    if simulate_angles:
+        fw = simulate(ctl, damping=damping, phi0=s["phi"][0], dphi0=s["dphi"][0],
+                      t_span=(float(s["t"][0]), float(s["t"][0]) + 1.0), t_eval=s["t"],
+                      extras=bound_effects(fold, included, theta if len(theta) else None),
+                      method="BDF3", rtol=1e-5, atol=1e-7)
+        if fw.success:
+            err = np.rad2deg(fw.phi - s["phi"])
+            angle_map = np.array([np.sqrt(np.mean(err[bins == b] ** 2, axis=0))
+                                  for b in range(n_bins)])
+    samples = _Samples(t=s["t"], phi=s["phi"], dphi=s["dphi"], psi=to_relative(s["phi"]), y=y)
+    flags = _flags(lawfit, samples, spec, stiffness_max)
+    return force_map, angle_map, flags
 
 
-def _angle_map(fit: LawFit, s: _Samples, effects, damping, bins, n_bins, n_rods):
-    """RMS angle error (deg) of the forward simulation against the smoothed motion."""
-    extras = extras_for(effects, fit.coefficients(), n_rods)
-    fw = simulate(fit.control, damping=damping, phi0=s.phi[0], dphi0=s.dphi[0],
-                  t_span=(float(s.t[0]), float(s.t[0]) + 1.0), t_eval=s.t, extras=extras,
-                  method="Radau", rtol=1e-5, atol=1e-7)
-    if not fw.success:
-        return None
-    err = np.rad2deg(fw.phi - s.phi)
-    return np.array([np.sqrt(np.mean(err[bins == b] ** 2, axis=0)) for b in range(n_bins)])
+@dataclass
+class _Samples:
+    t: np.ndarray
+    phi: np.ndarray
+    dphi: np.ndarray
+    psi: np.ndarray
+    y: np.ndarray  # positional target with the included effects' force removed
 
 
-def _flags(fit: LawFit, s: _Samples, effects, n_intervals, c_max, law, *, jump_factor=0.5):
-    """Implausible parameters of the free law (L intervals) and of the law used."""
+def _flags(fit: LawFit | None, s: _Samples, spec: LawSpec, c_max: float, *,
+           jump_factor: float = 0.5) -> list[ImplausibleFlag]:
+    """Implausible parameters of the free law (the chosen L, or 20) and of the smooth law used."""
     out: list[ImplausibleFlag] = []
     n = s.psi.shape[1]
     lo, hi = psi0_bounds(n)
-    # the paper's free law, with the included effects at their fitted values
-    y = s.y - feature_stack(effects, s.t, s.phi, s.dphi)[0] @ fit.theta if effects else s.y
-    ident = identify_free(s.psi, y, n_intervals, stiffness_max=c_max)
+    n_intervals = spec.size if spec.law == "free" else 20
+    law = spec.law
+    # the paper's free law, with the included effects' force already removed from s.y
+    ident = identify_free(s.psi, s.y, n_intervals, stiffness_max=c_max)
     c, p0 = ident.c, ident.psi0
     top = float(np.max(c)) or 1.0
     amp = np.ptp(s.psi, axis=0)
@@ -485,7 +756,7 @@ def _flags(fit: LawFit, s: _Samples, effects, n_intervals, c_max, law, *, jump_f
                     and abs(p0[nxt, i] - p0[l_, i]) > jump_factor * amp[i]):
                 out.append(ImplausibleFlag("psi0_jump", i + 1, l_ + 1,
                                            float(p0[nxt, i] - p0[l_, i]), "free"))
-    if law == "smooth":
+    if law == "smooth" and fit is not None:
         st = fit.control.stiffness
         top = float(np.max(st)) or 1.0
         for i in range(n):

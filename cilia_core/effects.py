@@ -120,6 +120,12 @@ class Effect:
             jw[:, j] = (self.q_rel(coef, phi, dphi + e) - self.q_rel(coef, phi, dphi - e)) / (2 * h)
         return jp, jw
 
+    def aux_initial(
+        self, t: np.ndarray, phi: np.ndarray, dphi: np.ndarray, index: int = 0
+    ) -> np.ndarray:
+        """Auxiliary states at sample ``index`` of a periodic motion (zeros by default)."""
+        return np.zeros(self.n_aux * phi.shape[1])
+
     def bind(
         self, coef: Mapping[str, float] | Iterable[float], *, n_rods: int | None = None
     ) -> BoundEffect:
@@ -423,6 +429,10 @@ class ViscoelasticMemory(Effect):
         z = np.fft.irfft(np.fft.rfft(psi, axis=0) * (omega / (omega + 1.0 / self.tau))[:, None],
                          n=g, axis=0)
         return (-z)[..., None]
+
+    def aux_initial(self, t, phi, dphi, index=0):
+        """z at grid sample ``index`` of the periodic steady state (see ``features``)."""
+        return -self.features(t, phi, dphi)[index, :, 0]
 
     # forward simulation: z (N,) per rod
     def q_rel(self, coef, phi, dphi):

@@ -13,3 +13,14 @@ class CiliaInputError(ValueError):
 
 class CiliaWarning(UserWarning):
     """Suspicious but usable input (e.g. a frame whose traced length is off)."""
+
+
+class CiliaSolverError(RuntimeError):
+    """An optimiser or solver did not succeed; the message says which and why.
+
+    Raised to the caller instead of passing a failed solve on as a result.
+    """
+
+
+class CiliaCancelled(RuntimeError):
+    """A long computation (a diagnosis) was cancelled through its ``cancel`` event."""

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.linalg.lapack import dgetrf, dgetrs, dposv
 
-from ._kernels import BDF_KAPPA, HAVE_NUMBA, bdf3_base, rodas3_base
+from ._kernels import BDF_KAPPA, HAVE_NUMBA, N_EXTRA, bdf3_base, rodas3_base
 from .chain import forces_from_relative, inertia_matrices, lever, relative_matrix, to_relative
 from .errors import CiliaInputError
 
@@ -230,6 +230,30 @@ class _FrozenAux:
         return self.blocks[0], self.blocks[1]
 
 
+# effects the compiled kernels carry: name -> the ``_kernels`` ex slots of its coefficients
+COMPILED_EFFECTS: dict[str, tuple[int, ...]] = {
+    "quadratic_damping": (0,), "cubic_stiffness": (1,), "neighbour_coupling": (2,),
+    "fluid_drag": (3, 4),
+}
+
+
+def compiled_extras(extras: Sequence[ExtraForce]) -> np.ndarray | None:
+    """The kernels' ex vector for these extras, or None if one of them is not compiled."""
+    from .effects import EFFECTS
+
+    ex = np.zeros(N_EXTRA)
+    for e in extras:
+        eff = getattr(e, "effect", None)
+        name = getattr(eff, "name", "")
+        slots = COMPILED_EFFECTS.get(name)
+        # only the library's own classes: a subclass may change the force
+        if slots is None or getattr(e, "n_aux", 0) or type(eff) is not EFFECTS.get(name):
+            return None
+        for k, v in zip(slots, np.asarray(e.coef, dtype=float), strict=True):
+            ex[k] += v
+    return ex
+
+
 def simulate(
     control: Control,
     *,
@@ -252,10 +276,10 @@ def simulate(
     has no jumps; Rodas3 here freezes t within a step, so such controls use Radau/BDF.
     Extras with auxiliary states start from ``aux0`` (zeros by default).
 
-    "BDF3" (the default) is the compiled kernel ``_kernels.bdf3_base``, for the base model
-    only; ``use_kernel=False`` runs the same kernel's driver as plain Python (numba's
-    ``py_func``). With extras or auxiliary states "BDF3" keeps the behaviour it had
-    before it existed, the Python Rodas3 (and Radau for a smooth control); without numba
+    "BDF3" (the default) is the compiled kernel ``_kernels.bdf3_base``, for the base model,
+    the smooth law's ψ⁰(t), and the extras of ``COMPILED_EFFECTS``; ``use_kernel=False``
+    runs the same kernel's driver as plain Python (numba's ``py_func``). With other extras
+    or auxiliary states "BDF3" runs the Python Rodas3 (Radau for a smooth control); without numba
     it is scipy's solve_ivp "BDF" (NDF of order ≤ 5), since the kernel's loops in plain
     Python are slow. ``kappa`` (4 values, orders 0..3) selects the kernel's formula: None
     or zeros give the pure BDF (the paper's), ``_kernels.NDF_KAPPA`` scipy's NDF. An
@@ -276,7 +300,13 @@ def simulate(
     t_eval = np.asarray(t_eval, dtype=float)
     dyn = ChainDynamics(n, damping, extras)
     dyn.control_fn = getattr(control, "at", None)
-    base_model = not dyn.extras and not dyn.n_aux and dyn.control_fn is None
+    ex = compiled_extras(dyn.extras) if not dyn.n_aux else None
+    harm = np.zeros((0, n))
+    if dyn.control_fn is not None and hasattr(control, "d_coef"):
+        c_eff = control._c_eff()
+        harm = np.ascontiguousarray(control.d_coef / c_eff[None, :])  # ψ⁰(t) harmonics
+    smooth_ok = dyn.control_fn is None or harm.shape[0] > 0
+    base_model = ex is not None and smooth_ok
     bdf3 = None  # the BDF3 kernel to run
     if method == "BDF3":
         if not base_model:
@@ -303,8 +333,9 @@ def simulate(
     y = np.concatenate([phi0, dphi0, aux0])
     out = np.full((t_eval.size, 2 * n + dyn.n_aux), np.nan)
     # the base model's Rodas3 runs compiled; extras and smooth controls use the Python path
-    compiled = (method in ("Rodas3", "BDF3") and use_kernel and HAVE_NUMBA and not dyn.extras
-                and not dyn.n_aux and dyn.control_fn is None)
+    compiled = (method in ("Rodas3", "BDF3") and use_kernel and HAVE_NUMBA and ex is not None
+                and dyn.control_fn is None)
+    ex_k = np.zeros(N_EXTRA) if ex is None else ex
     nfev = njev = nlu = steps = handed_over = 0
     ok, msg = True, ""
     for k in range(len(edges) - 1):
@@ -314,6 +345,8 @@ def simulate(
         idx = int(np.floor(0.5 * (a + b) * lsteps)) % lsteps
         if dyn.control_fn is None:
             dyn.set_control(control.c[idx], control.psi0[idx])
+        elif bdf3 is not None:
+            dyn.set_control(*dyn.control_fn(a))  # c is constant; ψ⁰(t) comes from harm
         last = k == len(edges) - 2
         sel = (t_eval >= a) & ((t_eval < b) if not last else (t_eval <= b))
         if bdf3 is not None:
@@ -322,7 +355,7 @@ def simulate(
             inner = sel & ~at_start
             y_end, vals, arr = bdf3(
                 y, a, b, t_eval[inner], rtol, atol, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
-                kappa,
+                kappa, ex_k, harm,
             )
             nfev += int(arr[0])
             njev += int(arr[1])
@@ -336,15 +369,16 @@ def simulate(
                 y = y_end
                 continue
             # -2: over the step budget (a stiff, lightly damped oscillation): Rodas3 redoes it
+            # (Radau for a smooth control, which Rodas3 here would freeze in time)
             handed_over += 1
-        if method == "Rodas3" or bdf3 is not None:
+        if method == "Rodas3" or (bdf3 is not None and dyn.control_fn is None):
             at_start = sel & (t_eval <= a)
             out[at_start] = y
             inner = sel & ~at_start
             if compiled:
                 y_end, vals, arr = rodas3_base(
                     y, a, b, t_eval[inner], rtol, atol, dyn.m, dyn._adiag, dyn.c, dyn.psi0,
-                    dyn.b,
+                    dyn.b, ex_k,
                 )
                 st = {"nfev": int(arr[0]), "njev": int(arr[1]), "nlu": int(arr[2] + arr[3]),
                       "n_steps": int(arr[2])}
@@ -367,7 +401,8 @@ def simulate(
             y = y_end
             continue
         sol = solve_ivp(
-            dyn.rhs, (a, b), y, method=method, jac=dyn.jac, rtol=rtol, atol=atol,
+            dyn.rhs, (a, b), y, method="Radau" if method == "BDF3" else method, jac=dyn.jac,
+            rtol=rtol, atol=atol,
             dense_output=bool(sel.any()),
         )
         nfev += sol.nfev
@@ -409,7 +444,7 @@ def simulate_periodic(
     tol: float = 1e-5,
     max_cycles: int = 400,
     n_eval: int = 200,
-    method: Literal["Rodas3", "Radau", "BDF", "LSODA"] = "Radau",
+    method: Literal["BDF3", "Rodas3", "Radau", "BDF", "LSODA"] = "Radau",
     rtol: float = 1e-7,
     atol: float = 1e-9,
 ) -> tuple[ForwardResult, int]:

@@ -72,7 +72,7 @@ def stats_from_quadratic(
     )
 
 
-def weak_interval_stats(
+def weak_parts(
     phi: np.ndarray,
     dphi: np.ndarray,
     n_intervals: int,
@@ -80,19 +80,14 @@ def weak_interval_stats(
     *,
     n_test: int = 6,
     power: int = 1,
-) -> IntervalStats:
-    """Per-interval least squares of the equations of motion in weak form.
+    force: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Windows and the weak form's right-hand side, per (interval, window, rod).
 
-    Each interval's equations are tested against ``n_test`` windows w_k = sin^power(πs)·P_k
-    (Legendre P_k, s the position in the interval) that vanish at its ends. Integrating by
-    parts, Q = d(Aφ̇)/dt + φ̇∘(Bφ̇) and bψ̇ need only φ and φ̇, never φ̈, so the fit
-    does not rest on the spline's second derivative. That derivative is what noise and
-    the unresolved transients at control switches corrupt most.
-    ``power`` = 1 keeps weight near the interval ends, where ψ moves fastest after a
-    switch and so carries most of the information on c. On the noisy base-model truth
-    (0.3°) power 1 with 6 windows halves the error of c against power 3 with 4 windows,
-    and lowers K on the sample beat at L = 50.
-    ``phi`` and ``dphi`` are (L·m, N) on a uniform midpoint grid, interval by interval.
+    Returns ``w`` (K, m) (windows times the quadrature weight dt), ``psi_w`` (L, K, N) =
+    ∫wψ, ``rhs`` (L, K, N) = ∫w(Q^rel + bψ̇ − force) integrated by parts, and the scale that
+    keeps the cost near the strong form's units. ``force`` (L·m, N) is a known positional
+    force (effects at fixed coefficients) moved to the right-hand side.
     """
     from numpy.polynomial import legendre
 
@@ -116,12 +111,44 @@ def weak_interval_stats(
     psi = to_relative(phi).reshape(n_intervals, m, n_rods)
     mom = momentum.reshape(n_intervals, m, n_rods)
     ext = extra.reshape(n_intervals, m, n_rods)
-    # ∫w(−cψ + d) = −∫ẇ p^rel + ∫w (φ̇∘Bφ̇)^rel − b∫ẇψ   (w = 0 at both ends)
-    coef_c = -np.einsum("km,lmi->lki", w, psi)
-    coef_d = w.sum(axis=1)
+    # ∫w(−cψ + d) = −∫ẇ p^rel + ∫w (φ̇∘Bφ̇)^rel − b∫ẇψ − ∫w·force   (w = 0 at both ends)
+    psi_w = np.einsum("km,lmi->lki", w, psi)
     rhs = (-np.einsum("km,lmi->lki", dw, mom) + np.einsum("km,lmi->lki", w, ext)
            - damping * np.einsum("km,lmi->lki", dw, psi))
-    scale = 1.0 / (h * float(np.sum(coef_d**2)))  # keep the cost near the strong form's units
+    if force is not None:
+        rhs = rhs - np.einsum("km,lmi->lki", w, np.asarray(force).reshape(n_intervals, m, n_rods))
+    scale = 1.0 / (h * float(np.sum(w.sum(axis=1) ** 2)))
+    return w, psi_w, rhs, scale
+
+
+def weak_interval_stats(
+    phi: np.ndarray,
+    dphi: np.ndarray,
+    n_intervals: int,
+    damping: float,
+    *,
+    n_test: int = 6,
+    power: int = 1,
+    force: np.ndarray | None = None,
+) -> IntervalStats:
+    """Per-interval least squares of the equations of motion in weak form.
+
+    Each interval's equations are tested against ``n_test`` windows w_k = sin^power(πs)·P_k
+    (Legendre P_k, s the position in the interval) that vanish at its ends. Integrating by
+    parts, Q = d(Aφ̇)/dt + φ̇∘(Bφ̇) and bψ̇ need only φ and φ̇, never φ̈, so the fit
+    does not rest on the spline's second derivative. That derivative is what noise and
+    the unresolved transients at control switches corrupt most.
+    ``power`` = 1 keeps weight near the interval ends, where ψ moves fastest after a
+    switch and so carries most of the information on c. On the noisy base-model truth
+    (0.3°) power 1 with 6 windows halves the error of c against power 3 with 4 windows,
+    and lowers K on the sample beat at L = 50.
+    ``phi`` and ``dphi`` are (L·m, N) on a uniform midpoint grid, interval by interval;
+    ``force`` (same shape) is a known positional force of effects at fixed coefficients.
+    """
+    w, psi_w, rhs, scale = weak_parts(phi, dphi, n_intervals, damping, n_test=n_test,
+                                      power=power, force=force)
+    coef_c = -psi_w
+    coef_d = w.sum(axis=1)
     alpha = np.einsum("lki,lki->li", coef_c, coef_c) * scale
     beta = np.einsum("lki,k->li", coef_c, coef_d) * scale
     gamma = np.full_like(alpha, np.sum(coef_d**2) * scale)

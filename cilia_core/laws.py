@@ -26,8 +26,9 @@ import numpy as np
 from scipy.optimize import lsq_linear, minimize
 
 from .chain import to_relative
+from .errors import CiliaSolverError
 from .forward import Control
-from .identify import identify_free, psi0_bounds
+from .identify import identify_free, psi0_bounds, weak_interval_stats, weak_parts
 
 ControlLaw = Literal["free", "smooth"]
 LAWS: tuple[str, ...] = ("free", "smooth")
@@ -156,11 +157,19 @@ def identify_smooth(
     stiffness_max: float = np.inf,
     labels: list[tuple[str, str]] | None = None,
     n_intervals: int = 50,
+    weak_intervals: int | None = None,
+    phi: np.ndarray | None = None,
+    dphi: np.ndarray | None = None,
+    damping: float | None = None,
+    force: np.ndarray | None = None,
 ) -> LawFit:
     """Exact bounded least squares for the smooth law, jointly with θ.
 
     ``t`` (G,), ``psi`` and ``target`` (G, N); ``features`` (G, N, P). All samples weigh the
     same (a uniform phase grid is a quadrature of ∫dt; stacked beats simply add up).
+    ``weak_intervals`` = W fits the weak form instead (the windows of
+    :func:`identify.weak_parts` on W equal intervals, one uniform cycle ``t``): it needs
+    ``phi``, ``dphi`` and ``damping`` (the target then comes from them, minus ``force``).
     """
     g, n = psi.shape
     feats = np.zeros((g, n, 0)) if features is None else np.asarray(features, dtype=float)
@@ -173,18 +182,30 @@ def identify_smooth(
         a[:, i, i * (k + 1)] = -psi[:, i]
         a[:, i, i * (k + 1) + 1 : (i + 1) * (k + 1)] = h
     a[:, :, n * (k + 1) :] = feats
-    a = a.reshape(g * n, nv)
-    y = np.asarray(target, dtype=float).reshape(g * n)
+    a_rows = a.reshape(g * n, nv)
+    if weak_intervals is None:
+        a_fit, y_fit = a_rows, np.asarray(target, dtype=float).reshape(g * n)
+    else:
+        if phi is None or dphi is None or damping is None:
+            raise ValueError("the weak smooth law needs phi, dphi and damping")
+        w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force)
+        mw = g // weak_intervals
+        aw = np.einsum("km,lmiv->lkiv", w, a.reshape(weak_intervals, mw, n, nv))
+        a_fit = aw.reshape(-1, nv) * np.sqrt(wscale)
+        y_fit = rhs.reshape(-1) * np.sqrt(wscale)
+    a = a_rows
     lo = np.full(nv, -np.inf)
     hi = np.full(nv, np.inf)
     lo[: n * (k + 1) : k + 1] = 0.0
     hi[: n * (k + 1) : k + 1] = stiffness_max
     tlo, thi = _theta_bounds(theta_bounds, p)
     lo[n * (k + 1) :], hi[n * (k + 1) :] = tlo, thi
-    scale = np.sqrt(np.sum(a**2, axis=0))
+    scale = np.sqrt(np.sum(a_fit**2, axis=0))
     scale = np.where(scale > 0, scale, 1.0)
-    r, z = _normal_factor(a / scale, y)
+    r, z = _normal_factor(a_fit / scale, y_fit)
     sol = lsq_linear(r, z, bounds=(lo * scale, hi * scale), method="bvls")
+    if sol.status < 0:
+        raise CiliaSolverError(f"smooth law: bounded least squares failed: {sol.message}")
     x = sol.x / scale
     blocks = x[: n * (k + 1)].reshape(n, k + 1)
     stiff, d_coef = blocks[:, 0], blocks[:, 1:].T
@@ -198,7 +219,9 @@ def identify_smooth(
         law="smooth", control=ctl, theta=theta, labels=list(labels or [("", "")] * p)[:p],
         model=model, residual=resid, cost=float(np.sum(resid**2) / g),
         n_params=int(nv), reset_interval=np.argmax(psi, axis=0) * n_intervals // g,
-        bound_active=bound_active, info={"status": int(sol.status), "n_harmonics": n_harmonics},
+        bound_active=bound_active,
+        info={"status": int(sol.status), "message": str(sol.message), "n_harmonics": n_harmonics,
+              "functional": "strong" if weak_intervals is None else "weak"},
     )
 
 
@@ -238,6 +261,7 @@ def identify_free_effects(
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
     labels: list[tuple[str, str]] | None = None,
     tol: float = 1e-12,
+    weak: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> LawFit:
     """The paper's free law jointly with θ: exact inner identification, convex outer search.
 
@@ -245,12 +269,49 @@ def identify_free_effects(
     quadratic over a convex set) and differentiable with ∇J = 2w Fᵀr, so L-BFGS-B within the
     θ bounds converges to the joint optimum. Each rod's reset interval is re-chosen at
     every θ, as ``identify_free`` does.
+    ``weak`` = (φ, φ̇, b) fits the weak functional (``identify.weak_interval_stats``) with
+    the effects' force moved to its right-hand side; its gradient is then taken by
+    differences (θ has only a few entries).
     """
     g, n = psi.shape
     feats = np.zeros((g, n, 0)) if features is None else np.asarray(features, dtype=float)
     p = feats.shape[2]
     w = 1.0 / g
     solve = _free_parts(psi, target, n_intervals, stiffness_max, bounds)
+    if p and weak is not None:
+        phi_w, dphi_w, b_w = weak
+        scale = np.sqrt(np.sum(feats**2, axis=(0, 1)))
+        scale = np.where(scale > 0, scale, 1.0)
+        tlo, thi = _theta_bounds(theta_bounds, p)
+
+        def weak_cost(u):
+            st = weak_interval_stats(phi_w, dphi_w, n_intervals, b_w, force=feats @ (u / scale))
+            ident = identify_free(psi, target, n_intervals, stiffness_max=stiffness_max,
+                                  bounds=bounds, stats=st)
+            return float(np.sum(ident.cost))
+
+        j0 = weak_cost(np.zeros(p)) or 1.0
+        u0 = np.clip(np.zeros(p), tlo * scale, thi * scale)
+        res = minimize(lambda u: weak_cost(u) / j0, u0, method="L-BFGS-B",
+                       bounds=list(zip(tlo * scale, thi * scale, strict=True)),
+                       options={"ftol": 1e-12, "gtol": 1e-9, "maxiter": 200, "eps": 1e-6})
+        if not res.success and "ABNORMAL" not in str(res.message):
+            raise CiliaSolverError(f"free law + effects (weak form): L-BFGS-B failed: {res.message}")
+        theta = res.x / scale
+        st = weak_interval_stats(phi_w, dphi_w, n_intervals, b_w, force=feats @ theta)
+        ident = identify_free(psi, target, n_intervals, stiffness_max=stiffness_max,
+                              bounds=bounds, stats=st)
+        m = g // n_intervals
+        model_cd = -np.repeat(ident.c, m, axis=0) * psi + np.repeat(ident.d, m, axis=0)
+        r = model_cd + feats @ theta - target
+        return LawFit(
+            law="free", control=Control(ident.c, ident.psi0), theta=theta,
+            labels=list(labels or [("", "")] * p)[:p], model=target + r, residual=r,
+            cost=float(w * np.sum(r**2)), n_params=int(2 * n * n_intervals + p),
+            reset_interval=ident.reset_interval, bound_active=ident.bound_active,
+            info={"nit": int(res.nit), "success": bool(res.success), "functional": "weak",
+                  "message": str(res.message)},
+        )
     if p:
         scale = np.sqrt(np.sum(feats**2, axis=(0, 1)))
         scale = np.where(scale > 0, scale, 1.0)
@@ -266,8 +327,10 @@ def identify_free_effects(
         res = minimize(fun, u0, jac=True, method="L-BFGS-B",
                        bounds=list(zip(tlo * scale, thi * scale, strict=True)),
                        options={"ftol": tol, "gtol": 1e-10, "maxiter": 500})
+        if not res.success and "ABNORMAL" not in str(res.message):
+            raise CiliaSolverError(f"free law + effects: L-BFGS-B failed: {res.message}")
         theta = res.x / scale
-        info = {"nit": int(res.nit), "success": bool(res.success)}
+        info = {"nit": int(res.nit), "success": bool(res.success), "message": str(res.message)}
     else:
         theta = np.zeros(0)
         info = {}
@@ -293,16 +356,23 @@ def identify_law(
     n_intervals: int = 50,
     n_harmonics: int = 2,
     stiffness_max: float = np.inf,
+    weak: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> LawFit:
-    """Dispatch on the control law (``"free"`` or ``"smooth"``)."""
+    """Dispatch on the control law (``"free"`` or ``"smooth"``).
+
+    ``weak`` = (φ, φ̇, b) on the grid ``t`` (laid out in ``n_intervals`` equal intervals)
+    selects the weak functional; None the pointwise (strong) one.
+    """
     if law == "smooth":
+        wk = {} if weak is None else dict(weak_intervals=n_intervals, phi=weak[0],
+                                          dphi=weak[1], damping=weak[2])
         return identify_smooth(t, psi, target, n_harmonics=n_harmonics, features=features,
                                theta_bounds=theta_bounds, stiffness_max=stiffness_max,
-                               labels=labels, n_intervals=n_intervals)
+                               labels=labels, n_intervals=n_intervals, **wk)
     if law == "free":
         return identify_free_effects(psi, target, n_intervals, features=features,
                                      theta_bounds=theta_bounds, stiffness_max=stiffness_max,
-                                     labels=labels)
+                                     labels=labels, weak=weak)
     raise ValueError(f"unknown control law {law!r}; choose from {LAWS}")
 
 
@@ -370,11 +440,14 @@ def identify_for_fit(
     n_harmonics: int = 2,
     stiffness_max: float = np.inf,
     band: int | None | Literal["auto"] = "auto",
+    functional: Literal["weak", "strong"] = "weak",
 ) -> PipelineIdentification:
     """The identification stage of ``pipeline.fit`` for any law, jointly with effects.
 
-    The smooth law is fitted in harmonics ≤ K (``band``; "auto": K = 2M, as ``diagnose``)
-    and its model force is then evaluated on the full motion.
+    ``functional`` "weak" tests the equations against the windows of
+    ``identify.weak_parts`` on the L intervals of the grid (for either law); "strong"
+    matches forces pointwise, and fits the smooth law in harmonics ≤ K (``band``; "auto":
+    K = 2M). The model force is then evaluated on the full motion.
     """
     from .effects import extras_for, feature_stack, make_effects
 
@@ -384,13 +457,14 @@ def identify_for_fit(
     lo = np.concatenate([e.coef_bounds()[0] for e in effs]) if effs else np.zeros(0)
     hi = np.concatenate([e.coef_bounds()[1] for e in effs]) if effs else np.zeros(0)
     k = None
-    if law == "smooth":
+    if law == "smooth" and functional == "strong":
         k = default_band(n_harmonics, t.size) if band == "auto" else band
     y = q_rel + damping * dpsi
     fit = identify_law(law, t, band_limit(psi, k), band_limit(y, k),
                        features=band_limit(feats, k), theta_bounds=(lo, hi), labels=labels,
                        n_intervals=n_intervals, n_harmonics=n_harmonics,
-                       stiffness_max=stiffness_max)
+                       stiffness_max=stiffness_max,
+                       weak=(phi, dphi, damping) if functional == "weak" else None)
     coefs = fit.coefficients()
     ctl = fit.control
     model = fit.model

@@ -214,7 +214,8 @@ def fit(
 
         ident = law = identify_for_fit(
             control, t, phi, dphi, q_rel, damping=damping, effects=effects,
-            n_intervals=n_intervals, n_harmonics=n_harmonics, stiffness_max=stiffness_max)
+            n_intervals=n_intervals, n_harmonics=n_harmonics, stiffness_max=stiffness_max,
+            functional=functional)
     timings["identification"] = time.perf_counter() - t0
 
     m = t.size // n_intervals

@@ -115,20 +115,29 @@ def generate_beat(
     seed: int = 0,
     tol: float = 1e-5,
     phi_start: np.ndarray | None = None,
+    phase_offset: float = 0.0,
 ) -> SyntheticBeat:
-    """Run ``control`` until periodic, then sample ``n_beats`` beats with angle noise."""
-    phi0 = np.cumsum(control.psi0[0]) if phi_start is None else phi_start
-    res, cycles = simulate_periodic(
-        control, damping=damping, phi0=phi0, extras=extras, tol=tol,
-        n_eval=max(frames_per_beat, 200),
-    )
-    # resample the periodic cycle at the frame phases via a second, exact run
+    """Run ``control`` until periodic, then sample ``n_beats`` beats with angle noise.
+
+    ``phase_offset`` starts the recording that far into the control's cycle, so that the
+    trace's phase origin (its first frame) is not the control's own switch grid.
+    """
     from .forward import simulate
 
+    phi0 = np.cumsum(control.psi0[0]) if phi_start is None else phi_start
+    # the cycles to periodicity by the fastest accurate path (compiled BDF3 for the base
+    # model), then one tight Radau run for the frames
+    base = not extras and getattr(control, "at", None) is None
+    res, cycles = simulate_periodic(
+        control, damping=damping, phi0=phi0, extras=extras, tol=tol,
+        n_eval=max(frames_per_beat, 200), method="BDF3" if base else "BDF",
+    )
+    # resample the periodic cycle at the frame phases via a second, exact run
     frames = frames_per_beat * n_beats
-    ph = np.arange(frames) / frames_per_beat
+    off = float(np.mod(phase_offset, 1.0))
+    ph = off + np.arange(frames) / frames_per_beat
     fw = simulate(
-        control, damping=damping, phi0=res.phi[0], dphi0=res.dphi[0], t_span=(0.0, n_beats),
+        control, damping=damping, phi0=res.phi[0], dphi0=res.dphi[0], t_span=(0.0, n_beats + 1),
         t_eval=ph, extras=extras, method="Radau", rtol=1e-8, atol=1e-10,
         aux0=res.aux[0] if res.aux.size else None,
     )
@@ -136,8 +145,9 @@ def generate_beat(
     rng = np.random.default_rng(seed)
     noisy = clean + np.deg2rad(noise_deg) * rng.standard_normal(clean.shape)
     trace = make_trace(
-        ph * period_s, noisy, period=period_s, source="synthetic",
-        meta={"generator": "cilia_core.synthetic", "noise_deg": noise_deg, "cycles": cycles},
+        (ph - off) * period_s, noisy, period=period_s, source="synthetic",
+        meta={"generator": "cilia_core.synthetic", "noise_deg": noise_deg, "cycles": cycles,
+              "phase_offset": off},
     )
     m = res.phi.shape[0]
     reset = (np.argmax(to_relative(res.phi), axis=0) * control.n_intervals) // m
@@ -189,4 +199,37 @@ def base_model_beat(
     return generate_beat(
         beat.control, damping=damping, frames_per_beat=frames_per_beat, n_beats=n_beats,
         noise_deg=noise_deg, seed=seed, phi_start=beat.phi_clean[0],
+    )
+
+
+def paper_law_beat(
+    n_rods: int = 20,
+    n_intervals: int = 10,
+    *,
+    extras: Sequence[ExtraForce] = (),
+    frames_per_beat: int = 100,
+    n_beats: int = 3,
+    noise_deg: float = 0.1,
+    seed: int = 0,
+    damping: float = 5000.0,
+    period_s: float = 0.04,
+    phase_offset: float = 0.37,
+    **control_kw,
+) -> SyntheticBeat:
+    """A beat of the paper's own law: c and ψ⁰ piecewise constant, per-rod stiffness waves.
+
+    :func:`travelling_bend_control` with each rod's stiffness chain moved to reset where
+    its ψ_i truly peaks (one correction pass from the simulated beat), plus optional
+    hidden ``extras``. The recording starts ``phase_offset`` into the control's cycle, so
+    the switch grid is not the analysis grid.
+    """
+    ctl = travelling_bend_control(n_rods, n_intervals, **control_kw)
+    beat = generate_beat(ctl, damping=damping, extras=extras, frames_per_beat=200)
+    psi = to_relative(beat.phi_clean)
+    reset = (np.argmax(psi, axis=0) * n_intervals) // psi.shape[0]
+    ctl = _with_reset(ctl, reset)
+    return generate_beat(
+        ctl, damping=damping, extras=extras, frames_per_beat=frames_per_beat, n_beats=n_beats,
+        noise_deg=noise_deg, seed=seed, phi_start=beat.phi_clean[0], period_s=period_s,
+        phase_offset=phase_offset,
     )

@@ -120,7 +120,7 @@ def test_bdf3_kernel_matches_scipy_bdf_step_for_step(monkeypatch):
     from scipy.integrate import solve_ivp
     from scipy.integrate._ivp import bdf
 
-    from cilia_core._kernels import NDF_KAPPA, bdf3_base
+    from cilia_core._kernels import N_EXTRA, NDF_KAPPA, bdf3_base
 
     monkeypatch.setattr(bdf, "MAX_ORDER", 3)
 
@@ -146,7 +146,7 @@ def test_bdf3_kernel_matches_scipy_bdf_step_for_step(monkeypatch):
         sol = solve_ivp(dyn.rhs, (a, b), y, method=BDFOrder3, jac=dyn.jac, rtol=1e-4, atol=1e-6,
                         dense_output=True)
         y_end, vals, st = bdf3_base(y, a, b, te, 1e-4, 1e-6, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
-                                    NDF_KAPPA)
+                                    NDF_KAPPA, np.zeros(N_EXTRA), np.zeros((0, n)))
         assert sol.success and st[4] == 0
         assert st[2] == sol.t.size - 1  # steps
         assert (st[0], st[1], st[3]) == (sol.nfev, sol.njev, sol.nlu)
