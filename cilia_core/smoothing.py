@@ -95,6 +95,24 @@ def fold_phase(time: np.ndarray, period: float, *, t0: float | None = None) -> n
     return np.mod((time - t0) / period, 1.0)
 
 
+def phase_clusters(phase: np.ndarray, *, merge: float = 0.25) -> int:
+    """Number of distinct phases, counting phases closer than ``merge``/n as one.
+
+    Folding beats with a period that is not a whole number of frames puts frames of
+    different beats a hair apart in phase (e.g. 33 frames at 12.996 frames per beat land
+    in 13 tight clusters). One uniform knot per *raw* distinct phase then leaves knot
+    intervals with no data, where the spline oscillates freely and φ'' (hence the inverse
+    dynamics) is garbage: the fit of such a trace explained nothing (relative force
+    residual 0.99 at every L). Clusters are what the data resolve.
+    """
+    s = np.sort(np.mod(np.asarray(phase, dtype=float), 1.0))
+    n = s.size
+    if n < 2:
+        return n
+    gaps = np.diff(np.concatenate([s, [s[0] + 1.0]]))
+    return max(1, int(np.sum(gaps > merge / n)))
+
+
 def smooth_periodic(
     phase: np.ndarray,
     y: np.ndarray,
@@ -116,7 +134,7 @@ def smooth_periodic(
         raise CiliaInputError(f"{n} phases but {y.shape[0]} samples")
     if lam is not None and not (np.isfinite(lam) and lam >= 0):
         raise CiliaInputError(f"smoothing strength must be a number ≥ 0, got {lam}")
-    distinct = np.unique(np.round(phase, 9)).size
+    distinct = phase_clusters(phase)
     if distinct < 3:
         raise CiliaInputError(
             f"only {distinct} distinct phase(s) in the beat; a periodic spline needs at least 3"

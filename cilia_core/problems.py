@@ -1,0 +1,77 @@
+"""What can be wrong with a result, said in one place so every front end says it alike.
+
+A fit (and a diagnosis) carries ``ok`` and ``problems``: a list of :class:`Problem`, each a
+stable snake_case ``kind`` and a sentence for people. ``ok`` is true only when the list is
+empty. The kinds and their thresholds are documented in docs/model.md ("When a result is
+flagged") and in the README; the constants below are the thresholds the checks use.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+#: Period confidence below this is flagged (the autocorrelation peak × explained variance
+#: × a penalty below two beats; 0.3 is e.g. a 0.6 peak explaining half the variance).
+PERIOD_MIN_CONFIDENCE = 0.3
+#: A relative force residual at or above this means the model explains (almost) nothing:
+#: the identified forces miss at least 80% of the RMS force the motion needs.
+RESIDUAL_MAX = 0.8
+#: K_mean divided by the beat's own angle variance (mean over rods of var φ_i). Above
+#: this the simulated motion misses more than half the RMS motion of the beat
+#: (0.25 = 0.5²): the verification failed even where it ran to the end.
+K_REL_MAX = 0.25
+#: Smoothing residual (data minus spline, RMS per rod) above this many degrees is more
+#: than hand tracing errs (1-3°); together with OVERSMOOTH_SHARE it flags over-smoothing.
+OVERSMOOTH_DEG = 3.0
+#: ... and above this share of the rod's own RMS motion (so the spline removed beat).
+OVERSMOOTH_SHARE = 0.3
+
+#: kind → what it means (one line each); docs/model.md and the README list the same.
+KINDS: dict[str, str] = {
+    "period_fallback": "the period is a guess (the trace is shorter than the autocorrelation "
+    "needs, so one beat = the whole record)",
+    "period_low_confidence": f"period confidence below {PERIOD_MIN_CONFIDENCE}",
+    "units_assumed": "frame numbers without fps: times and the period are in frames",
+    "verification_not_run": "no forward simulation (verify=False): K is unknown",
+    "verification_failed": "the forward simulation stopped or K is not finite",
+    "verification_diverged": f"K_mean above {K_REL_MAX} × the beat's angle variance",
+    "residual_high": f"relative force residual ≥ {RESIDUAL_MAX}: the model explains nothing",
+    "optimiser_failed": "the identification's optimiser did not report success",
+    "rods_above_segments": "N above the traced segments per frame",
+    "intervals_above_frames": "more control intervals L than frames per beat",
+    "smoothing_at_bound": "GCV chose the smallest or largest smoothing on its grid",
+    "oversmoothed": f"the spline removes more than {OVERSMOOTH_DEG:g}° and "
+    f"{OVERSMOOTH_SHARE:.0%} of a rod's motion",
+    "period_disagrees": "the period differs from the tip-autocorrelation estimate",
+}
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One reason a result should not be trusted as it stands."""
+
+    kind: str
+    message: str
+
+    def to_json(self) -> dict[str, str]:
+        return {"kind": self.kind, "message": self.message}
+
+
+def problems_json(problems: Iterable[Problem]) -> list[dict[str, Any]]:
+    """The list as JSON-safe dicts (the ``problems`` key of every result)."""
+    return [p.to_json() for p in problems]
+
+
+def problems_text(problems: Iterable[Problem], *, indent: str = "  ") -> str:
+    """A "problems:" block for terminals and logs ("problems: none" when empty)."""
+    items = list(problems)
+    if not items:
+        return "problems: none"
+    return "problems:\n" + "\n".join(f"{indent}{p.kind}: {p.message}" for p in items)
+
+
+def problems_cell(problems: Iterable[Problem]) -> str:
+    """The kinds joined by ';' for one table cell (batch summaries)."""
+    return ";".join(p.kind for p in problems)
