@@ -19,12 +19,17 @@ from scipy.optimize import minimize_scalar
 from .errors import CiliaInputError
 from .trace import make_trace
 
-PeriodMethod = Literal["autocorrelation", "span", "given"]
+PeriodMethod = Literal["autocorrelation", "tip-autocorrelation", "span", "given"]
 
 #: Confidence reported when the trace is shorter than ~1.5 beats and the period is a guess.
 SPAN_CONFIDENCE = 0.1
 #: Minimum number of beats the autocorrelation must see to locate a peak.
 MIN_BEATS = 1.25
+#: Minimum number of beats the tip-position autocorrelation may use (hand traces of
+#: 17 frames at 13 per beat are 1.3 beats; the tip moves most, so its peak is clearest).
+TIP_MIN_BEATS = 1.2
+#: Relative difference above which the period and the tip estimate disagree.
+TIP_AGREEMENT = 0.1
 
 
 @dataclass(frozen=True)
@@ -104,6 +109,57 @@ def _autocorrelation(x: np.ndarray) -> np.ndarray:
     return r / r[0]
 
 
+def _first_peak(r: np.ndarray, max_lag: int) -> int | None:
+    """Lag of the first strong local maximum after the first dip (None if there is none)."""
+    lags = np.arange(1, min(max_lag, len(r) - 1))
+    peaks = [k for k in lags if r[k] >= r[k - 1] and r[k] > r[k + 1]]
+    dips = [k for k in lags if r[k] <= r[k - 1] and r[k] < r[k + 1]]
+    if not dips:
+        return None
+    cand = [k for k in peaks if k > dips[0] and r[k] > 0]
+    if not cand:
+        return None
+    best = max(r[k] for k in cand)
+    return next(k for k in cand if r[k] >= 0.7 * best)  # the first strong peak, not 2P
+
+
+def _parabolic(r: np.ndarray, k0: int) -> float:
+    a, b, c = r[k0 - 1], r[k0], r[k0 + 1]
+    denom = a - 2 * b + c
+    shift = 0.5 * (a - c) / denom if denom < 0 else 0.0
+    return k0 + float(np.clip(shift, -0.5, 0.5))
+
+
+def _uniform(t: np.ndarray, x: np.ndarray, dt: float) -> np.ndarray:
+    """x on a uniform grid (hand-picked frame times may jitter)."""
+    if np.ptp(np.diff(t)) <= 1e-3 * dt:
+        return x
+    tu = t[0] + dt * np.arange(int(round((t[-1] - t[0]) / dt)) + 1)
+    return np.stack([np.interp(tu, t, col) for col in x.T], axis=1)
+
+
+def tip_period(time: np.ndarray, phi: np.ndarray) -> float | None:
+    """Period (time units) from the autocorrelation of the tip position, or None.
+
+    This is what the authors of hand-traced data use (the tip moves furthest). It looks
+    for a peak from :data:`TIP_MIN_BEATS` beats on, so it works on 1.2-beat traces where
+    the angle autocorrelation (which needs :data:`MIN_BEATS`) has no peak yet.
+    """
+    from .chain import joint_positions
+
+    t, x = _as_arrays(time, phi)
+    dt = float(np.median(np.diff(t)))
+    tip = joint_positions(x)[:, -1, :]
+    tip = _uniform(t, tip - tip.mean(axis=0), dt)
+    if not np.any(np.abs(tip) > 1e-12):
+        return None
+    r = _autocorrelation(tip)
+    k0 = _first_peak(r, int(np.floor(len(r) / TIP_MIN_BEATS)) + 1)
+    if k0 is None or k0 < 3:
+        return None
+    return _parabolic(r, k0) * dt
+
+
 def _span_estimate(t: np.ndarray, dt: float) -> PeriodEstimate:
     n = len(t)
     if n < 3:
@@ -122,9 +178,12 @@ def estimate_period(
 ) -> PeriodEstimate:
     """Beat period from the autocorrelation of φ, refined on the folded beats.
 
-    ``period`` overrides the estimate (still checked for ≥ 3 frames per beat). A trace
-    shorter than ~1.5 beats is taken to cover exactly one beat (period = span + one
-    frame interval, method "span", low confidence). Fewer than 3 frames per beat is a
+    ``period`` overrides the estimate (still checked for ≥ 3 frames per beat). The tip
+    position's autocorrelation (:func:`tip_period`) decides where the angle
+    autocorrelation has no peak yet (1.2–1.25 beats) or disagrees by more than
+    :data:`TIP_AGREEMENT` (method "tip-autocorrelation"). A trace too short for either
+    is taken to cover exactly one beat (period = span + one frame interval, method
+    "span", low confidence). Fewer than 3 frames per beat is a
     :class:`CiliaInputError`: such a beat cannot be folded or smoothed.
     """
     t, x = _as_arrays(time, phi)
@@ -145,39 +204,32 @@ def estimate_period(
     x = x - x.mean(axis=0)
     if not np.any(np.abs(x) > 1e-12):
         raise CiliaInputError("the angles do not change over time; there is no beat to time")
-    # The autocorrelation needs a uniform grid; hand-picked frame times may jitter.
-    if np.ptp(np.diff(t)) > 1e-3 * dt:
-        tu = t[0] + dt * np.arange(int(round((t[-1] - t[0]) / dt)) + 1)
-        xu = np.stack([np.interp(tu, t, col) for col in x.T], axis=1)
-    else:
-        xu = x
+    xu = _uniform(t, x, dt)
     r = _autocorrelation(xu)
-    max_lag = int(np.floor((len(r) - 1) / MIN_BEATS))
-    # First local minimum, then local maxima beyond it (interior points only).
-    lags = np.arange(1, max_lag)
-    peaks = [k for k in lags if r[k] >= r[k - 1] and r[k] > r[k + 1]]
-    dips = [k for k in lags if r[k] <= r[k - 1] and r[k] < r[k + 1]]
-    first_dip = dips[0] if dips else None
-    cand = [k for k in peaks if first_dip is not None and k > first_dip and r[k] > 0]
-    if not cand:
-        return _span_estimate(t, dt)
-    best = max(r[k] for k in cand)
-    k0 = next(k for k in cand if r[k] >= 0.7 * best)  # the first strong peak, not 2P
-    if k0 < 3:
+    k0 = _first_peak(r, int(np.floor((len(r) - 1) / MIN_BEATS)))
+    p_tip = tip_period(t, phi)
+    method: PeriodMethod = "autocorrelation"
+    if k0 is not None and k0 < 3:
         raise CiliaInputError(
             f"the beat repeats every {k0} frame(s); a beat needs at least 3 frames "
             "(record at a higher frame rate)"
         )
-    a, b, c = r[k0 - 1], r[k0], r[k0 + 1]
-    denom = a - 2 * b + c
-    shift = 0.5 * (a - c) / denom if denom < 0 else 0.0
-    p0 = (k0 + float(np.clip(shift, -0.5, 0.5))) * dt
-    peak = float(np.clip(b, 0.0, 1.0))
+    p0 = None if k0 is None else _parabolic(r, k0) * dt
+    if p_tip is not None and (p0 is None or abs(p0 - p_tip) > TIP_AGREEMENT * p_tip):
+        # A short trace (no angle peak yet) or a disagreement: the tip, which moves most,
+        # decides (its lag, in whole frames, is where the angle autocorrelation is read).
+        k0 = int(round(p_tip / dt))
+        p0, method = p_tip, "tip-autocorrelation"
+    if p0 is None or k0 is None or k0 + 1 >= len(r):
+        return _span_estimate(t, dt)
+    peak = float(np.clip(r[k0], 0.0, 1.0))
 
     # Refine on the folded beats: coarse grid (within the main lobe), then Brent.
     nb = total / p0
     m = _n_harmonics(p0 / dt, n)
     half = min(0.2 * p0, max(dt, 0.5 * p0 / nb))
+    if nb < 2:  # one repeat only: the folded roughness cannot move the peak by more
+        half = min(half, 0.5 * dt)
     grid = np.linspace(p0 - half, p0 + half, int(min(401, max(41, 40 * nb))))
     res = np.array([_fold_residual(t, x, p, m) for p in grid])
     i = int(np.argmin(res))
@@ -200,7 +252,7 @@ def estimate_period(
     return PeriodEstimate(
         period=p,
         confidence=float(np.clip(confidence, 0.0, 1.0)),
-        method="autocorrelation",
+        method=method,
         n_beats=float(nb),
         frames_per_beat=float(p / dt),
         explained=explained,
