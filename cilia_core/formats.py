@@ -616,6 +616,7 @@ def _frames_to_trace(
         "frame_length": rods.lengths.tolist(),
         "frame_length_ratio": rods.ratio.tolist(),
         "frame_points": [int(len(p)) for p in fr.polylines],
+        "segments": segments,
         "off_length_frames": list(rods.off_frames),
         "base_spread": spread * scale,
     }

@@ -18,7 +18,16 @@ from .errors import CiliaInputError
 from .forward import Control, ForwardResult, simulate
 from .identify import identify_free, weak_interval_stats
 from .inverse import inverse_dynamics
-from .smoothing import SmoothBeat, fold_phase, smooth_periodic
+from .problems import (
+    K_REL_MAX,
+    OVERSMOOTH_DEG,
+    OVERSMOOTH_SHARE,
+    PERIOD_MIN_CONFIDENCE,
+    RESIDUAL_MAX,
+    Problem,
+    problems_json,
+)
+from .smoothing import _LAM_GRID, SmoothBeat, fold_phase, smooth_periodic
 from .trace import Trace
 
 ControlLaw = Literal["free", "smooth"]
@@ -26,6 +35,8 @@ Functional = Literal["weak", "strong"]
 WEAK_SAMPLES_PER_INTERVAL = 16
 MAX_RODS = 200
 MAX_INTERVALS = 2000
+#: L when none is given, unless the beat has fewer frames (then one interval per frame).
+DEFAULT_INTERVALS = 50
 
 
 @dataclass
@@ -57,6 +68,17 @@ class FitResult:
     verified: bool = True
     solver_stats: dict[str, Any] = field(default_factory=dict)
     effects: dict[str, dict[str, float]] = field(default_factory=dict)
+    problems: list[Problem] = field(default_factory=list)
+    #: RMS residual / RMS of Q^rel + bψ̇, the force the control (c, ψ⁰) must supply: the
+    #: share of it the model misses (Q^rel alone can be tiny next to the damping)
+    residual_rms_control: float = float("nan")
+    time_unit: str = "s"  # unit of ``period``: "s", or "frames" when no fps was known
+    notes: list[str] = field(default_factory=list)  # choices made for the user (e.g. L capped)
+
+    @property
+    def ok(self) -> bool:
+        """True when no problem was found (see :mod:`cilia_core.problems`)."""
+        return not self.problems
 
     @property
     def n_rods(self) -> int:
@@ -83,14 +105,19 @@ class FitResult:
         def arr(x: np.ndarray) -> list:
             return np.where(np.isfinite(x), x, None).tolist()
 
-        return {
+        out = {
+            "ok": self.ok,
+            "problems": problems_json(self.problems),
+            "notes": list(self.notes),
             "K": arr(self.K),
             "K_mean": float(self.K_mean) if np.isfinite(self.K_mean) else None,
             "c": arr(self.c),
             "psi0": arr(self.psi0),
             "reset_interval": self.reset_interval.tolist(),
             "residual_rms_rel": float(self.residual_rms_rel),
-            "period_s": float(self.period),
+            "residual_rms_control": float(self.residual_rms_control),
+            "period": float(self.period),
+            "time_unit": self.time_unit,
             "params": {k: (v if not isinstance(v, float) or np.isfinite(v) else str(v))
                        for k, v in self.params.items()},
             "timings_s": {k: float(v) for k, v in self.timings.items()},
@@ -99,6 +126,9 @@ class FitResult:
             "solver": self.solver_stats,
             "effects": self.effects,
         }
+        if self.time_unit == "s":  # only when seconds are known, never for assumed units
+            out["period_s"] = float(self.period)
+        return out
 
 
 def check_params(
@@ -145,7 +175,7 @@ def fit(
     trace: Trace,
     *,
     n_rods: int | None = None,
-    n_intervals: int = 50,
+    n_intervals: int | None = None,
     damping: float = 5000.0,
     stiffness_max: float = np.inf,
     smoothing: float | None = None,
@@ -165,8 +195,21 @@ def fit(
     ``functional`` is the least-squares criterion: "strong" matches the forces at every
     sample (needs φ̈), "weak" matches them tested against smooth windows in each interval
     (needs only φ and φ̇; see :func:`cilia_core.identify.weak_interval_stats`).
+    ``n_intervals=None`` takes :data:`DEFAULT_INTERVALS`, capped at the frames per beat
+    (more intervals than frames leave intervals no frame determines); the result's
+    ``notes`` say so. ``problems`` lists every reason not to trust the result.
     """
     n_rods = trace.n_rods if n_rods is None else n_rods
+    notes: list[str] = []
+    if n_intervals is None:
+        per_guess, _ = resolve_period(trace, period)
+        fpb = per_guess / float(np.median(np.diff(trace.time)))
+        n_intervals = int(max(1, min(DEFAULT_INTERVALS, _whole_frames(fpb))))
+        if n_intervals < DEFAULT_INTERVALS:
+            notes.append(
+                f"L = {n_intervals}: capped at the {fpb:.1f} frames per beat (default "
+                f"{DEFAULT_INTERVALS}); more intervals than frames are not determined by the data"
+            )
     check_params(
         n_rods=n_rods, n_intervals=n_intervals, damping=damping, stiffness_max=stiffness_max,
         smoothing=smoothing,
@@ -223,6 +266,8 @@ def fit(
     q_model = -c_t * (psi - p0_t) - damping * dpsi if law is None else law.q_model
     residual = q_model - q_rel
     rms_rel = float(np.sqrt(np.sum(residual**2) / max(np.sum(q_rel**2), 1e-300)))
+    rms_ctrl = float(np.sqrt(
+        np.sum(residual**2) / max(np.sum((q_rel + damping * dpsi) ** 2), 1e-300)))
 
     t0 = time.perf_counter()
     solver_stats: dict[str, Any] = {}
@@ -251,6 +296,7 @@ def fit(
     timings["verification"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
 
+    time_unit = "frames" if trace.meta.get("fps_source") == "default" else "s"
     params = {
         "n_rods": int(n_rods), "n_intervals": int(n_intervals), "damping": float(damping),
         "stiffness_max": float(stiffness_max), "smoothing": smoothing, "control": control,
@@ -260,11 +306,101 @@ def fit(
         "n_params": int(2 * n_rods * n_intervals if law is None else law.n_params),
         "effects": list(law.effects) if law else [], "n_harmonics": int(n_harmonics),
     }
-    return FitResult(
+    res = FitResult(
         params=params, period=per, t=t, phi_smooth=phi, dphi_smooth=dphi, ddphi_smooth=ddphi,
         psi_smooth=psi, q_rel=q_rel, q_model=q_model, residual=residual, c=ident.c,
         psi0=ident.psi0, reset_interval=ident.reset_interval, bound_active=ident.bound_active,
         phi_sim=phi_sim, K=k, K_mean=float(np.mean(k)), residual_rms_rel=rms_rel,
         frames_phase=phase, phi_frames=phi_frames, smooth=sb, timings=timings,
-        verified=verify, solver_stats=solver_stats, effects=law.effects if law else {},
+        verified=bool(verify and solver_stats.get("success") and np.all(np.isfinite(k))),
+        solver_stats=solver_stats, effects=law.effects if law else {}, time_unit=time_unit,
+        notes=notes, residual_rms_control=rms_ctrl,
     )
+    res.problems = fit_problems(
+        res, trace, per_info=per_info, verify=verify, law_info=getattr(law, "info", {}) or {},
+    )
+    return res
+
+
+def fit_problems(
+    res: FitResult, trace: Trace, *, per_info: dict[str, Any], verify: bool, law_info: dict,
+) -> list[Problem]:
+    """Every reason not to trust ``res``; thresholds in :mod:`cilia_core.problems`."""
+    out: list[Problem] = []
+    unit = "frames" if res.time_unit == "frames" else "s"
+    meth, conf = per_info.get("method"), per_info.get("confidence")
+    if meth == "span":
+        out.append(Problem("period_fallback", (
+            f"the period ({res.period:.4g} {unit}) is the whole record: the trace is too short "
+            "for an autocorrelation peak, so it is taken as one beat; give --period if known")))
+    elif conf is not None and conf < PERIOD_MIN_CONFIDENCE:
+        out.append(Problem("period_low_confidence", (
+            f"period {res.period:.4g} {unit} has confidence {conf:.2f} (< "
+            f"{PERIOD_MIN_CONFIDENCE}); the beats do not repeat clearly")))
+    if trace.meta.get("fps_source") == "default":
+        out.append(Problem("units_assumed", (
+            "frame numbers without fps: times and the period are in frames, not seconds "
+            "(give --fps, or --time-unit ms|s if the time column is already in real units)")))
+    if not verify:
+        out.append(Problem("verification_not_run", "no forward simulation; K is unknown"))
+    else:
+        k_mean = float(res.K_mean)
+        if not res.solver_stats.get("success") or not np.isfinite(k_mean):
+            out.append(Problem("verification_failed", (
+                "the forward simulation did not finish: "
+                f"{res.solver_stats.get('message') or 'K is not finite'}")))
+        else:
+            var = float(np.mean(np.var(res.phi_smooth, axis=0)))
+            k_rel = k_mean / var if var > 0 else np.inf
+            if k_rel > K_REL_MAX:
+                out.append(Problem("verification_diverged", (
+                    f"K_mean = {k_mean:.3g} rad² is {k_rel:.2g}× the beat's angle variance "
+                    f"(threshold {K_REL_MAX}): the simulated motion does not follow the beat")))
+    rc = res.residual_rms_control
+    if not np.isfinite(rc) or rc >= RESIDUAL_MAX:
+        out.append(Problem("residual_high", (
+            f"force residual {rc:.3g} of the control force Q^rel + bψ' (≥ {RESIDUAL_MAX}): "
+            "the model explains almost none of the forces the motion needs")))
+    status = law_info.get("status")
+    if law_info.get("success") is False or (status is not None and status <= 0):
+        out.append(Problem("optimiser_failed", (
+            f"the identification's optimiser did not converge ({law_info})")))
+    segments = trace.meta.get("segments")
+    if segments is not None and res.n_rods > segments:
+        out.append(Problem("rods_above_segments", (
+            f"N = {res.n_rods} rods but only {segments} traced segments per frame; hinges "
+            "inside a traced segment are not determined by the data")))
+    dt = float(np.median(np.diff(trace.time)))
+    fpb = res.period / dt
+    if res.params.get("control") == "free" and res.n_intervals > _whole_frames(fpb):
+        out.append(Problem("intervals_above_frames", (
+            f"L = {res.n_intervals} intervals but only {fpb:.1f} frames per beat: intervals "
+            f"without a frame are not determined by the data (use L ≤ {_whole_frames(fpb)})")))
+    sb = res.smooth
+    if sb.auto:
+        at = np.flatnonzero((sb.lam <= _LAM_GRID[0] * 1.0001) | (sb.lam >= _LAM_GRID[-1] / 1.0001))
+        if at.size:
+            out.append(Problem("smoothing_at_bound", (
+                f"GCV chose the end of its λ range for rod(s) {_rods(at)}: the data look like "
+                "noise (or like no noise at all) to it; set --smoothing")))
+    spread = np.std(res.phi_frames, axis=0)
+    heavy = np.flatnonzero((sb.residual_rms > np.radians(OVERSMOOTH_DEG))
+                           & (sb.residual_rms > OVERSMOOTH_SHARE * spread))
+    if heavy.size:
+        worst = int(heavy[np.argmax(sb.residual_rms[heavy])])
+        out.append(Problem("oversmoothed", (
+            f"the spline misses the data by up to {np.degrees(sb.residual_rms[worst]):.1f}° RMS "
+            f"(rod {worst + 1}, {sb.residual_rms[worst] / max(spread[worst], 1e-12):.0%} of its "
+            f"motion) in rod(s) {_rods(heavy)}, more than tracing errs "
+            f"(> {OVERSMOOTH_DEG:g}°): smoothing hides the beat")))
+    return out
+
+
+def _whole_frames(fpb: float) -> int:
+    """Frames per beat as a whole number (12.996 estimated frames count as 13)."""
+    return int(np.floor(fpb * 1.01))
+
+
+def _rods(idx: np.ndarray) -> str:
+    items = [str(int(i) + 1) for i in idx[:6]]
+    return ", ".join(items) + (f" … ({idx.size} in all)" if idx.size > 6 else "")

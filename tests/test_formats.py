@@ -268,7 +268,7 @@ def test_fit_rediscretised_sample():
             trace = load_trace(SAMPLE, n_rods=n)
         finer = [w for w in caught if "traced segments" in str(w.message)]
         assert bool(finer) == (n > 20)  # the sample is traced in 20 segments
-        result = fit(trace)
+        result = fit(trace, n_intervals=50)  # the L these bounds were measured at
         assert result.K.shape == (n,) and np.isfinite(result.K).all()
         assert result.period == pytest.approx(0.040, rel=0.005)
         k_mean[n] = result.K_mean
