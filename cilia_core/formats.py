@@ -203,6 +203,12 @@ def _parse_table(text: str, source: str) -> _Table:
             f"{source}, line {first_line}: found a single column ({first.strip()[:60]!r}); "
             "separate fields with commas or tabs"
         )
+    probe = rows[1:21] if header else rows[:20]
+    if probe and not any(any(_is_number(f) for f in _split(line, sep)) for _, line in probe):
+        raise CiliaInputError(
+            f"{source}: no numbers in its first rows; this is text (it starts "
+            f"{first.strip()[:50]!r}), not a table of trace coordinates or angles"
+        )
     for k, line in rows[1 if header else 0 :]:
         fields = _split(line, sep)
         if sep != ",":
@@ -319,11 +325,25 @@ def _frame_time(
 ) -> tuple[np.ndarray, float, str, str]:
     if fps is None:
         warn.append(
-            f"{source}: frame numbers but no fps given; assuming {DEFAULT_FPS:g} frame per "
-            "second, so times and the period are in frames (pass fps=…)"
+            f"{source}: frame numbers but no fps given; times and the period are in frames "
+            "(pass fps=…, or time_unit='ms'/'s' if the time column is in real units)"
         )
         return frames / DEFAULT_FPS, DEFAULT_FPS, "frame", "default"
     return frames / fps, fps, "s", "given"
+
+
+def _timebase(
+    raw: np.ndarray, *, time_unit: str | None, integer: bool, fps: float | None, source: str,
+    warn: list[str],
+) -> tuple[np.ndarray, float | None, str, str]:
+    """Times in seconds (or frames) from a time column, as ``time_unit`` says it holds.
+
+    Without ``time_unit``, whole numbers are frame numbers and anything else seconds.
+    """
+    if time_unit == "frames" or (time_unit is None and integer):
+        return _frame_time(raw, fps, source, warn)
+    scale = 1e-3 if time_unit == "ms" else 1.0
+    return raw * scale, fps, "s", "given" if fps else "from time"
 
 
 def _check_points(source: str, where: str, n: int) -> None:
@@ -333,7 +353,9 @@ def _check_points(source: str, where: str, n: int) -> None:
         )
 
 
-def _long_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
+def _long_frames(
+    table: _Table, fps: float | None, warn: list[str], time_unit: str | None = None
+) -> _Frames:
     cols = list(table.df.columns)
     src = table.source
     x = _numeric(table, "x")
@@ -341,8 +363,9 @@ def _long_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
     _check_coordinates(table, {"x": x, "y": y})
     point = _integer_column(table, "point", "point")
     if "time" in cols:
-        t = _numeric(table, "time")
-        time_unit, fps_used, fps_source = "s", fps, "given" if fps else "from time"
+        t, fps_used, time_unit, fps_source = _timebase(
+            _numeric(table, "time"), time_unit=time_unit, integer=False, fps=fps, source=src,
+            warn=warn)
     else:
         fr = _integer_column(table, "frame", "frame").astype(float)
         t, fps_used, time_unit, fps_source = _frame_time(fr, fps, src, warn)
@@ -378,7 +401,9 @@ def _long_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
     )
 
 
-def _poon_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
+def _poon_frames(
+    table: _Table, fps: float | None, warn: list[str], time_unit: str | None = None
+) -> _Frames:
     src = table.source
     x = _numeric(table, "1", "x (column 2)")
     y = _numeric(table, "2", "y (column 3)")
@@ -399,10 +424,8 @@ def _poon_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
             )
         seen[tv] = int(s)
     integer = bool(np.all(np.abs(t_raw - np.round(t_raw)) < 1e-9))
-    if integer:
-        t, fps_used, time_unit, fps_source = _frame_time(block_t, fps, src, warn)
-    else:
-        t, fps_used, time_unit, fps_source = block_t, fps, "s", "given" if fps else "from time"
+    t, fps_used, time_unit, fps_source = _timebase(
+        block_t, time_unit=time_unit, integer=integer, fps=fps, source=src, warn=warn)
     order = np.argsort(t, kind="stable")
     polylines, first_lines = [], []
     for k in order:
@@ -502,9 +525,34 @@ def _xy_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
     return out
 
 
+def _refuse_folder_of_traces(path: Path, members: list, name: str, raw: bytes) -> None:
+    """A folder whose files are whole traces (not one ImageJ frame each) says so."""
+    try:
+        cols = set(_parse_table(_decode(raw, name), name).df.columns)
+    except CiliaInputError:
+        return
+    kind = ("angle table" if "phi_1" in cols else
+            "long-CSV trace" if {"point", "x", "y"} <= cols else None)
+    if kind is None:
+        return
+    names = [n.rsplit("/", 1)[-1] for n, _ in members]
+    shown = ", ".join(names[:3]) + (", …" if len(names) > 3 else "")
+    raise CiliaInputError(
+        f"{path}: a folder of {len(names)} files ({shown}), and {name.rsplit('/', 1)[-1]} is "
+        f"a whole trace ({kind}), not one ImageJ XY frame; load one trace file, or fit them "
+        f"all with: cilia batch {path}/*.csv --out DIR"
+    )
+
+
 def _imagej_frames(path: Path, fps: float | None, max_bytes: int, warn: list[str]) -> _Frames:
     members = _xy_members(path, max_bytes)
-    polylines = [_imagej_polyline(_decode(raw, name), name) for name, raw in members]
+    polylines = []
+    for name, raw in members:
+        try:
+            polylines.append(_imagej_polyline(_decode(raw, name), name))
+        except CiliaInputError:
+            _refuse_folder_of_traces(path, members, name, raw)
+            raise
     if len(polylines) < 3:
         raise CiliaInputError(
             f"{path}: only {len(polylines)} frame file(s); a beat needs at least 3 frames"
@@ -656,6 +704,8 @@ def _angle_trace(
     period: float | None,
     ignored: list[str],
     warn: list[str],
+    time_unit: str | None = None,
+    fps: float | None = None,
 ) -> Trace:
     import pandas as pd
 
@@ -679,6 +729,10 @@ def _angle_trace(
                 f"{src}, line {table.lines[i + 1]}: time goes back from {t[i]:g} to "
                 f"{t[i + 1]:g}; rows must be in time order"
             )
+    fps_source, unit = "from time", "s"
+    if "time" in data and time_unit in ("ms", "frames"):
+        data["time"], _, unit, fps_source = _timebase(
+            data["time"], time_unit=time_unit, integer=True, fps=fps, source=src, warn=warn)
     df = pd.DataFrame(data)
     base = angle_table_from_frame(df, source=src, period=None)
     if np.abs(base.phi).max() > 4 * np.pi:
@@ -702,8 +756,8 @@ def _angle_trace(
         "units": "rod lengths",
         "pixel_size_um": None,
         "fps": float(1.0 / np.median(np.diff(base.time))),
-        "fps_source": "from time",
-        "time_unit": "s",
+        "fps_source": fps_source,
+        "time_unit": unit,
         "y_axis": "up",
         "wall_angle": 0.0,
         "wall_angle_source": "file",
@@ -745,6 +799,7 @@ def load_trace(
     length_policy: Literal["scale", "truncate"] = "scale",
     period: float | None = None,
     max_bytes: int = 50_000_000,
+    time_unit: Literal["s", "ms", "frames"] | None = None,
 ) -> Trace:
     """Load a trace in any supported layout (see the module docstring) as N rods.
 
@@ -753,10 +808,14 @@ def load_trace(
     pixel, ``fps`` frames per second, ``wall_angle`` the wall direction in radians;
     all three are recorded in ``trace.meta``. Frames traced more than 10% off the
     median length are warned about (``trace.warnings`` and :class:`CiliaWarning`) and
-    handled by ``length_policy``. Either a complete :class:`Trace` comes back or a
+    handled by ``length_policy``. ``time_unit`` says what the time column holds ("s",
+    "ms" or "frames", then divided by ``fps``); by default whole numbers are frame
+    numbers and anything else seconds. Either a complete :class:`Trace` comes back or a
     :class:`CiliaInputError` naming the file, line and problem is raised.
     """
     _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, max_bytes)
+    if time_unit not in (None, "s", "ms", "frames"):
+        raise CiliaInputError(f"time_unit must be 's', 'ms' or 'frames', got {time_unit!r}")
     n_rods = None if n_rods is None else int(n_rods)
     path = Path(path)
     source = str(path)
@@ -817,9 +876,10 @@ def load_trace(
                 name for name, v in (("pixel_size", pixel_size), ("wall_angle", wall_angle))
                 if v is not None
             ]
-            return _angle_trace(table, n_rods=n_rods, period=period, ignored=ignored, warn=warn)
+            return _angle_trace(table, n_rods=n_rods, period=period, ignored=ignored, warn=warn,
+                                time_unit=time_unit, fps=fps)
         if {"x", "y"} <= set(cols) and "point" in cols and ({"time", "frame"} & set(cols)):
-            fr = _long_frames(table, fps, warn)
+            fr = _long_frames(table, fps, warn, time_unit)
             if d.get("y_axis", "").lower() == "down":
                 fr.y_down = True
             return _frames_to_trace(
@@ -840,7 +900,7 @@ def load_trace(
         )
     width = table.df.shape[1]
     if width == 4:
-        fr = _poon_frames(table, fps, warn)
+        fr = _poon_frames(table, fps, warn, time_unit)
         if d.get("y_axis", "").lower() == "up":
             fr.y_down = False
         return _frames_to_trace(fr, n_rods=n_rods or DEFAULT_N_RODS, units=units or "px", **opts)
