@@ -26,6 +26,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from .errors import CiliaInputError
+from .problems import problems_cell
 
 SUMMARY_NAME = "summary.csv"
 STAGES = ("prepare", "smoothing", "inverse_dynamics", "identification", "verification", "total")
@@ -36,7 +37,7 @@ class BatchOptions:
     """Fit options applied to every trace of a batch."""
 
     n_rods: int | None = None  # None: each trace's own (20 for polylines)
-    n_intervals: int = 50
+    n_intervals: int | None = None  # None: 50, capped at each trace's frames per beat
     damping: float = 5000.0
     stiffness_max: float = float("inf")
     verify: bool = True
@@ -57,11 +58,16 @@ class BatchRow:
     n_rods: int | None = None
     n_intervals: int | None = None
     damping: float | None = None
-    period_s: float | None = None
+    period_s: float | None = None  # only when seconds are known
+    period: float | None = None  # in time_unit
     K_mean: float | None = None
     K_max: float | None = None
     residual_rms_rel: float | None = None
     verified: bool | None = None
+    fit_ok: bool | None = None  # the fit ran and no problem was found
+    problems: str = ""  # problem kinds, ';'-separated (cilia_core.problems)
+    problem_messages: str = ""  # their messages, ' | '-separated
+    time_unit: str = ""  # unit of period: "s", or "frames" when no fps was known
     t_prepare: float | None = None
     t_smoothing: float | None = None
     t_inverse_dynamics: float | None = None
@@ -113,7 +119,12 @@ def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
     row.n_frames = int(trace.n_frames)
     row.n_rods, row.n_intervals = res.n_rods, res.n_intervals
     row.damping = float(options.damping)
-    row.period_s = float(res.period)
+    row.period_s = float(res.period) if res.time_unit == "s" else None
+    row.period = float(res.period)
+    row.time_unit = res.time_unit
+    row.fit_ok = bool(res.ok)
+    row.problems = problems_cell(res.problems)
+    row.problem_messages = " | ".join(p.message for p in res.problems)
     row.K_mean = float(res.K_mean)
     row.K_max = float(np.max(res.K)) if res.K.size else None
     row.residual_rms_rel = float(res.residual_rms_rel)
@@ -244,7 +255,7 @@ def run_batch(
     out_dir: str | Path,
     scheduler: str | Any | None = None,
     n_rods: int | None = None,
-    n_intervals: int = 50,
+    n_intervals: int | None = None,
     damping: float = 5000.0,
     stiffness_max: float = float("inf"),
     verify: bool = True,
@@ -264,7 +275,8 @@ def run_batch(
     paths = [str(p) for p in traces]
     if not paths:
         raise CiliaInputError("no traces given")
-    check_params(n_rods=20 if n_rods is None else n_rods, n_intervals=n_intervals, damping=damping,
+    check_params(n_rods=20 if n_rods is None else n_rods,
+                 n_intervals=50 if n_intervals is None else n_intervals, damping=damping,
                  stiffness_max=stiffness_max, smoothing=None)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():

@@ -1,21 +1,36 @@
 """The ``cilia`` command: fit, diagnose and serve from the shell.
 
 Every user-fixable problem (file, parameter) is printed as one line naming it, with
-exit status 2, never a traceback.
+exit status 2, never a traceback. A fit that ran but has problems (``ok`` false: see
+:mod:`cilia_core.problems`) prints them in a "problems:" block and exits with status 1;
+an ok fit exits 0. Loader warnings are printed in full as ``warning: FILE: …`` lines on
+stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import socket
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from .errors import CiliaInputError
 
-_DEFAULTS = {"intervals": 50, "damping": 5000.0, "stiffness_max": float("inf")}
+_DEFAULTS = {"damping": 5000.0, "stiffness_max": float("inf")}
+_INTERVALS_HELP = "number of control intervals L (default: 50, capped at the frames per beat)"
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("cilia-beat-lab")
+    except PackageNotFoundError:  # run from a source tree without installing
+        return "unknown (not installed)"
 
 
 def _number(text: str) -> float:
@@ -33,6 +48,9 @@ def _add_trace_options(p: argparse.ArgumentParser) -> None:
                    help="beat period in seconds (default: estimated by autocorrelation)")
     p.add_argument("--fps", type=_number, default=None,
                    help="frames per second, where the file has frames (default: from the file)")
+    p.add_argument("--time-unit", choices=["s", "ms", "frames"], default=None,
+                   help="what the file's time column holds; frames are divided by --fps "
+                   "(default: whole numbers are frames, anything else seconds)")
     p.add_argument("--pixel-size", type=_number, default=None,
                    help="µm per pixel, where the file has pixels (default: units as in the file)")
     p.add_argument("--wall-angle", type=_number, default=None,
@@ -51,13 +69,13 @@ def _parser() -> argparse.ArgumentParser:
         "(Krivovichev & Tregoubov 2011) by inverse dynamics, and verify it.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    ap.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     f = sub.add_parser("fit", help="fit c(t) and ψ⁰(t) and verify by forward simulation",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_trace_options(f)
-    f.add_argument("--intervals", "-L", type=int, default=_DEFAULTS["intervals"],
-                   help="number of control intervals L (default: %(default)s)")
+    f.add_argument("--intervals", "-L", type=int, default=None, help=_INTERVALS_HELP)
     f.add_argument("--stiffness-max", "-C", type=_number, default=_DEFAULTS["stiffness_max"],
                    help="upper bound C on the stiffness (default: %(default)s, i.e. it does not bind)")
     f.add_argument("--smoothing", type=_number, default=None,
@@ -70,6 +88,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="least-squares criterion of the free law: weak form (needs φ, φ') or pointwise "
                    "forces (needs φ'') (default: %(default)s)")
     f.add_argument("--no-verify", action="store_true", help="skip the forward simulation")
+    f.add_argument("--fourier", type=Path, default=None, metavar="DIR",
+                   help="write the smoothed beat as Fourier coefficient tables (Poon et al. "
+                   "layout: beat_{x,y}_{cos,sin}_coeffs.dat) into DIR")
+    f.add_argument("--fourier-modes", type=int, default=None, metavar="M",
+                   help="Fourier modes to keep, m = 0…M-1 (default: the fewest within 1%% "
+                   "of the cilium length)")
 
     d = sub.add_parser("diagnose", help="rank the physical effects the model is missing",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -85,7 +109,7 @@ def _parser() -> argparse.ArgumentParser:
     bt.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="Dask scheduler address, e.g. tcp://host:8786; none: fit in this process")
     bt.add_argument("--rods", "-N", type=int, default=None, help="number of rods N; none: each trace's own")
-    bt.add_argument("--intervals", "-L", type=int, default=_DEFAULTS["intervals"], help="control intervals L")
+    bt.add_argument("--intervals", "-L", type=int, default=None, help=_INTERVALS_HELP)
     bt.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"], help="damping b")
 
     s = sub.add_parser("serve", help="start the browser app",
@@ -101,12 +125,20 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace):
+    """Load the trace; its warnings go to stderr in full, one clean line each."""
+    from .errors import CiliaWarning
     from .formats import load_trace
 
-    return load_trace(
-        args.trace, n_rods=args.rods, fps=args.fps, pixel_size=args.pixel_size,
-        wall_angle=args.wall_angle, length_policy=args.length_policy, period=args.period,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CiliaWarning)  # printed below, all of them
+        trace = load_trace(
+            args.trace, n_rods=args.rods, fps=args.fps, pixel_size=args.pixel_size,
+            wall_angle=args.wall_angle, length_policy=args.length_policy, period=args.period,
+            time_unit=args.time_unit,
+        )
+    for msg in trace.warnings:
+        print(f"warning: {msg}", file=sys.stderr)
+    return trace
 
 
 def _effects(text: str) -> tuple[str, ...]:
@@ -114,7 +146,8 @@ def _effects(text: str) -> tuple[str, ...]:
 
 
 def _fmt(x: float) -> str:
-    return f"{x:.3e}" if np.isfinite(x) else str(x)
+    """A K value in a fixed width of 9 ("-" when not verified, so columns stay aligned)."""
+    return f"{x:.3e}" if np.isfinite(x) else f"{'-' if np.isnan(x) else x:>9}"
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
@@ -134,20 +167,37 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     )
     out = res.to_json()
     n = res.n_rods
-    print(f"{trace.source}: {trace.n_frames} frames, period {res.period:.6g} s, "
+    unit = "frames (units assumed: no fps)" if res.time_unit == "frames" else "s"
+    print(f"{trace.source}: {trace.n_frames} frames, period {res.period:.6g} {unit}, "
           f"N = {n}, L = {res.n_intervals}, b = {args.damping:g}, C = {args.stiffness_max:g}")
-    print(f"force residual (relative RMS): {res.residual_rms_rel:.4f}")
-    print(f"K_mean = {_fmt(res.K_mean)}")
-    print("  rod        K_i   c_min      c_max")
+    for note in res.notes:
+        print(f"note: {note}")
+    print(f"force residual (relative RMS): {res.residual_rms_rel:.4f} "
+          f"(of the control force Q^rel + bψ': {res.residual_rms_control:.4f})")
+    print("K_mean = - (not verified: --no-verify)" if args.no_verify
+          else f"K_mean = {_fmt(res.K_mean).strip()}")
+    print("  rod        K_i      c_min      c_max")
     for i in range(n):
         print(f"  {i + 1:3d}  {_fmt(res.K[i])}  {res.c[:, i].min():9.4g}  {res.c[:, i].max():9.4g}")
     for name, coefs in out.get("effects", {}).items():
         print(f"  effect {name}: " + ", ".join(f"{k} = {v:.4g}" for k, v in coefs.items()))
     print("timings (s): " + ", ".join(f"{k} {v:.4f}" for k, v in res.timings.items()))
+    if args.fourier is not None:
+        from .fourier import fourier_beat
+
+        fb = fourier_beat(res, n_modes=args.fourier_modes)
+        paths = fb.write(args.fourier, prefix=Path(trace.source).stem or "beat")
+        print(f"wrote {fb.n_modes} Fourier modes (RMS error {fb.rms_error:.3g} cilium lengths) "
+              f"to {args.fourier}: " + ", ".join(p.name for p in paths))
+        out["fourier"] = {"dir": str(args.fourier), "n_modes": fb.n_modes,
+                          "rms_error": fb.rms_error, "files": [str(p) for p in paths]}
+    from .problems import problems_text
+
+    print(problems_text(res.problems))
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
         print(f"wrote {args.json}")
-    return 0
+    return 0 if res.ok else 1
 
 
 def _cmd_diagnose(args: argparse.Namespace) -> int:
@@ -174,10 +224,14 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     rows = run_batch(args.traces, out_dir=args.out, scheduler=args.scheduler, n_rods=args.rods,
                      n_intervals=args.intervals, damping=args.damping)
     failed = [r for r in rows if not r.ok]
-    print(f"{len(rows) - len(failed)} of {len(rows)} traces fitted; wrote {args.out / SUMMARY_NAME}")
+    flagged = [r for r in rows if r.ok and r.problems]
+    print(f"{len(rows) - len(failed)} of {len(rows)} traces fitted ({len(flagged)} with problems); "
+          f"wrote {args.out / SUMMARY_NAME}")
     for r in failed:
         print(f"  {r.error}" if r.error.startswith(r.trace) else f"  {r.trace}: {r.error}")
-    return 1 if failed else 0
+    for r in flagged:
+        print(f"  {r.trace}: problems: {r.problems}")
+    return 1 if failed or flagged else 0
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -185,11 +239,42 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from ._kernels import warm_up
 
-    print("cilia: preparing compiled kernels (about 15 s on the first run only)…", flush=True)
+    _check_port(args.host, args.port)
+    if not _kernels_cached():
+        print("cilia: preparing compiled kernels (about 15 s, first run only)…", flush=True)
     warm_up()
 
     serve(args.trace, host=args.host, port=args.port, n_rods=args.rods, n_intervals=args.intervals)
     return 0
+
+
+def _kernels_cached() -> bool:
+    """True when numba's on-disk cache already holds the compiled kernels."""
+    import os
+
+    from . import _kernels
+
+    if not _kernels.HAVE_NUMBA:
+        return True
+    dirs = [Path(_kernels.__file__).parent / "__pycache__"]
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        dirs.append(Path(os.environ["NUMBA_CACHE_DIR"]))
+    return any(any(d.rglob("_kernels.*.nbi")) for d in dirs if d.is_dir())
+
+
+def _check_port(host: str, port: int) -> None:
+    """A busy port is an error naming it, not a silent move to the next one."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is not busy
+        try:
+            sock.bind((host, port))
+        except OSError as exc:
+            raise CiliaInputError(
+                f"port {port} on {host} is in use or not available ({exc.strerror}); "
+                "stop the other server or pass another --port (0: any free port)"
+            ) from None
 
 
 def main(argv: list[str] | None = None) -> int:

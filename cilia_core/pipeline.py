@@ -302,6 +302,7 @@ def fit(
         "stiffness_max": float(stiffness_max), "smoothing": smoothing, "control": control,
         "functional": functional,
         "period_method": per_info.get("method"), "period_confidence": per_info.get("confidence"),
+        "frames_per_beat": float(per / np.median(np.diff(trace.time))),
         "source": trace.source,
         "n_params": int(2 * n_rods * n_intervals if law is None else law.n_params),
         "effects": list(law.effects) if law else [], "n_harmonics": int(n_harmonics),
