@@ -208,7 +208,7 @@ class ChainDynamics:
             jp, jw = e.jacobians(phi, w)
             dq_dphi += self.p.T @ jp
             dq_dw += self.p.T @ jw
-        # ∂/∂φ of (Q − Bφ̇² − Aα) at fixed α: see MODEL.md §1 and tests/test_forward.py
+        # ∂/∂φ of (Q − Bφ̇² − Aα) at fixed α: see docs/model.md §1 and tests/test_forward.py
         d_phi = dq_dphi - (np.diag(c0 @ v) - c0 * v[None, :]) + (np.diag(b @ alpha) - b * alpha)
         d_w = dq_dw - 2.0 * b * w[None, :]
         jac = np.zeros((2 * n, 2 * n))

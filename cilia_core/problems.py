@@ -44,7 +44,6 @@ KINDS: dict[str, str] = {
     "smoothing_at_bound": "GCV chose the smallest or largest smoothing on its grid",
     "oversmoothed": f"the spline removes more than {OVERSMOOTH_DEG:g}° and "
     f"{OVERSMOOTH_SHARE:.0%} of a rod's motion",
-    "period_disagrees": "the period differs from the tip-autocorrelation estimate",
 }
 
 

@@ -1,8 +1,8 @@
 """Regenerate ``sample_data/ciliary_beat.csv``: a traced airway-type beat, 3 beats at 1000 fps.
 
 The shape is Set 1 of the published Fourier-series beat shapes (form: Blake 1972;
-Fulford & Blake 1986; coefficients labelled "Sleigh (1977)", see
-/work/shared/data/beat-shapes.md), scaled to a *Paramecium*-sized cilium (10 µm,
+Fulford & Blake 1986; coefficients labelled "Sleigh (1977)", tabulated below as
+AX, BX, AZ, BZ), scaled to a *Paramecium*-sized cilium (10 µm,
 period 40 ms). Each frame is resampled at equal arc length into 20 segments and
 rescaled to constant length (the published shapes stretch by about ±7%), then the 20
 traced points get seeded position noise equivalent to ~1° per segment, as hand tracing

@@ -1,4 +1,4 @@
-"""K_i on the shipped sample beat at N = 20, b = 5000, beside the paper's table (MODEL.md §5).
+"""K_i on the shipped sample beat at N = 20, b = 5000, beside the paper's table (docs/model.md §3).
 
 Run: .venv/bin/python scripts/paper_table.py
 """

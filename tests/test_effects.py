@@ -62,7 +62,7 @@ def test_features_are_linear_and_vectorised(name):
 
 
 def test_fluid_drag_is_rft_on_absolute_motion():
-    """Q = −G(φ)φ̇ with weights 1, ½, ⅓ (MODEL.md §6), mapped by Q^rel_i = Σ_{j≥i} Q_j."""
+    """Q = −G(φ)φ̇ with weights 1, ½, ⅓ (docs/model.md §5), mapped by Q^rel_i = Σ_{j≥i} Q_j."""
     phi, dphi = _state(4, seed=5)
     n = phi.size
     g = np.zeros((n, n, 2))
