@@ -113,7 +113,7 @@ def serve(
     block: bool = True,
     verbose: bool = True,
     n_rods: int | None = None,
-    n_intervals: int = 50,
+    n_intervals: int | None = None,
 ) -> CiliaApp:
     """Serve the app on ``host:port`` with ``trace`` (default: the shipped sample beat).
 
@@ -134,6 +134,10 @@ def serve(
         trace = SAMPLE_TRACE
     if isinstance(trace, str | Path):
         trace = load_trace_file(Path(trace))
+    if n_intervals is None:  # 50, capped at the trace's frames per beat (as `cilia fit`)
+        from cilia_core.pipeline import default_intervals
+
+        n_intervals = default_intervals(trace)[0]
     params = FitParams(n_rods=n_rods or trace.n_rods, n_intervals=n_intervals)
     app = CiliaApp(trace, host=host, port=port, params=params, verbose=verbose)
     if verbose:
@@ -158,7 +162,8 @@ def _main(argv: list[str] | None = None) -> Any:
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080)
     parser.add_argument("--rods", type=int, default=None, help="starting N (default: trace's)")
-    parser.add_argument("--intervals", type=int, default=50, help="starting L")
+    parser.add_argument("--intervals", type=int, default=None,
+                        help="starting L (default: 50, at most the frames per beat)")
     args = parser.parse_args(argv)
     return serve(args.trace, host=args.host, port=args.port, n_rods=args.rods, n_intervals=args.intervals)
 

@@ -28,7 +28,7 @@ from cilia_core.errors import CiliaInputError
 from cilia_core.formats import load_trace
 from cilia_core.pipeline import fit
 
-from . import export, plots
+from . import export, plots, problems_view
 from .fitting import ControlLaw, FitParams, LatestOnlyWorker, control_laws
 from .help import CONTROLS, figure_svg, long_help
 from .scene import ChainScene, ColourBy, colormap
@@ -38,14 +38,15 @@ if TYPE_CHECKING:
 
     from .server import CiliaApp
 
-DownloadKind = Literal["json", "csv", "html"]
+DownloadKind = Literal["json", "csv", "html", "fourier"]
 MAX_UPLOAD_BYTES = 20 * 1024 * 1024
 FRAME_SECONDS = 1.0 / 25.0
 
 
-def load_trace_file(path: Path, *, fps: float | None = None, pixel_size: float | None = None) -> Trace:
+def load_trace_file(path: Path, *, fps: float | None = None, pixel_size: float | None = None,
+                    time_unit: str | None = None) -> Trace:
     """Read a trace in any format ``cilia_core.formats`` knows."""
-    return load_trace(path, fps=fps, pixel_size=pixel_size)
+    return load_trace(path, fps=fps, pixel_size=pixel_size, time_unit=time_unit)  # type: ignore[arg-type]
 
 
 def effect_registry() -> dict[str, Any]:
@@ -217,6 +218,11 @@ class Session:
                 min=0.0,
                 hint="Frame rate for files that number frames instead of timing them.",
             )
+            self.time_unit = gui.add_dropdown(
+                "time column", problems_view.TIME_UNITS, initial_value="auto",
+                hint="What the file's time column holds (frames are divided by fps); "
+                "auto: whole numbers are frames, anything else seconds.",
+            )
             self.pixel_size = gui.add_number(
                 "µm per pixel (0 = file)",
                 initial_value=0.0,
@@ -229,6 +235,12 @@ class Session:
             self.export_html = gui.add_button(
                 "Export animation (HTML)", icon=viser.Icon.MOVIE, hint=CONTROLS["download"]
             )
+            self.download_fourier = gui.add_button(
+                "Download beat shape (Fourier)", icon=viser.Icon.DOWNLOAD,
+                hint="Cos/sin coefficient tables of the smoothed beat (Poon et al. layout), zipped.",
+            )
+            self.problems_md = gui.add_markdown("")
+            gui.add_markdown(problems_view.UNITS_NOTE)
 
         with tabs.add_tab("Help", icon=viser.Icon.HELP):
             gui.add_markdown("\n\n".join(CONTROLS.values()))
@@ -265,6 +277,7 @@ class Session:
         self.download_json.on_click(lambda _: self.send_download("json"))
         self.download_csv.on_click(lambda _: self.send_download("csv"))
         self.export_html.on_click(lambda _: self.send_download("html"))
+        self.download_fourier.on_click(lambda _: self.send_download("fourier"))
         self.rank_button.on_click(lambda _: self.rank_effects())
 
     # ------------------------------------------------------------ settings
@@ -361,6 +374,7 @@ class Session:
             if self.plot_rod.value > n:
                 self._set_quietly(self.plot_rod, n)
             self.status.content = self._status_text()
+            self.problems_md.content = problems_view.problems_markdown(result)
             self._draw_plots()
             self._draw_history()
             self.draw_scene()
@@ -408,7 +422,8 @@ class Session:
                 path.write_bytes(content)
                 fps = float(self.fps.value)
                 px = float(self.pixel_size.value)
-                trace = load_trace_file(path, fps=fps if fps > 0 else None, pixel_size=px if px > 0 else None)
+                trace = load_trace_file(path, fps=fps if fps > 0 else None, pixel_size=px if px > 0 else None,
+                                        time_unit=problems_view.time_unit_option(str(self.time_unit.value)))
         except CiliaInputError as exc:
             self.notify(
                 f"Could not read {safe}",
@@ -424,7 +439,9 @@ class Session:
         if trace.warnings:
             self.notify(
                 f"{safe}: read with warnings",
-                "; ".join(w.replace(str(path), safe) for w in trace.warnings[:3]),
+                "; ".join(w.replace(str(path), safe) for w in trace.warnings[:3])
+                + (f" (and {len(trace.warnings) - 3} more: all are in the Data tab)"
+                   if len(trace.warnings) > 3 else ""),
                 color="yellow",
             )
         with self._lock:
@@ -448,6 +465,9 @@ class Session:
         elif kind == "csv":
             payload = export.fit_csv(result)
             filename = f"{stem}_fit.csv"
+        elif kind == "fourier":
+            payload = problems_view.fourier_zip(result, stem)
+            filename = f"{stem}_fourier.zip"
         else:
             payload = self.export_animation().encode()
             filename = f"{stem}_beat.html"
@@ -701,12 +721,13 @@ class Session:
             f"**{trace_name(self.trace)}** · N={r.phi_smooth.shape[1]} L={r.c.shape[0]} "
             f"b={p.damping:g} · mean K = {float(r.K_mean):.3g} · "
             f"rel. residual {float(r.residual_rms_rel):.3g} · fit {seconds:.2f} s{state}"
+            + problems_view.status_suffix(r)
         )
 
     @staticmethod
     def _trace_summary(trace: Trace) -> str:
         period = f"{trace.period * 1e3:.1f} ms" if trace.period else "estimated"
-        warn = "".join(f"\n- ⚠ {w}" for w in trace.warnings[:5])
+        warn = "".join(f"\n- ⚠ {w}" for w in trace.warnings)  # all of them, none hidden
         meta = trace.meta
         units = [f"format {meta['format']}" if meta.get("format") else "",
                  f"units {meta['units']}" if meta.get("units") else "",

@@ -119,8 +119,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="address to bind (default: %(default)s); anything but loopback is public")
     s.add_argument("--port", type=int, default=8080, help="port (default: %(default)s)")
     s.add_argument("--rods", "-N", type=int, default=None, help="starting number of rods (default: the trace's)")
-    s.add_argument("--intervals", "-L", type=int, default=50,
-                   help="starting number of intervals (default: %(default)s)")
+    s.add_argument("--intervals", "-L", type=int, default=None,
+                   help="starting number of intervals (default: 50, capped at the frames per beat)")
     return ap
 
 

@@ -164,6 +164,20 @@ def resolve_period(trace: Trace, period: float | None) -> tuple[float, dict[str,
     return float(est.period), {"method": est.method, "confidence": float(est.confidence)}
 
 
+def default_intervals(trace: Trace, period: float | None = None) -> tuple[int, str]:
+    """L when none is given: :data:`DEFAULT_INTERVALS`, capped at the frames per beat.
+
+    Returns L and a note for the user when it was capped ("" otherwise).
+    """
+    per_guess, _ = resolve_period(trace, period)
+    fpb = per_guess / float(np.median(np.diff(trace.time)))
+    n = int(max(1, min(DEFAULT_INTERVALS, _whole_frames(fpb))))
+    if n >= DEFAULT_INTERVALS:
+        return n, ""
+    return n, (f"L = {n}: capped at the {fpb:.1f} frames per beat (default {DEFAULT_INTERVALS}); "
+               "more intervals than frames are not determined by the data")
+
+
 def phase_grid(n_intervals: int, *, min_samples: int = 400, per_interval: int | None = None):
     """Midpoint grid with the same number of samples in each interval (quadrature for ∫dt)."""
     m = per_interval or max(4, int(np.ceil(min_samples / n_intervals)))
@@ -202,14 +216,8 @@ def fit(
     n_rods = trace.n_rods if n_rods is None else n_rods
     notes: list[str] = []
     if n_intervals is None:
-        per_guess, _ = resolve_period(trace, period)
-        fpb = per_guess / float(np.median(np.diff(trace.time)))
-        n_intervals = int(max(1, min(DEFAULT_INTERVALS, _whole_frames(fpb))))
-        if n_intervals < DEFAULT_INTERVALS:
-            notes.append(
-                f"L = {n_intervals}: capped at the {fpb:.1f} frames per beat (default "
-                f"{DEFAULT_INTERVALS}); more intervals than frames are not determined by the data"
-            )
+        n_intervals, note = default_intervals(trace, period)
+        notes += [note] if note else []
     check_params(
         n_rods=n_rods, n_intervals=n_intervals, damping=damping, stiffness_max=stiffness_max,
         smoothing=smoothing,

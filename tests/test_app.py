@@ -145,7 +145,7 @@ def test_serve_warns_when_not_loopback(monkeypatch):
         warnings.simplefilter("error")
         app_server.serve(SAMPLE, port=1, block=False, verbose=False)
     assert started["host"] == "127.0.0.1" and started["port"] == 1
-    assert started["params"] == FitParams(n_rods=started["trace"].n_rods, n_intervals=50)
+    assert started["params"] == FitParams(n_rods=started["trace"].n_rods, n_intervals=40)  # 40 frames/beat
 
 
 def test_serve_starts_with_sample_fitted():
@@ -157,7 +157,8 @@ def test_serve_starts_with_sample_fitted():
         assert app.wait_ready(WAIT)
         client, sess = open_session(app)
         try:
-            assert sess.worker.completed == 1 and sess.result.c.shape == (50, app.trace.n_rods)
+            assert sess.worker.completed == 1 and sess.result.c.shape == (40, app.trace.n_rods)  # L ≤ fpb
+            assert sess.result.ok and "ok" in sess.status.content
         finally:
             client.close()
     finally:
@@ -447,3 +448,34 @@ def test_rank_and_add_effect_lowers_error(session):
     assert best.effect not in session.add_effect_buttons
     assert session.diag_plot is not None and len(session.diag_plot.data[0]) == 2
     assert best.effect in session.diag_md.content
+
+
+def test_problems_time_unit_and_fourier_download(session, tmp_path):
+    """Issue 11: problems in the status line and Data tab, a time-unit control, Fourier zip."""
+    import io
+    import zipfile
+
+    from cilia_core.handtrace import hand_trace
+
+    assert session.result.ok and "ok</span>" in session.status.content
+    path = tmp_path / "hand.csv"
+    hand_trace(n_frames=17, seed=1).write(path)
+    session.fps.value = 0.0
+    session.time_unit.value = "auto"
+    assert session.on_upload(path.name, path.read_bytes())
+    settle(session)
+    assert not session.result.ok
+    assert "units_assumed" in session.status.content and "#c92a2a" in session.status.content
+    assert "`units_assumed`" in session.problems_md.content
+    assert "frames" in session.problems_md.content
+    session.time_unit.value = "ms"
+    assert session.on_upload(path.name, path.read_bytes())
+    settle(session)
+    assert session.result.time_unit == "s" and "units_assumed" not in session.status.content
+    assert "period 52" in session.problems_md.content
+    session.send_download("fourier")
+    name, payload = session.downloads[-1]
+    assert name.endswith("_fourier.zip")
+    with zipfile.ZipFile(io.BytesIO(payload)) as zf:
+        assert sorted(zf.namelist()) == sorted(f"hand_{k}_coeffs.dat" for k in
+                                               ("x_cos", "x_sin", "y_cos", "y_sin"))
