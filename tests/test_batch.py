@@ -124,3 +124,20 @@ def test_cli_batch(traces, tmp_path, capsys):
     rc = main(["batch", str(traces[0]), "--out", str(tmp_path / "one"), "-L", "10"])
     assert rc == 0
     assert main(["batch", str(traces[0]), "--out", str(tmp_path / "x"), "-L", "0"]) == 2
+
+
+def test_batch_problems_are_columns(traces, tmp_path):
+    """Issue 11: problems as columns; a frame-numbered trace has no period_s."""
+    from cilia_core.handtrace import hand_trace
+
+    hand = tmp_path / "hand.csv"
+    hand_trace(n_frames=20, seed=4).write(hand)
+    rows = run_batch([traces[0], hand], out_dir=tmp_path / "p", progress=False)
+    table = read_summary(tmp_path / "p" / SUMMARY_NAME)
+    assert [r.status for r in rows] == ["ok", "ok"]
+    assert table[0]["fit_ok"] == "True" and table[0]["problems"] == ""
+    assert table[1]["fit_ok"] == "False" and "units_assumed" in table[1]["problems"].split(";")
+    assert table[1]["period_s"] == "" and table[1]["time_unit"] == "frames"
+    assert float(table[1]["period"]) == pytest.approx(52, rel=0.05)
+    assert "frames" in table[1]["problem_messages"]
+    assert main(["batch", str(traces[0]), str(hand), "--out", str(tmp_path / "c")]) == 1
