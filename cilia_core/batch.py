@@ -132,7 +132,7 @@ def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
     for stage in STAGES:
         if stage in res.timings:
             setattr(row, f"t_{stage}", float(res.timings[stage]))
-    if res.verified and not res.solver_stats.get("success", True):
+    if options.verify and not res.solver_stats.get("success", True):
         row.status = "error"
         row.error = f"verification failed: {res.solver_stats.get('message', '')}"
     row.wall_s = time.perf_counter() - t0

@@ -31,7 +31,7 @@ def angle_table(path: Path, n_rods: int = 8) -> Path:
 
 def test_opens_with_sample_fitted(app_page: AppPage):
     status = app_page.status()
-    assert "ciliary_beat.csv" in status and "N=10 L=50" in status
+    assert "ciliary_beat.csv" in status and "N=10 L=40" in status  # L = 50 capped at the 40 frames per beat
     assert app_page.page.locator("canvas").count() >= 1
     app_page.page.wait_for_timeout(1500)  # let swiftshader draw the scene
     app_page.shot("01-start")
@@ -72,7 +72,7 @@ def test_slider_refits_and_plots_change(app_page: AppPage):
     assert "refitting" not in app_page.status()
 
     app_page.tab("Effects")
-    table = app_page.page.get_by_text("L 50→20")
+    table = app_page.page.get_by_text("L 40→20")
     table.first.wait_for()
 
 
@@ -133,7 +133,7 @@ def test_two_tabs_are_isolated(browser, app_url, tmp_path: Path):
         b.set_number("L intervals", 30)
         assert "ciliary_beat.csv" in b.wait_fit(contains="L=30")
         # Neither change reached the other tab.
-        assert "student_a.csv" in a.status() and "L=50" in a.status()
+        assert "student_a.csv" in a.status() and "L=40" in a.status()
         b.tab("Data")
         assert b.page.get_by_text("student_a.csv").count() == 0
         a.shot("07-tab-a")
