@@ -27,7 +27,11 @@ def fit_csv(result: Any) -> bytes:
     out.write("# Cilia Beat Lab fit; read with pandas.read_csv(path, comment='#')\n")
     for key, value in dict(result.params).items():
         out.write(f"# {key}: {value}\n")
-    out.write(f"# period_s: {float(result.period):.10g}\n")
+    unit = getattr(result, "time_unit", "s")  # "frames" when no fps was known: not seconds
+    out.write(f"# period{'_s' if unit == 's' else ''}: {float(result.period):.10g}\n")
+    out.write(f"# time_unit: {unit}\n# ok: {getattr(result, 'ok', True)}\n")
+    for p in getattr(result, "problems", []):
+        out.write(f"# problem: {p.kind}: {p.message}\n")
     out.write("quantity,rod,phase,value\n")
     t = np.asarray(result.t, float)
     for name in _PER_PHASE:

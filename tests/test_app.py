@@ -468,6 +468,9 @@ def test_problems_time_unit_and_fourier_download(session, tmp_path):
     assert "units_assumed" in session.status.content and "#c92a2a" in session.status.content
     assert "`units_assumed`" in session.problems_md.content
     assert "frames" in session.problems_md.content
+    session.send_download("csv")
+    text = session.downloads[-1][1].decode()
+    assert "# time_unit: frames" in text and "# problem: units_assumed" in text and "period_s" not in text
     session.time_unit.value = "ms"
     assert session.on_upload(path.name, path.read_bytes())
     settle(session)

@@ -29,22 +29,24 @@ def _load(path, **kw):
         return load_trace(path, **kw)
 
 
+def _hand_csv(factory, name: str, **kw) -> Path:
+    p = factory.mktemp(name) / f"{name}.csv"
+    hand_trace(frames_per_beat=13, **kw).write(p)
+    return p
+
+
 @pytest.fixture(scope="module")
 def short_csv(tmp_path_factory) -> Path:
     """17 frames at 13 per beat, 1° tracing noise, ±30% lengths, time column stepping by 4."""
-    p = tmp_path_factory.mktemp("short") / "short.csv"
-    hand_trace(n_frames=17, frames_per_beat=13, noise_deg=1.0, length_range=(0.7, 1.3),
-               seed=1).write(p)
-    return p
+    return _hand_csv(tmp_path_factory, "short", n_frames=17, noise_deg=1.0,
+                     length_range=(0.7, 1.3), seed=1)
 
 
 @pytest.fixture(scope="module")
 def hook_csv(tmp_path_factory) -> Path:
     """A hook: the tip turns up to 3.6 rad (> π) from the base; 33 frames, 0.6-1.35× lengths."""
-    p = tmp_path_factory.mktemp("hook") / "hook.csv"
-    hand_trace(n_frames=33, frames_per_beat=13, curl=3.6, length_range=(0.6, 1.35),
-               seed=3).write(p)
-    return p
+    return _hand_csv(tmp_path_factory, "hook", n_frames=33, curl=3.6,
+                     length_range=(0.6, 1.35), seed=3)
 
 
 def test_short_trace_period_agrees_with_tip_autocorrelation(short_csv):
@@ -209,3 +211,14 @@ def test_serve_refuses_a_busy_port(capsys):
         port = sock.getsockname()[1]
         assert main(["serve", "--port", str(port)]) == 2
     assert f"port {port}" in capsys.readouterr().err
+
+
+def test_kernel_message_only_when_not_cached(tmp_path, monkeypatch):
+    from cilia_core import _kernels
+    from cilia_core.cli import _kernels_cached
+
+    _kernels.warm_up()  # fills numba's on-disk cache (or loads it)
+    assert _kernels_cached() or not _kernels.HAVE_NUMBA
+    monkeypatch.setattr(_kernels, "__file__", str(tmp_path / "_kernels.py"))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    assert not _kernels_cached() or not _kernels.HAVE_NUMBA
