@@ -528,11 +528,13 @@ def _xy_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
 def _refuse_folder_of_traces(path: Path, members: list, name: str, raw: bytes) -> None:
     """A folder whose files are whole traces (not one ImageJ frame each) says so."""
     try:
-        cols = set(_parse_table(_decode(raw, name), name).df.columns)
+        table = _parse_table(_decode(raw, name), name)
     except CiliaInputError:
         return
+    cols = set(table.df.columns)
     kind = ("angle table" if "phi_1" in cols else
-            "long-CSV trace" if {"point", "x", "y"} <= cols else None)
+            "long-CSV trace" if {"point", "x", "y"} <= cols else
+            "headerless point, x, y, time trace" if not table.header and len(cols) == 4 else None)
     if kind is None:
         return
     names = [n.rsplit("/", 1)[-1] for n, _ in members]
