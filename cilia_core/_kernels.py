@@ -109,18 +109,56 @@ def _rhs(y, m, adiag, c, psi0, damping, ex):
     return out
 
 
-# Compiled extra effects: ex = [b2, k3, k_nb, xi_t, xi_n] (the effects of the same names in
-# effects.py: quadratic damping, cubic stiffness, neighbour coupling, fluid drag). Zeros
-# leave the base model. The tests check each against the Python effect.
-N_EXTRA = 5
-_GAUSS_S = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
+# Compiled extra effects: ex = [b2, k3, k_nb, xi_t, xi_n, xi_t_wall, xi_n_wall, radius,
+# h_min] (the effects of the same names in effects.py: quadratic damping, cubic stiffness,
+# neighbour coupling, fluid drag, wall drag with its radius and height clamp). Zeros leave
+# the base model. The tests check each against the Python effect.
+N_EXTRA = 9
+_G2_S = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+_G2_W = np.array([0.5, 0.5])
+_G4_X, _G4_W = np.polynomial.legendre.leggauss(4)
+_G4_S = 0.5 * (_G4_X + 1.0)
+_G4_W = 0.5 * _G4_W
+
+
+@njit(cache=True)
+def _rft_add(y, xt, xn, nodes, weights, wall, radius, h_min, q):
+    """q += Q (absolute) of resistive-force drag, as effects._RFT (Gauss nodes per rod).
+
+    ``wall``: the coefficients rise near the cell surface as log(2n/a)/log(2h/a) at height
+    h (a = radius·n, h clamped at h_min·a), as effects.WallDrag.
+    """
+    n = q.size
+    cs = np.cos(y[:n])
+    sn = np.sin(y[:n])
+    a = radius * n
+    base_y = 0.0
+    for k in range(n):
+        for g in range(nodes.size):
+            sg = nodes[g]
+            ut = 0.0
+            un = 0.0
+            for j in range(k):
+                ut += y[n + j] * (sn[k] * cs[j] - cs[k] * sn[j])  # n_j·e_k
+                un += y[n + j] * (cs[j] * cs[k] + sn[j] * sn[k])  # n_j·n_k
+            un += sg * y[n + k]
+            wg = weights[g]
+            if wall:
+                h = max(base_y + sg * cs[k], h_min * a)
+                wg *= np.log(2.0 * n / a) / np.log(2.0 * h / a)
+            for i in range(k + 1):
+                bi = 1.0 if i < k else sg
+                pti = sn[k] * cs[i] - cs[k] * sn[i]
+                pni = cs[i] * cs[k] + sn[i] * sn[k]
+                q[i] -= wg * bi * (xt * pti * ut + xn * pni * un)
+        base_y += cs[k]
 
 
 @njit(cache=True)
 def _extra_qrel_add(y, ex, qrel):
     """qrel += Q^rel of the compiled extra effects at state y = (φ, φ̇)."""
     n = qrel.size
-    b2, k3, knb, xt, xn = ex[0], ex[1], ex[2], ex[3], ex[4]
+    b2, k3, knb = ex[0], ex[1], ex[2]
     if b2 != 0.0 or k3 != 0.0 or knb != 0.0:
         for i in range(n):
             psi = y[i] - (y[i - 1] if i > 0 else 0.0)
@@ -133,27 +171,12 @@ def _extra_qrel_add(y, ex, qrel):
                 if i < n - 1:
                     acc -= (y[i + 1] - y[i]) - psi
                 qrel[i] -= knb * acc
-    if xt != 0.0 or xn != 0.0:
-        # resistive-force theory, two Gauss points per rod (exact for uniform ξ): see _RFT
-        cs = np.cos(y[:n])
-        sn = np.sin(y[:n])
+    if ex[3] != 0.0 or ex[4] != 0.0 or ex[5] != 0.0 or ex[6] != 0.0:
         q = np.zeros(n)
-        for k in range(n):
-            for g in range(2):
-                sg = _GAUSS_S[g]
-                ut = 0.0
-                un = 0.0
-                for j in range(k):
-                    ptj = sn[k] * cs[j] - cs[k] * sn[j]  # n_j·e_k
-                    pnj = cs[j] * cs[k] + sn[j] * sn[k]  # n_j·n_k
-                    ut += y[n + j] * ptj
-                    un += y[n + j] * pnj
-                un += sg * y[n + k]
-                for i in range(k + 1):
-                    bi = 1.0 if i < k else sg
-                    pti = sn[k] * cs[i] - cs[k] * sn[i]
-                    pni = cs[i] * cs[k] + sn[i] * sn[k]
-                    q[i] -= 0.5 * bi * (xt * pti * ut + xn * pni * un)
+        if ex[3] != 0.0 or ex[4] != 0.0:  # two nodes are exact for uniform ξ
+            _rft_add(y, ex[3], ex[4], _G2_S, _G2_W, False, 1.0, 0.0, q)
+        if ex[5] != 0.0 or ex[6] != 0.0:
+            _rft_add(y, ex[5], ex[6], _G4_S, _G4_W, True, ex[7], ex[8], q)
         acc = 0.0
         for i in range(n - 1, -1, -1):
             acc += q[i]

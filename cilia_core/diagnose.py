@@ -6,16 +6,18 @@ force residual depends on the control law assumed. So every candidate is scored 
 identified on the other beats, against the held-out beat's measured angles.
 
 1. **The control law is part of the model.** A ladder of laws (smooth with M harmonics,
-   free with L intervals) is scored by the same criterion, and the one with the lowest
-   information criterion IC = n_eff·log(RSS/n) + p·log(n_eff) on the held-out angle
-   residuals is the base. n_eff discounts residuals that are correlated in phase (model
-   error rather than noise), from their lag-1 correlation. Laws richer than the base
-   stay in the ranking as candidate explanations.
+   free with L intervals on three grid phases) is scored by the same held-out error, and
+   the one with the lowest information criterion IC = n·log(RSS/n) + p·log(n) on the
+   held-out angle residuals is the base. Laws richer than the base stay in the ranking
+   as candidate explanations.
 2. **Each effect** gets the coefficients θ that minimise the held-out trajectory error,
    with the control re-identified exactly at every θ.
 3. **Significant** means ΔIC ≤ −``min_delta_ic`` against the base (10 by default: "very
-   strong" evidence on the usual scale), a lower error in every held-out fold, and a
-   gain of at least ``min_gain`` (2%) in held-out RMS error. Each effect is scored with
+   strong" evidence on the usual scale), with the IC counting n_eff = n(1 − ρ)/(1 + ρ)
+   residuals (ρ their lag-1 correlation in phase: model error, unlike noise, is smooth,
+   and neighbouring frames then say the same thing twice); a lower error in every
+   held-out fold; and a gain of at least ``min_gain`` (10%) in held-out RMS error, since
+   the inverse method's own bias leaves a few per cent that any flexible force absorbs. Each effect is scored with
    the base law and with the simpler laws of its family (the base may have grown to
    absorb the very effect), and its best pair (law, effect) stands for it.
 4. **Multiple shooting.** Each quarter cycle is simulated from the training spline's
@@ -44,8 +46,8 @@ from .errors import CiliaCancelled, CiliaInputError
 from .forward import simulate
 from .identify import identify_free, psi0_bounds
 from .laws import LAWS, LawFit
-from .pipeline import check_params, resolve_period
-from .problems import Problem
+from .pipeline import check_params, input_problems, resolve_period
+from .problems import HELD_OUT_MAX, Problem
 from .smoothing import fold_phase
 from .trace import Trace
 from .trajectory import (
@@ -65,8 +67,9 @@ ERROR_METRIC = (
     "held-out trajectory error: RMS of forward-simulated (from the training spline's state "
     "at each quarter cycle) minus measured angles over the held-out frames, relative to the "
     "RMS of the measured angles about their mean (1 = explains none of the motion); {cv}; "
-    "models compared by IC = n_eff·log(RSS/n) + p·log(n_eff), n_eff the residuals counted "
-    "as independent (lag-1 correlation)"
+    "laws chosen by IC = n·log(RSS/n) + p·log(n); effects by ΔIC = n_eff·Δlog(RSS) + "
+    "Δp·log(n_eff), n_eff the residuals counted as independent (lag-1 correlation), and a "
+    "gain of at least min_gain"
 )
 GRID_OFFSETS = (0.0, 1 / 3, 2 / 3)  # a free law's switch grid need not start at frame 0
 DEFAULT_LADDER: tuple[LawSpec, ...] = (
@@ -74,7 +77,6 @@ DEFAULT_LADDER: tuple[LawSpec, ...] = (
     *(LawSpec("free", size, off) for size in (5, 10, 20) for off in GRID_OFFSETS),
 )
 ControlChoice = Literal["auto", "free", "smooth"]
-HELD_OUT_LIMIT = 1.0  # a held-out error above this: the model explains none of the motion
 EFFECT_LAW_WINDOW = 10.0  # effects are also tried on simpler laws whose error is within this factor
 
 
@@ -397,7 +399,7 @@ def diagnose(
     period: float | None = None,
     functional: Literal["weak", "strong"] = "weak",
     min_delta_ic: float = 10.0,
-    min_gain: float = 0.02,
+    min_gain: float = 0.10,
     n_bins: int = 20,
     simulate_angles: bool = True,
     history: ErrorHistory | None = None,
@@ -491,15 +493,18 @@ def diagnose(
                 + 1e12 * law_res[k][1])
     n_eff, rho = effective_count(folds, law_res[k_fit][0])
 
-    def ic(rss: float, p: int) -> float:
+    def ic(rss: float, p: int) -> float:  # evidence for a candidate (correlated residuals)
         return information_criterion(rss, n_obs, p, n_eff)
+
+    def ic_law(rss: float, p: int) -> float:  # choice of the control (every angle counts)
+        return information_criterion(rss, n_obs, p)
 
     scores = []
     for k, sp in enumerate(law_specs):
         r, failed = law_res[k]
         rss = float(np.sum(r**2))
         scores.append(LawScore(sp.label, sp.law, sp.size, sp.n_params(n_rods), rel(rss),
-                               ic(rss, sp.n_params(n_rods)), failed))
+                               ic_law(rss, sp.n_params(n_rods)), failed))
     ok_laws = [k for k, sc in enumerate(scores) if sc.failed_runs == 0] or list(range(len(scores)))
     kbest = min(ok_laws, key=lambda k: scores[k].ic)
     spec = law_specs[kbest]
@@ -533,11 +538,14 @@ def diagnose(
     # the pair (law, effect), and the pair with the lowest IC stands for the effect
     t0 = time.perf_counter()
     base_err_k = scores[kbest].error
-    rungs = [spec] + [
-        sp for k2, sp in enumerate(law_specs)
-        if sp.law == spec.law and sp.offset == spec.offset and sp != spec
-        and sp.n_params(n_rods) < spec.n_params(n_rods) and not included
-        and scores[k2].failed_runs == 0 and scores[k2].error <= EFFECT_LAW_WINDOW * base_err_k]
+    near = [k2 for k2, sc in enumerate(scores) if not included and sc.failed_runs == 0
+            and sc.error <= EFFECT_LAW_WINDOW * base_err_k and law_specs[k2] != spec]
+    rungs = [spec] + [law_specs[k2] for k2 in near if law_specs[k2].law == spec.law
+                      and law_specs[k2].offset == spec.offset
+                      and law_specs[k2].n_params(n_rods) < spec.n_params(n_rods)]
+    other = [k2 for k2 in near if law_specs[k2].law != spec.law]
+    if other:  # and the other family's best law, where it comes close
+        rungs.append(law_specs[min(other, key=lambda k2: scores[k2].ic)])
     pairs = [(k, r) for k in range(len(cand)) for r in range(len(rungs))]
     eff_res: dict[tuple[int, int], EffectFit] = {}
     n_units += len(pairs) - len(cand)
@@ -545,6 +553,7 @@ def diagnose(
     def eff_done(key, res):
         eff_res[key] = res
         step(f"effect {cand[key[0]].name} with {rungs[key[1]].label}")
+        timings[f"effect:{cand[key[0]].name}:{rungs[key[1]].label}"] = res.seconds
 
     tasks = []
     for k, r in pairs:
@@ -559,8 +568,9 @@ def diagnose(
     for k, e in enumerate(cand):
         def ic_of(r: int, e=e, k=k) -> float:
             ef = eff_res[k, r]
-            return ic(float(np.sum(ef.residual**2)),
-                      rungs[r].n_params(n_rods) + len(inc_theta) + e.n_coef) + 1e12 * ef.failed_runs
+            return ic_law(float(np.sum(ef.residual**2)),
+                          rungs[r].n_params(n_rods) + len(inc_theta) + e.n_coef
+                          ) + 1e12 * ef.failed_runs
         r_best = min(range(len(rungs)), key=ic_of)
         chosen[k] = (rungs[r_best], eff_res[k, r_best])
     timings["effects"] = time.perf_counter() - t0
@@ -592,13 +602,13 @@ def diagnose(
                 continue
             r = law_res[k][0]
             rss = float(np.sum(r**2))
-            ics[sp.label] = sc.ic
+            ics[sp.label] = ic(rss, sp.n_params(n_rods))
             improved = int(np.sum(np.array([float(np.sum(x**2)) for x in split_folds(folds, r)])
                                   < base_fold_rss * (1 - 1e-9)))
             ranking.append(EffectScore(
                 effect=sp.label, kind="control", error_before=rel(base_rss), error_after=sc.error,
                 coefficients={}, uncertainty={}, significant=False,
-                delta_ic=float(sc.ic - base_ic), n_params=sp.n_params(n_rods) - p_base,
+                delta_ic=float(ics[sp.label] - base_ic), n_params=sp.n_params(n_rods) - p_base,
                 gain=float(1.0 - np.sqrt(rss / base_rss)) if base_rss > 0 else 0.0,
                 law=sp.label, folds_improved=improved, n_folds=len(folds),
                 explanation=f"More control instead of a new effect: the {sp.label} law."))
@@ -625,19 +635,16 @@ def diagnose(
     timings["total"] = time.perf_counter() - t_start
 
     base_err = rel(base_rss)
-    problems: list[Problem] = []
-    if base_err > HELD_OUT_LIMIT:
+    time_unit = "frames" if trace.meta.get("fps_source") == "default" else "s"
+    problems = input_problems(trace, per, per_info, time_unit=time_unit)
+    if base_err > HELD_OUT_MAX:
         problems.append(Problem("heldout_error_high", (
-            f"held-out trajectory error {base_err:.3g} > {HELD_OUT_LIMIT:g}: the model predicts "
+            f"held-out trajectory error {base_err:.3g} > {HELD_OUT_MAX:g}: the model predicts "
             "the motion worse than the mean shape does; its ranking is not evidence")))
     if scores[kbest].failed_runs:
         problems.append(Problem("forward_failed", (
             f"the forward simulation failed in {scores[kbest].failed_runs} held-out fold(s) "
             f"under every law tried")))
-    if per_info.get("method") not in ("given", "trace") and per_info.get("confidence", 1.0) < 0.5:
-        problems.append(Problem("period_uncertain", (
-            f"the period ({per:g}) was estimated with low confidence "
-            f"{per_info.get('confidence', 0):.2f} ({per_info.get('method')})")))
     if len(complete) < 2:
         problems.append(Problem("single_beat", (
             "one complete beat only: the folds are even and odd frames of the same beat, "
@@ -653,7 +660,7 @@ def diagnose(
         force_residual=force_map, angle_error=angle_map, flags=flags, history=hist,
         params={"n_rods": int(n_rods), "damping": float(damping), "control": control,
                 "law_size": law_size, "functional": functional,
-                "min_delta_ic": float(min_delta_ic), "period": float(per),
+                "min_delta_ic": float(min_delta_ic), "period": float(per), "time_unit": time_unit,
                 "period_method": per_info.get("method"), "cv": cv_text,
                 "n_observations": n_obs, "n_effective": float(n_eff), "residual_lag1": rho,
                 "n_jobs": jobs, "source": trace.source},

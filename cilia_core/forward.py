@@ -233,7 +233,7 @@ class _FrozenAux:
 # effects the compiled kernels carry: name -> the ``_kernels`` ex slots of its coefficients
 COMPILED_EFFECTS: dict[str, tuple[int, ...]] = {
     "quadratic_damping": (0,), "cubic_stiffness": (1,), "neighbour_coupling": (2,),
-    "fluid_drag": (3, 4),
+    "fluid_drag": (3, 4), "wall_drag": (5, 6),
 }
 
 
@@ -251,6 +251,8 @@ def compiled_extras(extras: Sequence[ExtraForce]) -> np.ndarray | None:
             return None
         for k, v in zip(slots, np.asarray(e.coef, dtype=float), strict=True):
             ex[k] += v
+        if name == "wall_drag":
+            ex[7], ex[8] = eff.radius, eff.h_min
     return ex
 
 

@@ -332,25 +332,33 @@ def fit(
     return res
 
 
-def fit_problems(
-    res: FitResult, trace: Trace, *, per_info: dict[str, Any], verify: bool, law_info: dict,
+def input_problems(
+    trace: Trace, period: float, per_info: dict[str, Any], *, time_unit: str
 ) -> list[Problem]:
-    """Every reason not to trust ``res``; thresholds in :mod:`cilia_core.problems`."""
+    """Problems of the input itself, shared by fits and diagnoses: period and units."""
     out: list[Problem] = []
-    unit = "frames" if res.time_unit == "frames" else "s"
+    unit = "frames" if time_unit == "frames" else "s"
     meth, conf = per_info.get("method"), per_info.get("confidence")
     if meth == "span":
         out.append(Problem("period_fallback", (
-            f"the period ({res.period:.4g} {unit}) is the whole record: the trace is too short "
+            f"the period ({period:.4g} {unit}) is the whole record: the trace is too short "
             "for an autocorrelation peak, so it is taken as one beat; give --period if known")))
     elif conf is not None and conf < PERIOD_MIN_CONFIDENCE:
         out.append(Problem("period_low_confidence", (
-            f"period {res.period:.4g} {unit} has confidence {conf:.2f} (< "
+            f"period {period:.4g} {unit} has confidence {conf:.2f} (< "
             f"{PERIOD_MIN_CONFIDENCE}); the beats do not repeat clearly")))
     if trace.meta.get("fps_source") == "default":
         out.append(Problem("units_assumed", (
             "frame numbers without fps: times and the period are in frames, not seconds "
             "(give --fps, or --time-unit ms|s if the time column is already in real units)")))
+    return out
+
+
+def fit_problems(
+    res: FitResult, trace: Trace, *, per_info: dict[str, Any], verify: bool, law_info: dict,
+) -> list[Problem]:
+    """Every reason not to trust ``res``; thresholds in :mod:`cilia_core.problems`."""
+    out = input_problems(trace, res.period, per_info, time_unit=res.time_unit)
     if not verify:
         out.append(Problem("verification_not_run", "no forward simulation; K is unknown"))
     else:

@@ -28,6 +28,10 @@ OVERSMOOTH_DEG = 3.0
 #: ... and above this share of the rod's own RMS motion (so the spline removed beat).
 OVERSMOOTH_SHARE = 0.3
 
+#: A diagnosis whose held-out trajectory error (RMS angle error over the RMS motion about
+#: the mean shape) is above this predicts the motion worse than the mean shape does.
+HELD_OUT_MAX = 1.0
+
 #: kind → what it means (one line each); docs/model.md and the README list the same.
 KINDS: dict[str, str] = {
     "period_fallback": "the period is a guess (the trace is shorter than the autocorrelation "
@@ -44,6 +48,12 @@ KINDS: dict[str, str] = {
     "smoothing_at_bound": "GCV chose the smallest or largest smoothing on its grid",
     "oversmoothed": f"the spline removes more than {OVERSMOOTH_DEG:g}° and "
     f"{OVERSMOOTH_SHARE:.0%} of a rod's motion",
+    "heldout_error_high": f"diagnosis: held-out trajectory error above {HELD_OUT_MAX:g} (the "
+    "model predicts the motion worse than the mean shape does)",
+    "forward_failed": "diagnosis: the forward simulation failed in a held-out fold of the "
+    "chosen law",
+    "single_beat": "diagnosis: one complete beat only, so the folds are its even and odd "
+    "frames and cannot show beat-to-beat differences",
 }
 
 

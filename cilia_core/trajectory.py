@@ -18,6 +18,7 @@ physical θ are searched directly.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -39,6 +40,7 @@ SAMPLES_PER_CYCLE = 800  # phase grid of the identification: divisible by every 
 RTOL, ATOL = 1e-4, 1e-6  # forward tolerances (as fit's verification)
 FAILED_RESIDUAL = 1.0  # rad: a forward run that fails scores as if every angle were 1 rad off
 SEGMENTS = 4  # multiple shooting: each quarter cycle starts from the training spline's state
+SCAN_SIZES = (0.1, 0.5, 2.0, 8.0)  # θ scan, in units of coefficient_scale (10% of the force)
 
 
 @dataclass(frozen=True)
@@ -301,6 +303,7 @@ class EffectFit:
     status: int
     message: str
     stderr: np.ndarray  # Gauss-Newton standard error of θ (white-noise assumption)
+    seconds: float = 0.0
 
 
 def split_folds(folds: Sequence[Fold], r: np.ndarray) -> list[np.ndarray]:
@@ -327,6 +330,7 @@ def fit_effect(
     physical coefficients, scaled by :func:`coefficient_scale`. Effects already in the
     model (``fixed``) keep their coefficients ``fixed_theta``.
     """
+    t_start = time.perf_counter()
     lo, hi = effect.coef_bounds()
     scale = coefficient_scale(folds, spec, effect)
     effs = list(fixed) + [effect]
@@ -343,12 +347,24 @@ def fit_effect(
         return r
 
     u_lo, u_hi = lo / scale, hi / scale
-    u0 = np.full(effect.n_coef, 0.05) if start is None else np.asarray(start) / scale
-    u0 = np.where(np.isfinite(u0), u0, 0.05)
-    # strictly inside the bounds (the trust region starts from an interior point)
-    u0 = np.clip(u0, np.where(np.isfinite(u_lo), u_lo + 0.02, -np.inf),
-                 np.where(np.isfinite(u_hi), u_hi - 0.02, np.inf))
-    res = least_squares(fun, u0, bounds=(u_lo, u_hi), method="trf", x_scale=1.0,
+    inner_lo = np.where(np.isfinite(u_lo), u_lo + 0.02, -np.inf)
+    inner_hi = np.where(np.isfinite(u_hi), u_hi - 0.02, np.inf)
+    # a coarse scan along one direction (the force-space estimate's, else all coefficients
+    # alike) over decades of size: the objective is far from quadratic over the range a
+    # hidden effect can have, and a local search from near zero stalls
+    d = np.ones(effect.n_coef) if start is None else np.asarray(start, dtype=float) / scale
+    d = np.where(np.isfinite(d), d, 0.0)
+    d = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-9 else np.ones(effect.n_coef) / np.sqrt(
+        effect.n_coef)
+    best_u, best_cost = None, np.inf
+    signs = (1.0, -1.0) if np.any(u_lo < 0) else (1.0,)
+    for sign in signs:
+        for mag in SCAN_SIZES:
+            u = np.clip(sign * mag * d, inner_lo, inner_hi)
+            cost = float(np.sum(fun(u) ** 2))
+            if cost < best_cost:
+                best_u, best_cost = u, cost
+    res = least_squares(fun, best_u, bounds=(u_lo, u_hi), method="trf", x_scale=1.0,
                         diff_step=0.05, max_nfev=max_nfev, ftol=1e-3, xtol=1e-3, gtol=1e-8)
     if res.status < 0:
         raise CiliaSolverError(f"θ search for {effect.name} failed: {res.message}")
@@ -364,7 +380,8 @@ def fit_effect(
         effect=effect.name, theta=res.x * scale, residual=res.fun,
         fold_rss=np.array([float(np.sum(p**2)) for p in parts]),
         failed_runs=int(sum(bool(np.all(p == FAILED_RESIDUAL)) for p in parts)),
-        nfev=nfe[0], status=int(res.status), message=str(res.message), stderr=se)
+        nfev=nfe[0], status=int(res.status), message=str(res.message), stderr=se,
+        seconds=time.perf_counter() - t_start)
 
 
 def force_space_start(

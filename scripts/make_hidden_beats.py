@@ -1,9 +1,12 @@
 """Regenerate ``sample_data/hidden_*.csv``: beats that hide one physical effect (or none).
 
-Each beat is the smooth control law (``laws.travelling_wave_control``, N = 8 rods,
+Beats 1-4 are the smooth control law (``laws.travelling_wave_control``, N = 8 rods,
 b = 5000) run forward with one hidden effect from the library until two successive
 cycles differ by less than 1e-5 rad (``synthetic.generate_beat``), then sampled at
-100 frames per beat for 3 beats, with 0.15° Gaussian angle noise. The file names do not
+100 frames per beat for 3 beats, with 0.15° Gaussian angle noise. Beats 5-7 are the
+paper's own law instead (``synthetic.paper_law_beat``: c and ψ⁰ piecewise constant on 10
+intervals, each rod's stiffness resetting at its own ψ maximum, recorded from 0.37 of
+the control's cycle so that its switch grid is not the analysis grid), 0.1° noise. The file names do not
 say which effect is hidden; the truth is in the sidecar ``hidden_*.json`` (not shown to
 users by default) so that ``cilia diagnose`` can be tried blind and checked afterwards.
 
@@ -24,24 +27,41 @@ OUT = Path(__file__).resolve().parent.parent / "sample_data"
 # file number → hidden effect (None: the base model only)
 BEATS: dict[int, str | None] = {
     1: "fluid_drag", 2: None, 3: "quadratic_damping", 4: "cubic_stiffness",
+    5: None, 6: "fluid_drag", 7: "quadratic_damping",
 }
+PAPER_LAW = (5, 6, 7)
+PAPER_EFFECTS = {"fluid_drag": {"xi_t": 10.0, "xi_n": 20.0}, "quadratic_damping": {"b2": 2000.0}}
 SETTINGS = dict(n_rods=8, frames_per_beat=100, n_beats=3, noise_deg=0.15, damping=5000.0,
                 period_s=0.04)
+PAPER_SETTINGS = dict(SETTINGS, noise_deg=0.1, n_intervals=10, phase_offset=0.37)
 
 
 def make(number: int, effect: str | None):
-    beat = hidden_effect_beat(effect, seed=number, **SETTINGS)
-    fpb = SETTINGS["frames_per_beat"]
-    cycles = beat.phi_clean.reshape(SETTINGS["n_beats"], fpb, -1)
+    if number in PAPER_LAW:
+        from cilia_core.effects import make_effect
+        from cilia_core.synthetic import paper_law_beat
+
+        settings = PAPER_SETTINGS
+        coefs = PAPER_EFFECTS.get(effect, {}) if effect else {}
+        extras = [make_effect(effect).bind(coefs)] if effect else []
+        beat = paper_law_beat(extras=extras, seed=number, **settings)
+        control = "cilia_core.synthetic.paper_law_beat(8, 10, phase_offset=0.37)"
+    else:
+        settings = SETTINGS
+        coefs = HIDDEN_EFFECTS.get(effect, {}) if effect else {}
+        beat = hidden_effect_beat(effect, seed=number, **settings)
+        control = "cilia_core.laws.travelling_wave_control(8)"
+    fpb = settings["frames_per_beat"]
+    cycles = beat.phi_clean.reshape(settings["n_beats"], fpb, -1)
     diff = float(np.max(np.abs(np.diff(cycles, axis=0)))) if len(cycles) > 1 else 0.0
     truth = {
         "effect": effect,
-        "coefficients": HIDDEN_EFFECTS.get(effect, {}) if effect else {},
-        "control": "cilia_core.laws.travelling_wave_control(8)",
+        "coefficients": coefs,
+        "control": control,
         "cycles_until_periodic": int(beat.cycles),
         "max_difference_between_recorded_cycles_rad": diff,
         "seed": number,
-        **SETTINGS,
+        **settings,
     }
     return beat, truth
 
@@ -58,9 +78,12 @@ def write(number: int, beat, truth: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="generate and print, write nothing")
+    ap.add_argument("numbers", nargs="*", type=int, help="only these beats (default: all)")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     for number, effect in BEATS.items():
+        if args.numbers and number not in args.numbers:
+            continue
         beat, truth = make(number, effect)
         print(f"hidden_{number}: {effect or 'none':18s} cycles {truth['cycles_until_periodic']:3d}"
               f"  recorded cycles differ by {truth['max_difference_between_recorded_cycles_rad']:.1e}"

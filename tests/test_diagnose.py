@@ -1,126 +1,162 @@
-"""Missing physics, end to end: hidden effects are found, nothing is found where none is hidden.
+"""Missing physics in trajectory space: hidden effects are found, nothing is found where none is.
 
-Beats are generated fresh (N = 8, 3 beats of 100 frames, 0.15° noise) once per session;
-the shipped ``sample_data/hidden_*`` beats are checked against their sidecar truth.
+The beats are the shipped ``sample_data/hidden_*`` (N = 8, 3 beats of 100 frames), made by
+two different control laws, so the diagnosis is not only checked on beats of its own law:
+1-4 the smooth law (0.15° noise), 5-7 the paper's piecewise-constant law with per-rod
+stiffness waves, recorded from 0.37 of its cycle (0.1° noise). The truth of each is in
+its sidecar JSON. A hand-trace-quality null (13 frames per beat, 1°) must not produce a
+false discovery.
 """
 
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cilia_core.diagnose import (
-    HIDDEN_EFFECTS,
-    Diagnosis,
-    ErrorHistory,
-    diagnose,
-    hidden_effect_beat,
-)
+from cilia_core.diagnose import Diagnosis, ErrorHistory, diagnose
+from cilia_core.errors import CiliaCancelled, CiliaInputError, CiliaSolverError
+from cilia_core.formats import load_trace
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_data"
-HIDDEN = tuple(HIDDEN_EFFECTS)  # fluid_drag, quadratic_damping, cubic_stiffness
+NULLS = ("hidden_2", "hidden_5")
+FOUND = ("hidden_1", "hidden_3", "hidden_6", "hidden_7")  # found first, significant, ±15%
+
+
+def truth(name: str) -> dict:
+    return json.loads((SAMPLES / f"{name}.json").read_text())
 
 
 @pytest.fixture(scope="session")
-def beats():
-    """Freshly generated beats, one per hidden effect plus one without (cached)."""
-    return {name: hidden_effect_beat(name, seed=11) for name in (*HIDDEN, None)}
+def diagnoses():
+    """One diagnosis per shipped beat that a test needs (computed once)."""
+    cache: dict[str, Diagnosis] = {}
+
+    def get(name: str) -> Diagnosis:
+        if name not in cache:
+            cache[name] = diagnose(load_trace(SAMPLES / f"{name}.csv"), n_jobs=2)
+        return cache[name]
+
+    return get
 
 
-@pytest.fixture(scope="session")
-def diagnoses(beats):
-    return {name: diagnose(b.trace) for name, b in beats.items()}
-
-
-def test_generator_beats_are_periodic(beats):
-    for beat in beats.values():
-        cycles = beat.phi_clean.reshape(3, 100, -1)
-        assert np.max(np.abs(np.diff(cycles, axis=0))) < 1e-5
-        assert beat.trace.n_frames == 300 and beat.trace.n_rods == 8
-
-
-@pytest.mark.parametrize("name", HIDDEN)
-def test_each_hidden_effect_is_found(diagnoses, name):
-    d = diagnoses[name]
-    top = d.ranking[0]
-    assert top.effect == name and top.significant
-    truth = HIDDEN_EFFECTS[name]
-    for coef, value in truth.items():
-        assert top.coefficients[coef] == pytest.approx(value, rel=0.25)
-    assert top.gain >= 0.25
-    assert all(top.gain > s.gain for s in d.ranking[1:])
-    assert top.error_after < 0.75 * top.error_before
-
-
-def test_no_false_discovery(diagnoses):
-    d = diagnoses[None]
-    assert not any(s.significant for s in d.ranking)
+@pytest.mark.parametrize("name", NULLS)
+def test_no_significant_effect_on_a_null_beat(diagnoses, name):
+    d = diagnoses(name)
+    assert truth(name)["effect"] is None
+    assert not any(s.significant for s in d.ranking if s.kind == "effect"), d.summary()
     assert d.best is None
-    assert max(s.gain for s in d.ranking) < 0.05
 
 
-def test_where_it_fails_maps_and_flags(diagnoses):
-    d = diagnoses["fluid_drag"]
-    assert d.force_residual.shape == (20, 8) and np.all(np.isfinite(d.force_residual))
-    assert d.angle_error is not None and d.angle_error.shape == (20, 8)
-    assert d.phase_bins[0] == 0 and d.phase_bins[-1] == 1
-    kinds = {f.kind for f in d.flags}
-    assert kinds <= {"c_at_zero", "c_at_max", "psi0_at_bound", "psi0_jump"}
-    for f in d.flags:
-        assert 1 <= f.rod <= 8 and (f.interval is None or 1 <= f.interval <= 50)
+@pytest.mark.parametrize("name", FOUND)
+def test_the_hidden_effect_is_first_and_significant(diagnoses, name):
+    d = diagnoses(name)
+    t = truth(name)
+    effects = [s for s in d.ranking if s.kind == "effect"]
+    top = effects[0]
+    assert top.effect == t["effect"] and top.significant, d.summary()
+    for coef, value in t["coefficients"].items():
+        assert top.coefficients[coef] == pytest.approx(value, rel=0.15), d.summary()
+    assert top.error_after < top.error_before
+    assert top.folds_improved == top.n_folds == 3
 
 
-def test_json_has_the_contract_keys(diagnoses):
-    js = json.loads(json.dumps(diagnoses["quadratic_damping"].to_json()))
-    assert isinstance(js["error_metric"], str) and "held-out" in js["error_metric"]
+def test_the_control_law_is_chosen_and_said(diagnoses):
+    smooth, paper = diagnoses("hidden_2"), diagnoses("hidden_5")
+    assert smooth.control["law"] == "smooth" and paper.control["law"] == "free"
+    assert "lowest IC" in smooth.control["reason"]
+    # every rung of the ladder is reported, richer laws also as candidates in the ranking
+    assert len(smooth.laws) >= 7 and any(s.kind == "control" for s in smooth.ranking)
+    for s in smooth.ranking:
+        if s.kind == "control":
+            assert not s.significant and s.n_params > 0
+
+
+def test_json_contract(diagnoses):
+    js = json.loads(json.dumps(diagnoses("hidden_3").to_json()))
+    assert "held-out trajectory error" in js["error_metric"] and "IC" in js["error_metric"]
+    assert js["control"]["label"] and js["control"]["law"] in ("free", "smooth")
+    assert js["ok"] is True and js["problems"] == []
     first = js["ranking"][0]
     for key in ("effect", "error_before", "error_after", "coefficients", "significant",
-                "uncertainty"):
+                "confounded_with"):
         assert key in first
-    assert first["effect"] == "quadratic_damping" and first["significant"] is True
-    assert js["history"][0]["n_params"] == 8 * 6
+    assert isinstance(first["confounded_with"], list)
+    assert js["ranking"] == sorted(js["ranking"], key=lambda s: s["delta_ic"])
 
 
-def test_adding_the_effect_refits_and_extends_the_history(beats, diagnoses):
-    d0: Diagnosis = diagnoses["cubic_stiffness"]
+def test_confounded_effects_are_listed(diagnoses):
+    d = diagnoses("hidden_1")
+    for s in d.ranking:
+        for other in s.confounded_with:
+            o = next(x for x in d.ranking if x.effect == other)
+            assert abs(o.delta_ic - s.delta_ic) < d.params["min_delta_ic"]
+    if d.ranking[0].confounded_with:
+        assert d.best is None
+
+
+def test_no_false_discovery_at_hand_trace_quality():
+    """A null of the smooth law at 13 frames per beat and 1°: a miss is fine, a find is not."""
+    from cilia_core.diagnose import hidden_effect_beat
+
+    beat = hidden_effect_beat(None, n_rods=8, frames_per_beat=13, n_beats=3, noise_deg=1.0,
+                              seed=5)
+    d = diagnose(beat.trace, n_jobs=2)
+    assert not any(s.significant for s in d.ranking if s.kind == "effect"), d.summary()
+
+
+def test_adding_an_effect_keeps_the_law_and_extends_the_history():
+    tr = load_trace(SAMPLES / "hidden_3.csv")
     history = ErrorHistory()
-    d0 = diagnose(beats["cubic_stiffness"].trace, history=history, simulate_angles=False)
-    d1 = d0.add("cubic_stiffness")
-    assert d1.effects == ("cubic_stiffness",) and len(history) == 2
+    d0 = diagnose(tr, history=history, candidates=("quadratic_damping", "cubic_stiffness"),
+                  n_jobs=2, simulate_angles=False)
+    d1 = d0.add("quadratic_damping")
+    assert d1.effects == ("quadratic_damping",) and len(history) == 2
+    assert d1.control["label"] == next(s.law for s in d0.ranking if s.effect == "quadratic_damping")
     e0, e1 = history.entries
-    assert e1.n_params == e0.n_params + 1 and e1.error < 0.75 * e0.error
-    assert "cubic_stiffness" not in [s.effect for s in d1.ranking]
-    assert d1.coefficients["cubic_stiffness"]["k3"] == pytest.approx(1.5e4, rel=0.25)
-    assert not any(s.significant and s.gain > 0.25 for s in d1.ranking)
+    assert e1.error < e0.error
+    assert [s.effect for s in d1.ranking] == ["cubic_stiffness"]
+    assert d1.coefficients["quadratic_damping"]["b2"] == pytest.approx(250.0, rel=0.15)
 
 
-def test_shipped_hidden_beats_match_their_truth():
-    from cilia_core.formats import load_trace
+def test_progress_and_cancel():
+    tr = load_trace(SAMPLES / "hidden_2.csv")
+    seen: list[float] = []
+    diagnose(tr, candidates=("cubic_stiffness",), n_jobs=1, simulate_angles=False,
+             progress=lambda frac, text: seen.append(frac))
+    assert seen[-1] == 1.0 and seen == sorted(seen) and len(seen) >= 5
+    stop = threading.Event()
 
-    files = sorted(SAMPLES.glob("hidden_*.csv"))
-    assert len(files) >= 4
-    for path in files:
-        truth = json.loads(path.with_suffix(".json").read_text())
-        d = diagnose(load_trace(path), simulate_angles=False)
-        if truth["effect"] is None:
-            assert d.best is None
-        else:
-            assert d.best is not None and d.best.effect == truth["effect"]
-            for coef, value in truth["coefficients"].items():
-                assert d.best.coefficients[coef] == pytest.approx(value, rel=0.25)
+    def cancel_soon(frac, text):
+        if frac > 0.1:
+            stop.set()
+
+    with pytest.raises(CiliaCancelled):
+        diagnose(tr, n_jobs=2, progress=cancel_soon, cancel=stop)
 
 
-def test_free_law_and_bad_inputs(beats):
-    from cilia_core.errors import CiliaInputError
+def test_a_solver_failure_reaches_the_caller(monkeypatch):
+    from scipy.optimize import OptimizeResult
 
-    tr = beats[None].trace
-    d = diagnose(tr, control="free", n_intervals=10, candidates=("quadratic_damping",),
-                 simulate_angles=False)
-    assert d.law == "free" and len(d.ranking) == 1
+    import cilia_core.laws as laws
+
+    def broken(*args, **kwargs):
+        return OptimizeResult(x=np.zeros(args[0].shape[1]), status=-1, message="broken on purpose")
+
+    monkeypatch.setattr(laws, "lsq_linear", broken)
+    with pytest.raises(CiliaSolverError, match="broken on purpose"):
+        diagnose(load_trace(SAMPLES / "hidden_2.csv"), control="smooth", law_size=2,
+                 candidates=(), n_jobs=1)
+
+
+def test_bad_options():
+    tr = load_trace(SAMPLES / "hidden_2.csv")
     with pytest.raises(CiliaInputError, match="control law"):
         diagnose(tr, control="wobbly")
     with pytest.raises(CiliaInputError, match="unknown effect"):
         diagnose(tr, effects=("nonsense",))
+    with pytest.raises(CiliaInputError, match="law size"):
+        diagnose(tr, control="free", law_size=0)

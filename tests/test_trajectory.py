@@ -27,7 +27,8 @@ from cilia_core.trajectory import (
     make_folds,
 )
 
-COEFS = {"fluid_drag": {"xi_t": 10.0, "xi_n": 20.0}, "quadratic_damping": {"b2": 2000.0},
+COEFS = {"fluid_drag": {"xi_t": 10.0, "xi_n": 20.0}, "wall_drag": {"xi_t": 5.0, "xi_n": 10.0},
+         "quadratic_damping": {"b2": 2000.0},
          "cubic_stiffness": {"k3": 1.5e4}, "neighbour_coupling": {"k_nb": 3000.0}}
 
 
