@@ -42,9 +42,13 @@ option when the keyword is not given.
 from __future__ import annotations
 
 import io
+import math
+import os
 import re
+import stat
 import warnings as _warnings
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -82,6 +86,14 @@ MAX_COORDINATE = 1e6
 DEFAULT_FPS = 1.0
 #: Per-frame length warnings also sent through ``warnings.warn`` (the rest go to a summary).
 MAX_RAISED_WARNINGS = 10
+#: Caps checked before anything is allocated for them, so a hostile file costs at most
+#: about 10x its size in memory and a few seconds (issue 12). Real traces are far below.
+MAX_ROWS = 500_000
+MAX_COLUMNS = 1_000
+MAX_POINTS_PER_FRAME = 10_000
+MAX_FRAMES = 100_000
+#: Longest message a load error carries (the whole message, file name included).
+MAX_MESSAGE = 300
 
 _XY_SUFFIXES = {".txt", ".csv", ".tsv", ".xy", ".xls", ".dat", ""}
 _DECIMAL_COMMA = re.compile(r"^[+-]?\d+,\d+(?:[eE][+-]?\d+)?$")
@@ -106,10 +118,69 @@ def _natural_key(name: str) -> list:
     return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
 
 
+def _shorten(text: str, limit: int = MAX_MESSAGE) -> str:
+    """A message cut to ``limit`` characters (a hostile file must not make a huge one)."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _names(items: list[str], limit: int = 8) -> str:
+    """The first few column names, for messages."""
+    shown = ", ".join(_shorten(str(c), 30) for c in items[:limit])
+    return shown + (f", … ({len(items)} in all)" if len(items) > limit else "")
+
+
+def _kind_of(mode: int) -> str:
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISFIFO(mode):
+        return "a pipe (FIFO)"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def _read_bounded(path: Path, max_bytes: int, source: str) -> bytes:
+    """The bytes of a *regular* file, at most ``max_bytes`` of them.
+
+    Opened non-blocking and checked with ``fstat`` on the open descriptor, so a FIFO
+    with no writer, ``/dev/zero`` or a symlink to either is refused instead of hanging
+    or filling memory (their ``st_size`` is 0), and a file that grows while it is read
+    stops at the limit.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise CiliaInputError(f"{source}: cannot be opened ({exc.strerror})") from None
+    with os.fdopen(fd, "rb", buffering=0) as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise CiliaInputError(f"{source}: {_kind_of(st.st_mode)}, not a trace file; only "
+                                  "regular files are read")
+        if st.st_size > max_bytes:
+            raise CiliaInputError(
+                f"{source}: {st.st_size / 1e6:.1f} MB, over the limit of {max_bytes / 1e6:g} MB "
+                "(max_bytes); is this really a trace?"
+            )
+        raw = fh.read(max_bytes + 1)
+    if len(raw) > max_bytes:
+        raise CiliaInputError(f"{source}: more than the limit of {max_bytes / 1e6:g} MB (max_bytes)")
+    return raw
+
+
 def _decode(raw: bytes, source: str) -> str:
     """Bytes → text, refusing binary files with a message that says what was given."""
     if not raw.strip():
         raise CiliaInputError(f"{source}: the file is empty")
+    if raw.startswith((b"\xff\xfe\x00\x00", b"\x00\x00\xfe\xff")):  # UTF-32 with a BOM
+        try:
+            return raw.decode("utf-32")
+        except UnicodeDecodeError:
+            raise CiliaInputError(f"{source}: damaged UTF-32 text") from None
+    if raw.startswith(b"PK\x03\x04") or raw.startswith(b"PK\x05\x06"):
+        raise CiliaInputError(
+            f"{source}: a damaged or truncated zip archive (its directory at the end is "
+            "missing); upload the whole .zip again"
+        )
     if raw.startswith((b"\xff\xfe", b"\xfe\xff")):  # "Unicode text" from Excel/Windows
         try:
             return raw.decode("utf-16")
@@ -163,7 +234,17 @@ def _parse_table(text: str, source: str) -> _Table:
 
     rows: list[tuple[int, str]] = []
     directives: dict[str, str] = {}
-    for k, line in enumerate(text.splitlines(), start=1):
+    for k, line in enumerate(io.StringIO(text, newline=None), start=1):
+        if k > MAX_ROWS:
+            raise CiliaInputError(
+                f"{source}: more than {MAX_ROWS:,} lines; far more than a cilium trace holds"
+            )
+        if len(line) > 100 * MAX_COLUMNS:
+            raise CiliaInputError(
+                f"{source}, line {k}: {len(line):,} characters long; a trace line has at most "
+                f"{MAX_COLUMNS:,} short fields"
+            )
+        line = line.rstrip("\n")
         stripped = line.strip()
         if not stripped:
             continue
@@ -195,9 +276,25 @@ def _parse_table(text: str, source: str) -> _Table:
         )
     else:
         sep = None  # runs of spaces
+    n_fields = len(first.split()) if sep is None else first.count(sep) + 1
+    if n_fields > MAX_COLUMNS:
+        raise CiliaInputError(
+            f"{source}, line {first_line}: {n_fields:,} columns, over the limit of "
+            f"{MAX_COLUMNS:,}; is this really a trace?"
+        )
     header_fields = _split(first, sep)
     header = any(f and not _is_number(f) for f in header_fields)
     width = len(header_fields)
+    if header:
+        seen: dict[str, int] = {}
+        for j, f in enumerate(header_fields, start=1):
+            key = f.strip().lower()
+            if key in seen:
+                raise CiliaInputError(
+                    f"{source}, line {first_line}: column {_shorten(key, 40)!r} appears twice "
+                    f"(columns {seen[key]} and {j}); rename or remove one"
+                )
+            seen[key] = j
     if width < 2:
         raise CiliaInputError(
             f"{source}, line {first_line}: found a single column ({first.strip()[:60]!r}); "
@@ -323,7 +420,10 @@ def _frame_time(
             "second, so times and the period are in frames (pass fps=…)"
         )
         return frames / DEFAULT_FPS, DEFAULT_FPS, "frame", "default"
-    return frames / fps, fps, "s", "given"
+    t = frames / fps
+    if not np.all(np.isfinite(t)):
+        raise CiliaInputError(f"{source}: frame numbers divided by fps {fps:g} overflow; check the fps")
+    return t, fps, "s", "given"
 
 
 def _check_points(source: str, where: str, n: int) -> None:
@@ -331,6 +431,15 @@ def _check_points(source: str, where: str, n: int) -> None:
         raise CiliaInputError(
             f"{source}, {where}: only {n} point(s); a frame needs at least 3 (base and two more)"
         )
+    if n > MAX_POINTS_PER_FRAME:
+        raise CiliaInputError(
+            f"{source}, {where}: {n:,} points, over the limit of {MAX_POINTS_PER_FRAME:,} per frame"
+        )
+
+
+def _check_frame_count(source: str, n: int) -> None:
+    if n > MAX_FRAMES:
+        raise CiliaInputError(f"{source}: {n:,} frames, over the limit of {MAX_FRAMES:,}")
 
 
 def _long_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
@@ -352,6 +461,7 @@ def _long_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
         raise CiliaInputError(f"{src}, line {table.lines[i]}: point {point[i]} is negative")
     order = np.lexsort((point, t))
     times, starts = np.unique(t[order], return_index=True)
+    _check_frame_count(src, len(times))
     bounds = [*starts, len(order)]
     polylines, first_lines = [], []
     for f, ti in enumerate(times):
@@ -390,6 +500,7 @@ def _poon_frames(table: _Table, fps: float | None, warn: list[str]) -> _Frames:
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [len(t_raw)]])
     block_t = t_raw[starts]
+    _check_frame_count(src, len(block_t))
     seen: dict[float, int] = {}
     for s, tv in zip(starts, block_t, strict=True):
         if tv in seen:
@@ -421,7 +532,7 @@ def _imagej_polyline(text: str, source: str) -> np.ndarray:
     if table.header:
         if "x" not in cols or "y" not in cols:
             raise CiliaInputError(
-                f"{source}: no X and Y columns (found: {', '.join(cols)}); expected an "
+                f"{source}: no X and Y columns (found: {_names(cols)}); expected an "
                 "ImageJ 'XY coordinates' export"
             )
         cx, cy = "x", "y"
@@ -461,17 +572,19 @@ def _xy_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
 
     out: list[tuple[str, bytes]] = []
     if path.is_dir():
-        files = sorted(
-            (p for p in path.iterdir() if p.is_file() and wanted(p.name)),
-            key=lambda p: _natural_key(p.name),
-        )
-        total = sum(p.stat().st_size for p in files)
-        if total > max_bytes:
-            raise CiliaInputError(
-                f"{path}: {total / 1e6:.1f} MB of coordinate files, over the limit of "
-                f"{max_bytes / 1e6:g} MB (max_bytes)"
-            )
-        out = [(str(p), p.read_bytes()) for p in files]
+        files = []
+        for n, p in enumerate(path.iterdir()):
+            if n > 2 * MAX_FRAMES:
+                raise CiliaInputError(f"{path}: more than {2 * MAX_FRAMES:,} entries in the folder")
+            if wanted(p.name) and p.is_file():
+                files.append(p)
+        files.sort(key=lambda p: _natural_key(p.name))
+        _check_frame_count(str(path), len(files))
+        budget = max_bytes
+        for p in files:
+            raw = _read_bounded(p, budget, str(p))  # also refuses FIFOs, devices
+            budget -= len(raw)
+            out.append((str(p), raw))
     else:
         try:
             with zipfile.ZipFile(path) as zf:
@@ -485,15 +598,38 @@ def _xy_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
                     (i for i in zf.infolist() if not i.is_dir() and wanted(i.filename)),
                     key=lambda i: _natural_key(i.filename),
                 )
+                _check_frame_count(str(path), len(infos))
                 total = sum(i.file_size for i in infos)
                 if total > max_bytes:
                     raise CiliaInputError(
                         f"{path}: unpacks to {total / 1e6:.1f} MB, over the limit of "
                         f"{max_bytes / 1e6:g} MB (max_bytes)"
                     )
-                out = [(f"{path}:{i.filename}", zf.read(i)) for i in infos]
-        except zipfile.BadZipFile as exc:
-            raise CiliaInputError(f"{path}: damaged zip archive ({exc})") from None
+                budget = max_bytes
+                for i in infos:
+                    name = f"{path}:{_shorten(i.filename, 80)}"
+                    try:
+                        # Read at most the remaining budget: the sizes in the directory
+                        # can lie (a zip bomb), the decompressed stream cannot.
+                        with zf.open(i) as fh:
+                            raw = fh.read(budget + 1)
+                    except (zlib.error, EOFError, zipfile.BadZipFile) as exc:
+                        raise CiliaInputError(
+                            f"{name}: damaged compressed data ({_shorten(str(exc), 60)})"
+                        ) from None
+                    except (NotImplementedError, RuntimeError) as exc:  # method, password
+                        raise CiliaInputError(
+                            f"{name}: cannot be unpacked ({_shorten(str(exc), 80)})"
+                        ) from None
+                    if len(raw) > budget:
+                        raise CiliaInputError(
+                            f"{path}: unpacks to more than the limit of {max_bytes / 1e6:g} MB "
+                            "(max_bytes)"
+                        )
+                    budget -= len(raw)
+                    out.append((name, raw))
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            raise CiliaInputError(f"{path}: damaged zip archive ({_shorten(str(exc), 80)})") from None
     if not out:
         raise CiliaInputError(
             f"{path}: no coordinate files (.txt, .csv, .xy, …) found; expected one ImageJ "
@@ -716,22 +852,38 @@ def _angle_trace(
 # --------------------------------------------------------------------------- public entry
 
 
+def _checked_number(name: str, value: object, *, positive: bool, origin: str = "") -> float:
+    """``value`` as a finite float (and > 0 if ``positive``), or a message naming it.
+
+    Options and the file's ``# fps:`` / ``# wall_angle:`` lines go through this same
+    check, so a directive cannot smuggle in what the keyword would refuse.
+    """
+    what = "a positive number" if positive else "a finite number"
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        v = math.nan
+    if not math.isfinite(v) or (positive and not v > 0):
+        raise CiliaInputError(f"{origin}{name} must be {what}, got {_shorten(repr(value), 40)}")
+    return v
+
+
 def _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, max_bytes) -> None:
-    if n_rods is not None and (
-        isinstance(n_rods, bool) or int(n_rods) != n_rods or n_rods < 1
-    ):
-        raise CiliaInputError(f"n_rods must be a whole number ≥ 1, got {n_rods!r}")
+    if n_rods is not None:
+        ok = not isinstance(n_rods, bool) and isinstance(n_rods, int | np.integer | float)
+        if not (ok and math.isfinite(n_rods) and int(n_rods) == n_rods and n_rods >= 1):
+            raise CiliaInputError(f"n_rods must be a whole number ≥ 1, got {_shorten(repr(n_rods), 40)}")
     for name, v in (("fps", fps), ("pixel_size", pixel_size), ("period", period)):
-        if v is not None and not (np.isfinite(v) and v > 0):
-            raise CiliaInputError(f"{name} must be a positive number, got {v!r}")
-    if wall_angle is not None and not np.isfinite(wall_angle):
-        raise CiliaInputError(f"wall_angle must be a finite angle in radians, got {wall_angle!r}")
+        if v is not None:
+            _checked_number(name, v, positive=True)
+    if wall_angle is not None:
+        _checked_number("wall_angle (radians)", wall_angle, positive=False)
     if length_policy not in ("scale", "truncate"):
         raise CiliaInputError(
-            f"length_policy must be 'scale' or 'truncate', got {length_policy!r}"
+            f"length_policy must be 'scale' or 'truncate', got {_shorten(repr(length_policy), 40)}"
         )
-    if not max_bytes > 0:
-        raise CiliaInputError(f"max_bytes must be positive, got {max_bytes!r}")
+    if not (isinstance(max_bytes, int) and max_bytes > 0):
+        raise CiliaInputError(f"max_bytes must be a positive whole number, got {max_bytes!r}")
 
 
 def load_trace(
@@ -753,19 +905,57 @@ def load_trace(
     all three are recorded in ``trace.meta``. Frames traced more than 10% off the
     median length are warned about (``trace.warnings`` and :class:`CiliaWarning`) and
     handled by ``length_policy``. Either a complete :class:`Trace` comes back or a
-    :class:`CiliaInputError` naming the file, line and problem is raised.
+    :class:`CiliaInputError` naming the file, line and problem (at most
+    :data:`MAX_MESSAGE` characters) is raised; nothing else escapes.
     """
+    source = _shorten(str(path), 120)
+    try:
+        return _load_trace(
+            path, n_rods=n_rods, fps=fps, pixel_size=pixel_size, wall_angle=wall_angle,
+            length_policy=length_policy, period=period, max_bytes=max_bytes,
+        )
+    except CiliaInputError as exc:
+        raise CiliaInputError(_shorten(str(exc))) from None
+    except MemoryError:
+        raise CiliaInputError(f"{source}: too large to read in the memory available") from None
+    except RecursionError:
+        raise CiliaInputError(f"{source}: too deeply nested to read") from None
+    except Exception as exc:  # a case the checks above missed: still one clear error type
+        raise CiliaInputError(
+            _shorten(f"{source}: cannot be read as a trace ({type(exc).__name__}: {exc})")
+        ) from exc
+
+
+def _load_trace(
+    path: str | Path,
+    *,
+    n_rods: int | None,
+    fps: float | None,
+    pixel_size: float | None,
+    wall_angle: float | None,
+    length_policy: Literal["scale", "truncate"],
+    period: float | None,
+    max_bytes: int,
+) -> Trace:
     _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, max_bytes)
     n_rods = None if n_rods is None else int(n_rods)
     path = Path(path)
     source = str(path)
     warn: list[str] = []
-    if not path.exists():
-        raise CiliaInputError(f"{source}: no such file or folder")
-    if path.is_dir() or (path.is_file() and zipfile.is_zipfile(path)):
-        if path.is_file() and path.stat().st_size > max_bytes:
+    try:
+        st = path.stat()  # follows symlinks: a link to /dev/zero is a device
+    except FileNotFoundError:
+        raise CiliaInputError(f"{source}: no such file or folder") from None
+    except OSError as exc:
+        raise CiliaInputError(f"{source}: cannot be opened ({exc.strerror})") from None
+    if not (stat.S_ISDIR(st.st_mode) or stat.S_ISREG(st.st_mode)):
+        raise CiliaInputError(
+            f"{source}: {_kind_of(st.st_mode)}, not a trace file; only regular files are read"
+        )
+    if stat.S_ISDIR(st.st_mode) or zipfile.is_zipfile(path):
+        if not stat.S_ISDIR(st.st_mode) and st.st_size > max_bytes:
             raise CiliaInputError(
-                f"{source}: {path.stat().st_size / 1e6:.1f} MB, over the limit of "
+                f"{source}: {st.st_size / 1e6:.1f} MB, over the limit of "
                 f"{max_bytes / 1e6:g} MB (max_bytes)"
             )
         fr = _imagej_frames(path, fps, max_bytes, warn)
@@ -775,24 +965,18 @@ def load_trace(
             units=units, wall_angle=wall_angle, wall_source="given",
             length_policy=length_policy, period=period, warn=warn,
         )
-    size = path.stat().st_size
-    if size > max_bytes:
-        raise CiliaInputError(
-            f"{source}: {size / 1e6:.1f} MB, over the limit of {max_bytes / 1e6:g} MB "
-            "(max_bytes); is this really a trace?"
-        )
-    table = _parse_table(_decode(path.read_bytes(), source), source)
+    table = _parse_table(_decode(_read_bounded(path, max_bytes, source), source), source)
     cols = list(table.df.columns)
     d = table.directives
-    try:
-        if wall_angle is None and "wall_angle" in d:
-            wall_angle, wall_source = float(d["wall_angle"]), "file"
-        else:
-            wall_source = "given"
-        if fps is None and "fps" in d:
-            fps = float(d["fps"])
-    except ValueError:
-        raise CiliaInputError(f"{source}: comment directive is not a number ({d})") from None
+    if wall_angle is None and "wall_angle" in d:
+        wall_angle = _checked_number(
+            "wall_angle", d["wall_angle"], positive=False, origin=f"{source}: the '# wall_angle:' line: "
+        )
+        wall_source = "file"
+    else:
+        wall_source = "given"
+    if fps is None and "fps" in d:
+        fps = _checked_number("fps", d["fps"], positive=True, origin=f"{source}: the '# fps:' line: ")
     file_units = d.get("units", "").lower().replace("µ", "u")
     if file_units in ("um", "micron", "microns", "micrometre", "micrometer"):
         if pixel_size is not None:
@@ -834,7 +1018,7 @@ def load_trace(
                 )
             raise CiliaInputError(f"{source}: missing column {missing[0]!r} (0 = base)")
         raise CiliaInputError(
-            f"{source}: unknown columns ({', '.join(cols)}); expected time (or frame), "
+            f"{source}: unknown columns ({_names(cols)}); expected time (or frame), "
             "point, x, y — or time, phi_1 … phi_N"
         )
     width = table.df.shape[1]
