@@ -12,7 +12,6 @@ import dataclasses
 import inspect
 import json
 import math
-import tempfile
 import threading
 import time
 import traceback
@@ -28,9 +27,10 @@ from cilia_core.errors import CiliaInputError
 from cilia_core.formats import load_trace
 from cilia_core.pipeline import fit
 
-from . import export, plots
-from .fitting import ControlLaw, FitParams, LatestOnlyWorker, control_laws
+from . import export, plots, validate
+from .fitting import FitParams, LatestOnlyWorker, control_laws
 from .help import CONTROLS, figure_svg, long_help
+from .loader import load_upload
 from .scene import ChainScene, ColourBy, colormap
 
 if TYPE_CHECKING:
@@ -270,16 +270,16 @@ class Session:
     # ------------------------------------------------------------ settings
     def settings_from_gui(self) -> FitParams:
         """Read the controls into the settings of the next fit."""
-        c = float(self.stiffness_max.value)
-        control: ControlLaw = self.control.value  # type: ignore[assignment]
-        return FitParams(
-            n_rods=int(self.n_rods.value),
-            n_intervals=int(self.n_intervals.value),
-            damping=float(self.damping.value),
-            stiffness_max=math.inf if c <= 0 else c,
-            smoothing=None if self.smoothing_auto.value else 10.0 ** float(self.smoothing_log.value),
-            control=control,
-            effects=tuple(name for name, box in self.effect_boxes.items() if box.value),
+        # Checked on the server: a crafted message can send NaN, 1e308 or N = 1.
+        return validate.fit_settings(
+            n_rods=self.n_rods.value,
+            n_intervals=self.n_intervals.value,
+            damping=self.damping.value,
+            stiffness_max=self.stiffness_max.value,
+            smoothing_auto=self.smoothing_auto.value,
+            smoothing_log=self.smoothing_log.value,
+            control=self.control.value,
+            effects={name: box.value for name, box in self.effect_boxes.items()},
         )
 
     def _quietly(self) -> bool:
@@ -310,7 +310,11 @@ class Session:
     # ------------------------------------------------------------- fitting
     def request_fit(self, *, label: str | None = None, force: bool = False) -> int:
         """Queue a fit of the current (or just uploaded) trace with the GUI settings."""
-        params = self.settings_from_gui() if hasattr(self, "n_rods") else self.params
+        try:
+            params = self.settings_from_gui() if hasattr(self, "n_rods") else self.params
+        except CiliaInputError as exc:  # refused, with a notification; the last fit stays
+            self.notify("Setting refused", str(exc), color="red")
+            return 0
         with self._lock:
             trace = self._candidate or self.trace
             before = self.params if self.result is not None else None
@@ -403,30 +407,18 @@ class Session:
             self.notify("Empty file", f"{safe} is empty; nothing was changed.", color="red")
             return False
         try:
-            with tempfile.TemporaryDirectory(prefix="cilia-upload-") as tmp:
-                path = Path(tmp) / safe
-                path.write_bytes(content)
-                fps = float(self.fps.value)
-                px = float(self.pixel_size.value)
-                trace = load_trace_file(path, fps=fps if fps > 0 else None, pixel_size=px if px > 0 else None)
+            fps, px = validate.upload_options(self.fps.value, self.pixel_size.value)
+            # In a worker process killed after a time limit; messages name only `safe`.
+            trace = load_upload(safe, content, fps=fps, pixel_size=px)
         except CiliaInputError as exc:
-            self.notify(
-                f"Could not read {safe}",
-                str(exc).replace(str(path), safe) + " — the current trace and fit are kept.",
-                color="red",
-            )
+            self.notify(f"Could not read {safe}", f"{exc} — the current trace and fit are kept.", color="red")
             return False
         except Exception as exc:  # the core should raise CiliaInputError; be safe anyway
             traceback.print_exc()
-            self.notify(f"Could not read {safe}", f"{type(exc).__name__}: {exc}", color="red")
+            self.notify(f"Could not read {safe}", f"internal error ({type(exc).__name__})", color="red")
             return False
-        trace = dataclasses.replace(trace, source=safe)
         if trace.warnings:
-            self.notify(
-                f"{safe}: read with warnings",
-                "; ".join(w.replace(str(path), safe) for w in trace.warnings[:3]),
-                color="yellow",
-            )
+            self.notify(f"{safe}: read with warnings", "; ".join(trace.warnings[:3]), color="yellow")
         with self._lock:
             self._candidate = trace
         self.n_rods.max = max(self.n_rods.max, trace.n_rods)
@@ -579,7 +571,7 @@ class Session:
             return
         gui = self.client.gui
         with self._lock, self.client.atomic(), self._plots_folder:
-            phi = plots.phi_plot(result, int(self.plot_rod.value))
+            phi = plots.phi_plot(result, validate.rod(self.plot_rod.value, result.phi_smooth.shape[1]))
             if self.phi_plot is None:
                 self.phi_plot = gui.add_uplot(**phi, aspect=1.6, order=1)
             else:
@@ -622,7 +614,7 @@ class Session:
         if result is None:
             return
         with self._lock:
-            p = self.phase if phase is None else phase
+            p = self.phase if phase is None else validate.phase(phase)
             g = int(p * result.phi_smooth.shape[0]) % result.phi_smooth.shape[0]
             colours = None
             mode: ColourBy = self.colour_by.value  # type: ignore[assignment]
@@ -638,7 +630,11 @@ class Session:
     def _on_phase(self) -> None:
         if self._quietly():
             return
-        self.phase = float(self.phase_slider.value) % 1.0
+        try:
+            self.phase = validate.phase(self.phase_slider.value)
+        except CiliaInputError as exc:
+            self.notify("Setting refused", str(exc), color="red")
+            return
         self.draw_scene()
 
     def _on_view_change(self) -> None:
@@ -670,7 +666,11 @@ class Session:
                 last = time.perf_counter()
                 continue
             now = time.perf_counter()
-            self.phase = (self.phase + (now - last) * float(self.speed.value)) % 1.0
+            try:
+                speed = validate.speed(self.speed.value)
+            except CiliaInputError:
+                speed = 0.5
+            self.phase = (self.phase + (now - last) * speed) % 1.0
             last = now
             try:
                 self.draw_scene()

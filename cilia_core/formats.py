@@ -760,6 +760,40 @@ def _frames_to_trace(
     return _finish(fr.time, rods.phi, source=source, period=period, meta=meta, warn=warn)
 
 
+#: A one-beat trace whose end is further than this fraction of its range of motion from
+#: its start does not close: it is part of a beat, and its "period" would be its span.
+OPEN_BEAT_GAP = 0.5
+
+
+def _flag_open_beat(trace: Trace, source: str, warn: list[str], meta: dict) -> None:
+    """Warn when no repeat is found and the trace does not come back to its start.
+
+    Without a repeat the period is taken as the span (one beat). That is right for a
+    traced single beat, which ends where it started, but a truncated trace (18 frames
+    of a 100-frame beat gave 7.2 ms for a 40 ms beat) would be folded as if it were a
+    whole beat; ``meta["beat_closed"]`` records the verdict.
+    """
+    if trace.n_frames < 3:
+        return
+    est = estimate_period(trace.time, trace.phi)
+    if est.method != "span":
+        meta["beat_closed"] = True
+        return
+    phi = trace.phi
+    motion = np.ptp(phi, axis=0)
+    # The frame after the last, extrapolated, should land near the first.
+    gap = np.abs(2 * phi[-1] - phi[-2] - phi[0])
+    ratio = float(np.median(gap / np.maximum(motion, 1e-12)))
+    closed = ratio <= OPEN_BEAT_GAP
+    meta["beat_closed"] = closed
+    if not closed:
+        warn.append(
+            f"{source}: no repeat found and the last frame is far from the first "
+            f"({ratio:.0%} of the motion): this looks like part of a beat, so the period "
+            f"({est.period:.3g} s, the trace's span) is unreliable; trace a whole beat or give the period"
+        )
+
+
 def _finish(
     time: np.ndarray,
     phi: np.ndarray,
@@ -772,6 +806,9 @@ def _finish(
     trace = make_trace(time, phi, period=period, source=source, meta=meta, warnings=tuple(warn))
     if period is not None:
         estimate_period(trace.time, trace.phi, period=period)  # ≥ 3 frames per beat
+    else:
+        _flag_open_beat(trace, source, warn, meta)
+        trace = make_trace(time, phi, period=period, source=source, meta=meta, warnings=tuple(warn))
     # Raise only once everything loaded: a failed load emits nothing half-done.
     for msg in warn[:MAX_RAISED_WARNINGS]:
         _warnings.warn(msg, CiliaWarning, stacklevel=3)

@@ -106,8 +106,12 @@ def check_params(
     smoothing: float | None,
 ) -> None:
     """Reject out-of-range inputs with a message that names the parameter."""
+    for name, v in (("damping b", damping), ("stiffness bound C", stiffness_max),
+                    ("smoothing strength", 0.0 if smoothing is None else smoothing)):
+        if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+            raise CiliaInputError(f"{name} must be a number, got {str(v)[:40]!r}")
     if not isinstance(n_rods, int | np.integer) or not 1 <= n_rods <= MAX_RODS:
-        raise CiliaInputError(f"number of rods N must be an integer in 1…{MAX_RODS}, got {n_rods}")
+        raise CiliaInputError(f"number of rods N must be an integer in 2…{MAX_RODS}, got {n_rods}")
     if not isinstance(n_intervals, int | np.integer) or not 1 <= n_intervals <= MAX_INTERVALS:
         raise CiliaInputError(
             f"number of intervals L must be an integer in 1…{MAX_INTERVALS}, got {n_intervals}"
@@ -118,6 +122,11 @@ def check_params(
         raise CiliaInputError(f"stiffness bound C must be > 0, got {stiffness_max}")
     if smoothing is not None and not (np.isfinite(smoothing) and smoothing >= 0):
         raise CiliaInputError(f"smoothing strength must be ≥ 0 (or automatic), got {smoothing}")
+    if n_rods < 2:  # one rod cannot bend: its fits had relative residuals of 88-94 (issue 12)
+        raise CiliaInputError(
+            "number of rods N = 1 is a rigid stick, not a beating cilium; use N ≥ 2 "
+            "(an angle table with one phi column needs n_rods=2 or more)"
+        )
 
 
 def resolve_period(trace: Trace, period: float | None) -> tuple[float, dict[str, Any]]:
