@@ -110,6 +110,14 @@ def sweep_stale_uploads(root: str | Path | None = None, *, now: float | None = N
 _TMP_PATH = re.compile(r"(?:/[^\s:,'\"]*)?/" + UPLOAD_PREFIX + r"[^\s:,'\"]*")
 
 
+_ABS_PATH = re.compile(r"(?<![\w.:/])(?:/[^\s/:,;'\"()]+){2,}/?")
+
+
+def hide_paths(text: str) -> str:
+    """``text`` with every absolute server path shortened to its last part (file name)."""
+    return _ABS_PATH.sub(lambda m: m.group(0).rstrip("/").rsplit("/", 1)[-1], text)
+
+
 def scrub(text: str, path: Path, name: str) -> str:
     """``text`` with the server's temp path of an upload replaced by the user's file name."""
     text = text.replace(str(path), name).replace(str(path.parent) + "/", "")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import signal
 import threading
 import traceback
 import warnings
@@ -11,8 +12,11 @@ from typing import TYPE_CHECKING, Any
 
 import viser
 
+from . import security
 from .fitting import FitParams, FitService
-from .session import Session, load_trace_file
+from .loader import cleanup_uploads, hide_paths, sweep_stale_uploads
+from .session import MAX_UPLOAD_BYTES, Session, load_trace_file
+from .uploads import forget_upload, guard_uploads
 
 if TYPE_CHECKING:
     from cilia_core.trace import Trace
@@ -52,6 +56,8 @@ class CiliaApp:
         self._lock = threading.Lock()
         self._warm = threading.Thread(target=self._prefit, name="cilia-prefit", daemon=True)
         self._warm.start()
+        sweep_stale_uploads()  # folders of a server that was killed (SIGKILL) mid-upload
+        security.install()  # Origin/Host checks, security headers (see app/security.py)
         self.server = viser.ViserServer(host=host, port=port, label="Cilia Beat Lab", verbose=verbose)
         self.server.initial_camera.position = CAMERA_POSITION
         self.server.initial_camera.look_at = CAMERA_LOOK_AT
@@ -80,10 +86,27 @@ class CiliaApp:
             session = Session(client, self)
         except Exception as exc:  # tell the tab instead of leaving it blank
             traceback.print_exc()
-            client.add_notification("Cilia Beat Lab failed to start", f"{type(exc).__name__}: {exc}")
+            client.add_notification(
+                "Cilia Beat Lab failed to start", hide_paths(f"{type(exc).__name__}: {exc}")
+            )
             return
+        self._bound_uploads(client, session)
         with self._lock:
             self.sessions[client.client_id] = session
+
+    @staticmethod
+    def _bound_uploads(client: viser.ClientHandle, session: Session) -> None:
+        """Refuse an oversized upload while it streams; free its bytes once read."""
+
+        def refuse(filename: str, reason: str) -> None:
+            name = Path(str(filename) or "upload").name[:80] or "upload"
+            session.notify("Upload refused", f"{name}: {reason}; nothing was changed.", color="red")
+
+        guard_uploads(client.gui, limit=MAX_UPLOAD_BYTES, refuse=refuse)
+        button = getattr(session, "upload", None)
+        if button is not None:
+            impl = button._impl
+            impl.update_cb = [_then_forget(cb, button) for cb in impl.update_cb]
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
@@ -140,13 +163,36 @@ def serve(
         print(f"Cilia Beat Lab: open {app.url} in a browser (Ctrl+C to stop)")
     if not block:
         return app
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (a service manager, `kill`) ends like Ctrl+C, so the upload folders go.
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         threading.Event().wait()
     except KeyboardInterrupt:
         pass
     finally:
         app.stop()
+        cleanup_uploads()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return app
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _then_forget(cb: Any, button: Any) -> Any:
+    """An upload callback that empties the button's value (and frees it) when done."""
+
+    def run(event: Any) -> Any:
+        try:
+            return cb(event)
+        finally:
+            forget_upload(button)
+
+    return run
 
 
 def _main(argv: list[str] | None = None) -> Any:

@@ -30,7 +30,7 @@ from cilia_core.pipeline import fit
 from . import export, plots, validate
 from .fitting import FitParams, LatestOnlyWorker, control_laws
 from .help import CONTROLS, figure_svg, long_help
-from .loader import load_upload
+from .loader import hide_paths, load_upload
 from .scene import ChainScene, ColourBy, colormap
 
 if TYPE_CHECKING:
@@ -313,7 +313,7 @@ class Session:
         try:
             params = self.settings_from_gui() if hasattr(self, "n_rods") else self.params
         except CiliaInputError as exc:  # refused, with a notification; the last fit stays
-            self.notify("Setting refused", str(exc), color="red")
+            self.notify("Could not refit: setting refused", str(exc), color="red")
             return 0
         with self._lock:
             trace = self._candidate or self.trace
@@ -388,6 +388,7 @@ class Session:
             self.status.content = self._status_text()
 
     def notify(self, title: str, body: str, *, color: str | None = None) -> None:
+        title, body = hide_paths(title), hide_paths(body)  # never show the server's paths
         self.notifications.append((title, body))
         self.client.add_notification(
             title,

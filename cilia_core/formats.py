@@ -775,7 +775,10 @@ def _flag_open_beat(trace: Trace, source: str, warn: list[str], meta: dict) -> N
     """
     if trace.n_frames < 3:
         return
-    est = estimate_period(trace.time, trace.phi)
+    try:
+        est = estimate_period(trace.time, trace.phi)
+    except CiliaInputError:  # no beat at all: the fit says so, with the file's name
+        return
     if est.method != "span":
         meta["beat_closed"] = True
         return
