@@ -88,10 +88,10 @@ DEFAULT_FPS = 1.0
 MAX_RAISED_WARNINGS = 10
 #: Caps checked before anything is allocated for them, so a hostile file costs at most
 #: about 10x its size in memory and a few seconds (issue 12). Real traces are far below.
-MAX_ROWS = 500_000
+MAX_ROWS = 200_000
 MAX_COLUMNS = 1_000
 MAX_POINTS_PER_FRAME = 10_000
-MAX_FRAMES = 100_000
+MAX_FRAMES = 50_000
 #: Longest message a load error carries (the whole message, file name included).
 MAX_MESSAGE = 300
 
@@ -234,6 +234,10 @@ def _parse_table(text: str, source: str) -> _Table:
 
     rows: list[tuple[int, str]] = []
     directives: dict[str, str] = {}
+    if text.count("\n") > MAX_ROWS or text.count("\r") > MAX_ROWS:  # before splitting anything
+        raise CiliaInputError(
+            f"{source}: more than {MAX_ROWS:,} lines; far more than a cilium trace holds"
+        )
     for k, line in enumerate(io.StringIO(text, newline=None), start=1):
         if k > MAX_ROWS:
             raise CiliaInputError(
@@ -322,20 +326,22 @@ def _parse_table(text: str, source: str) -> _Table:
     body_rows = rows[1:] if header else rows
     if not body_rows:
         raise CiliaInputError(f"{source}: the file has a header but no data rows")
+    lines = np.array([k for k, _ in body_rows])
     body = "\n".join(line for _, line in body_rows)
+    del rows, body_rows
+    common = dict(sep=r"\s+" if sep is None else sep, header=None, skipinitialspace=True, index_col=False)
     try:
-        df = pd.read_csv(
-            io.StringIO(body),
-            sep=r"\s+" if sep is None else sep,
-            header=None,
-            dtype=str,
-            keep_default_na=False,
-            na_filter=False,
-            skipinitialspace=True,
-            index_col=False,
-        )
-    except Exception as exc:  # pandas raises many types; name the file
-        raise CiliaInputError(f"{source}: cannot be read as a table ({exc})") from None
+        # All-numeric tables (nearly every trace) are parsed straight to floats: 8 bytes a
+        # cell instead of a Python string each (a 9 MB table took 182 MB as strings).
+        df = pd.read_csv(io.StringIO(body), dtype=np.float64, engine="c", na_filter=False, **common)
+        if not np.isfinite(df.to_numpy()).all():
+            raise ValueError("non-finite cells")  # re-read as text: the message quotes the cell
+    except Exception:  # some cell is not a number: keep the text, for the message
+        try:
+            df = pd.read_csv(io.StringIO(body), dtype=str, keep_default_na=False, na_filter=False, **common)
+        except Exception as exc:  # pandas raises many types; name the file
+            raise CiliaInputError(f"{source}: cannot be read as a table ({_shorten(str(exc), 120)})") from None
+    del body
     df = df.iloc[:, :width]
     names = (
         [f.strip().lower() for f in header_fields]
@@ -343,7 +349,6 @@ def _parse_table(text: str, source: str) -> _Table:
         else [str(i) for i in range(df.shape[1])]
     )
     df.columns = names[: df.shape[1]]
-    lines = np.array([k for k, _ in body_rows])
     return _Table(source, df, lines, header, directives)
 
 
@@ -352,8 +357,12 @@ def _numeric(table: _Table, col: str, label: str | None = None) -> np.ndarray:
     import pandas as pd
 
     label = label or col
-    raw = table.df[col].astype(str).str.strip()
-    values = pd.to_numeric(raw, errors="coerce").to_numpy(float)
+    column = table.df[col]
+    if column.dtype == np.float64:  # parsed as numbers already, all finite
+        return column.to_numpy(float)
+    else:
+        raw = column.astype(str).str.strip()
+        values = pd.to_numeric(raw, errors="coerce").to_numpy(float)
     bad = ~np.isfinite(values)
     if bad.any():
         i = int(np.argmax(bad))
@@ -775,8 +784,11 @@ def _flag_open_beat(trace: Trace, source: str, warn: list[str], meta: dict) -> N
     """
     if trace.n_frames < 3:
         return
+    # A few rods spread along the cilium are enough to find a repeat (and keep a table
+    # of a thousand angle columns from costing minutes).
+    cols = np.unique(np.linspace(0, trace.n_rods - 1, min(trace.n_rods, 12)).round().astype(int))
     try:
-        est = estimate_period(trace.time, trace.phi)
+        est = estimate_period(trace.time, trace.phi[:, cols])
     except CiliaInputError:  # no beat at all: the fit says so, with the file's name
         return
     if est.method != "span":

@@ -9,6 +9,7 @@ limit. The caller only ever sees a :class:`~cilia_core.errors.CiliaInputError`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing
 import os
@@ -16,6 +17,7 @@ import sys
 import threading
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -74,7 +76,7 @@ def _start_without_main(proc: Any) -> None:
     child's start-up data is prepared.
     """
     main = sys.modules.get("__main__")
-    with _ctx_lock:
+    with _ctx_lock, _single_threaded_blas():
         if main is None:
             proc.start()
             return
@@ -87,6 +89,27 @@ def _start_without_main(proc: Any) -> None:
             main.__dict__.update(saved)
             if "__spec__" not in saved:
                 main.__dict__.pop("__spec__", None)
+
+
+@contextlib.contextmanager
+def _single_threaded_blas() -> Iterator[None]:
+    """One BLAS thread in the workers (read when the fork server starts).
+
+    A load is small linear algebra; on a loaded 2-core machine a multi-threaded BLAS
+    made the period estimate of a 1500-frame table 17x slower (14.7 s against 0.8 s),
+    and one thread per load is also fairer to the other tabs' fits.
+    """
+    keys = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {k: os.environ.get(k) for k in keys}
+    os.environ.update({k: "1" for k in keys})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _rss_bytes() -> int:
