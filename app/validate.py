@@ -36,10 +36,8 @@ def _show(value: Any) -> str:
 
 def number(control: str, value: Any, lo: float, hi: float) -> float:
     """``value`` as a finite float in [lo, hi], or an error naming ``control``."""
-    if isinstance(value, bool):
-        value = float("nan")
-    try:
-        v = float(value)
+    try:  # numbers only: viser sends floats and ints, a string or a bool is crafted
+        v = math.nan if isinstance(value, bool | str | bytes) else float(value)
     except (TypeError, ValueError, OverflowError):
         v = math.nan
     if not (math.isfinite(v) and lo <= v <= hi):
