@@ -22,27 +22,20 @@ from pathlib import Path
 
 import msgspec
 import pytest
+import test_app
 import viser
 import websockets.exceptions
 import websockets.sync.client
-from test_app import FAST, WAIT, open_session, settle, write_angle_table  # noqa: E402
+from test_app import WAIT, open_session, settle, write_angle_table
 from viser import _messages
 
 from app import loader, validate
 from app.server import CiliaApp
-from app.session import MAX_UPLOAD_BYTES, load_trace_file
+from app.session import MAX_UPLOAD_BYTES
 from cilia_core.errors import CiliaInputError
 
+running_app = test_app.running_app  # the same module-scoped app fixture (one server here)
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data" / "ciliary_beat.csv"
-
-
-@pytest.fixture(scope="module")
-def app():
-    a = CiliaApp(load_trace_file(SAMPLE), host="127.0.0.1", port=0, params=FAST)
-    assert a.wait_ready(WAIT)
-    yield a
-    a.stop()
 
 
 def ws_connect(port: int, **kw):
@@ -86,45 +79,46 @@ def upgrade(port: int, host: str, origin: str | None) -> int:
 
 
 # ------------------------------------------------------------------ Origin and Host
-def test_foreign_origin_is_refused_with_403(app):
+def test_foreign_origin_is_refused_with_403(running_app):
     with pytest.raises(websockets.exceptions.InvalidStatus) as info:
-        ws_connect(app.port, origin="http://evil.example")
+        ws_connect(running_app.port, origin="http://evil.example")
     assert info.value.response.status_code == 403
-    for bad in ("null", f"http://evil.example:{app.port}", f"http://127.0.0.1:{app.port + 1}",
-                f"http://127.0.0.1.evil.example:{app.port}", "file://", f"http://user@127.0.0.1:{app.port}"):
-        assert upgrade(app.port, f"127.0.0.1:{app.port}", bad) == 403, bad
+    for bad in ("null", f"http://evil.example:{running_app.port}", f"http://127.0.0.1:{running_app.port + 1}",
+                f"http://127.0.0.1.evil.example:{running_app.port}", "file://", f"http://user@127.0.0.1:{running_app.port}"):
+        assert upgrade(running_app.port, f"127.0.0.1:{running_app.port}", bad) == 403, bad
 
 
-def test_foreign_host_is_refused_with_403(app):
+def test_foreign_host_is_refused_with_403(running_app):
     """DNS rebinding: a page on evil.example whose name now points at 127.0.0.1."""
-    assert upgrade(app.port, f"evil.example:{app.port}", f"http://evil.example:{app.port}") == 403
-    assert upgrade(app.port, f"evil.example:{app.port}", None) == 403
-    status, _ = raw_request(app.port, ["GET / HTTP/1.1", f"Host: evil.example:{app.port}"])
+    port = running_app.port
+    assert upgrade(port, f"evil.example:{port}", f"http://evil.example:{port}") == 403
+    assert upgrade(running_app.port, f"evil.example:{running_app.port}", None) == 403
+    status, _ = raw_request(running_app.port, ["GET / HTTP/1.1", f"Host: evil.example:{running_app.port}"])
     assert status == 403
 
 
-def test_own_origin_gets_a_session(app):
-    for origin in (f"http://127.0.0.1:{app.port}", f"http://localhost:{app.port}"):
-        ws = ws_connect(app.port, origin=origin)
+def test_own_origin_gets_a_session(running_app):
+    for origin in (f"http://127.0.0.1:{running_app.port}", f"http://localhost:{running_app.port}"):
+        ws = ws_connect(running_app.port, origin=origin)
         ws.close()
-    assert upgrade(app.port, f"localhost:{app.port}", f"http://localhost:{app.port}") == 101
+    assert upgrade(running_app.port, f"localhost:{running_app.port}", f"http://localhost:{running_app.port}") == 101
 
 
-def test_http_responses_carry_security_headers(app):
-    with urllib.request.urlopen(f"http://127.0.0.1:{app.port}/", timeout=10) as r:
+def test_http_responses_carry_security_headers(running_app):
+    with urllib.request.urlopen(f"http://127.0.0.1:{running_app.port}/", timeout=10) as r:
         h = r.headers
         assert r.status == 200
     assert h["X-Frame-Options"] == "DENY"
     assert h["X-Content-Type-Options"] == "nosniff"
     csp = h["Content-Security-Policy"]
     assert "frame-ancestors 'none'" in csp and "object-src 'none'" in csp
-    assert f"ws://127.0.0.1:{app.port}" in csp
+    assert f"ws://127.0.0.1:{running_app.port}" in csp
 
 
-def test_long_path_segments_are_404_not_500(app):
+def test_long_path_segments_are_404_not_500(running_app):
     for path in ("/" + "a" * 300, "/" + "%61" * 300, "/x/" + "b" * 5000, "/" + "é" * 200):
         with pytest.raises(urllib.error.HTTPError) as info:
-            urllib.request.urlopen(f"http://127.0.0.1:{app.port}{urllib.request.quote(path)}", timeout=10)
+            urllib.request.urlopen(f"http://127.0.0.1:{running_app.port}{urllib.request.quote(path)}", timeout=10)
         assert info.value.code == 404, path
 
 
@@ -153,8 +147,8 @@ class Tab:
 
 
 @pytest.fixture
-def tab(app):
-    t = Tab(app)
+def tab(running_app):
+    t = Tab(running_app)
     yield t
     t.close()
 
