@@ -74,7 +74,7 @@ def apply(data: bytes, edits: list[tuple[str, int, bytes]]) -> bytes:
     return b"\n".join(lines)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(sorted(SAMPLE_BYTES)), edits=_edits)
 def test_mutated_samples_load_or_fail_cleanly(tmp_path, name, edits):
     path = tmp_path / name
