@@ -53,14 +53,16 @@ def content_security_policy(host: str | None) -> str:
 
     Its index.html is one inline script that unpacks a WebAssembly zstd decoder and
     inserts the app as an inline module, so scripts need 'unsafe-inline' and
-    'wasm-unsafe-eval'; styles are injected at run time ('unsafe-inline'). What the
+    'wasm-unsafe-eval', and the bundle evaluates a string as code once ('unsafe-eval':
+    without it Chromium reports a page error); styles are injected at run time
+    ('unsafe-inline'). What the
     policy does hold: no framing, no plugins, no <base> or form tricks, and no
     connection to any server but this one.
     """
     ws = f" ws://{host} wss://{host}" if host else ""
     return (
         "default-src 'self'; "
-        "script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval' blob:; "
+        "script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval' blob:; "
         "style-src 'self' 'unsafe-inline'; "
         "img-src 'self' data: blob:; font-src 'self' data:; media-src 'self' data: blob:; "
         f"connect-src 'self'{ws} data: blob:; worker-src 'self' blob:; "
