@@ -106,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--effects", default="", help="effects already included, comma-separated (default: none)")
     d.add_argument("--min-delta-ic", type=_number, default=10.0,
                    help="information-criterion drop an effect needs to be significant (default: %(default)g)")
+    d.add_argument("--min-gain", type=_number, default=0.15,
+                   help="least share of the held-out error an effect must remove to be significant "
+                   "(default: %(default)g)")
     d.add_argument("--jobs", type=int, default=None,
                    help="worker processes for the candidates (default: every core)")
     d.add_argument("--functional", choices=["weak", "strong"], default="weak",
@@ -229,7 +232,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
     try:
         dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
                       law_size=args.law_size, effects=_effects(args.effects),
-                      min_delta_ic=args.min_delta_ic, n_jobs=args.jobs,
+                      min_delta_ic=args.min_delta_ic, min_gain=args.min_gain, n_jobs=args.jobs,
                       functional=args.functional, progress=progress)
     finally:
         if bar is not None:

@@ -3,28 +3,30 @@
 Free equilibria absorb almost any missing force (docs/model.md, "Missing physics"), and a
 force residual depends on the control law assumed. So every candidate is scored in
 **trajectory space** (:mod:`cilia_core.trajectory`): the forward motion of the model,
-identified on the other beats, against the held-out beat's measured angles.
+identified on the other beats, against the held-out beat's measured angles, each
+quarter cycle simulated from the training spline's state at its start (multiple
+shooting: the slow drift of the whole chain over a cycle is not a dynamical error that a
+dissipative effect could "explain").
 
 1. **The control law is part of the model.** A ladder of laws (smooth with M harmonics,
-   free with L intervals on three grid phases) is scored by the same held-out error, and
-   the one with the lowest information criterion IC = n·log(RSS/n) + p·log(n) on the
-   held-out angle residuals is the base. Laws richer than the base stay in the ranking
-   as candidate explanations.
+   free with L intervals on three grid phases) is scored by the held-out error, and the
+   one with the lowest information criterion IC = n·log(RSS/n) + p·log(n) is the base.
+   Laws richer than the base stay in the ranking as candidate explanations.
 2. **Each effect** gets the coefficients θ that minimise the held-out trajectory error,
-   with the control re-identified exactly at every θ.
-3. **Significant** means ΔIC ≤ −``min_delta_ic`` against the base (10 by default: "very
-   strong" evidence on the usual scale), with the IC counting n_eff = n(1 − ρ)/(1 + ρ)
-   residuals (ρ their lag-1 correlation in phase: model error, unlike noise, is smooth,
-   and neighbouring frames then say the same thing twice); a lower error in every
-   held-out fold; and a gain of at least ``min_gain`` (10%) in held-out RMS error, since
-   the inverse method's own bias leaves a few per cent that any flexible force absorbs. Each effect is scored with
-   the base law and with the simpler laws of its family (the base may have grown to
-   absorb the very effect), and its best pair (law, effect) stands for it.
-4. **Multiple shooting.** Each quarter cycle is simulated from the training spline's
-   state at its start, so a slow drift of the whole chain over a cycle does not count
-   as a dynamical error that any dissipative effect could "explain".
-   Candidates whose IC lies within ``min_delta_ic`` of a significant one are listed in
-   each other's ``confounded_with``: the data do not separate them.
+   with the control re-identified exactly at every θ. It is paired with the base law,
+   the simpler laws of its family (the base may have grown to absorb the very effect)
+   and the other family's best law where it comes close; the pair with the lowest IC
+   stands for it.
+3. **Significant** means ΔIC ≤ −``min_delta_ic`` against the base (10: "very strong"
+   evidence on the usual scale), and, against the effect's own law without it, a lower
+   error in every held-out fold and a gain of at least ``min_gain`` (15%) in held-out RMS
+   error. The floor is there because the inverse method's own bias (smoothing across
+   switches, the identification) leaves errors of a few per cent that any flexible force
+   absorbs; such a residual is smooth in phase, not noise, and the IC alone would count a
+   small gain many times over.
+4. **Confounding.** Significant candidates are ranked by the error they leave; what
+   explains the held-out motion within 5% as well (another significant effect, or a
+   richer law) is listed in ``confounded_with``, and ``best`` is then None.
 """
 
 from __future__ import annotations
@@ -67,9 +69,9 @@ ERROR_METRIC = (
     "held-out trajectory error: RMS of forward-simulated (from the training spline's state "
     "at each quarter cycle) minus measured angles over the held-out frames, relative to the "
     "RMS of the measured angles about their mean (1 = explains none of the motion); {cv}; "
-    "laws chosen by IC = n·log(RSS/n) + p·log(n); effects by ΔIC = n_eff·Δlog(RSS) + "
-    "Δp·log(n_eff), n_eff the residuals counted as independent (lag-1 correlation), and a "
-    "gain of at least min_gain"
+    "laws and (law, effect) pairs chosen by IC = n·log(RSS/n) + p·log(n); an effect is "
+    "significant at ΔIC ≤ −min_delta_ic against the chosen law, with a gain ≥ min_gain and a "
+    "lower error in every fold against its own law without it"
 )
 GRID_OFFSETS = (0.0, 1 / 3, 2 / 3)  # a free law's switch grid need not start at frame 0
 DEFAULT_LADDER: tuple[LawSpec, ...] = (
@@ -77,6 +79,7 @@ DEFAULT_LADDER: tuple[LawSpec, ...] = (
     *(LawSpec("free", size, off) for size in (5, 10, 20) for off in GRID_OFFSETS),
 )
 ControlChoice = Literal["auto", "free", "smooth"]
+CONFOUND_RATIO = 1.05  # candidates whose held-out errors lie within 5% are not told apart
 EFFECT_LAW_WINDOW = 10.0  # effects are also tried on simpler laws whose error is within this factor
 
 
@@ -96,6 +99,7 @@ class EffectScore:
     delta_ic: float = 0.0  # IC(candidate) − IC(base); negative favours the candidate
     n_params: int = 0  # parameters the candidate adds to the base
     gain: float = 0.0  # 1 − after/before
+    gain_same_law: float = 0.0  # 1 − after / (the same law without this effect)
     law: str = ""  # the control law this candidate was scored under
     folds_improved: int = 0
     n_folds: int = 0
@@ -110,6 +114,7 @@ class EffectScore:
             "uncertainty": {k: _f(v) for k, v in self.uncertainty.items()},
             "significant": bool(self.significant), "confounded_with": list(self.confounded_with),
             "delta_ic": _f(self.delta_ic), "n_params": int(self.n_params), "law": self.law,
+            "gain_same_law": _f(self.gain_same_law),
             "folds_improved": int(self.folds_improved), "n_folds": int(self.n_folds),
             "p_value": self.p_value, "explanation": self.explanation,
         }
@@ -223,10 +228,12 @@ class Diagnosis:
 
     @property
     def best(self) -> EffectScore | None:
-        """The top-ranked effect if it is significant and not confounded with another."""
+        """The top-ranked effect if it is significant and no other effect explains as much."""
+        kinds = {s.effect: s.kind for s in self.ranking}
         for s in self.ranking:
             if s.kind == "effect":
-                return s if s.significant and not s.confounded_with else None
+                rivals = [c for c in s.confounded_with if kinds.get(c) == "effect"]
+                return s if s.significant and not rivals else None
         return None
 
     def add(self, effect: str | Effect) -> Diagnosis:
@@ -283,7 +290,7 @@ class Diagnosis:
                  f"model: {self.model_label}   held-out error {self.base_error:.4g} "
                  f"({self.base_error_deg:.3g}°)",
                  f"{'candidate':26s} {'before':>8s} {'after':>8s} {'gain':>7s} {'ΔIC':>8s}  sig  "
-                 "coefficients"]
+                 f"{'with law':16s} coefficients"]
         for s in self.ranking:
             co = ", ".join(f"{k}={v:.4g}±{s.uncertainty.get(k, np.nan):.2g}"
                            for k, v in s.coefficients.items())
@@ -291,7 +298,7 @@ class Diagnosis:
             sig = "yes" if s.significant else " no"
             extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""
             lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
-                         f"{s.delta_ic:8.1f}  {sig}  {co}{extra}")
+                         f"{s.delta_ic:8.1f}  {sig}  {s.law:16s} {co}{extra}")
         if self.problems:
             lines.append("problems:")
             lines += [f"  - {p.kind}: {p.message}" for p in self.problems]
@@ -399,12 +406,12 @@ def diagnose(
     period: float | None = None,
     functional: Literal["weak", "strong"] = "weak",
     min_delta_ic: float = 10.0,
-    min_gain: float = 0.10,
+    min_gain: float = 0.15,
     n_bins: int = 20,
     simulate_angles: bool = True,
     history: ErrorHistory | None = None,
     n_jobs: int | None = None,
-    max_nfev: int = 6,
+    max_nfev: int = 12,
     progress: Callable[[float, str], None] | None = None,
     cancel: threading.Event | None = None,
 ) -> Diagnosis:
@@ -493,10 +500,7 @@ def diagnose(
                 + 1e12 * law_res[k][1])
     n_eff, rho = effective_count(folds, law_res[k_fit][0])
 
-    def ic(rss: float, p: int) -> float:  # evidence for a candidate (correlated residuals)
-        return information_criterion(rss, n_obs, p, n_eff)
-
-    def ic_law(rss: float, p: int) -> float:  # choice of the control (every angle counts)
+    def ic(rss: float, p: int) -> float:
         return information_criterion(rss, n_obs, p)
 
     scores = []
@@ -504,7 +508,7 @@ def diagnose(
         r, failed = law_res[k]
         rss = float(np.sum(r**2))
         scores.append(LawScore(sp.label, sp.law, sp.size, sp.n_params(n_rods), rel(rss),
-                               ic_law(rss, sp.n_params(n_rods)), failed))
+                               ic(rss, sp.n_params(n_rods)), failed))
     ok_laws = [k for k, sc in enumerate(scores) if sc.failed_runs == 0] or list(range(len(scores)))
     kbest = min(ok_laws, key=lambda k: scores[k].ic)
     spec = law_specs[kbest]
@@ -568,7 +572,7 @@ def diagnose(
     for k, e in enumerate(cand):
         def ic_of(r: int, e=e, k=k) -> float:
             ef = eff_res[k, r]
-            return ic_law(float(np.sum(ef.residual**2)),
+            return ic(float(np.sum(ef.residual**2)),
                           rungs[r].n_params(n_rods) + len(inc_theta) + e.n_coef
                           ) + 1e12 * ef.failed_runs
         r_best = min(range(len(rungs)), key=ic_of)
@@ -582,18 +586,27 @@ def diagnose(
         rss = float(np.sum(ef.residual**2))
         ic_e = ic(rss, sp_e.n_params(n_rods) + len(inc_theta) + e.n_coef)
         ics[e.name] = ic_e
-        improved = int(np.sum(ef.fold_rss < base_fold_rss * (1 - 1e-9)))
         gain = float(1.0 - np.sqrt(rss / base_rss)) if base_rss > 0 else 0.0
+        # what the effect does to its own law: it must help that law in every held-out
+        # beat and by at least min_gain; parsimony against the base is the ΔIC
+        if sp_e == spec:
+            own_rss, own_folds = base_rss, base_fold_rss
+        else:
+            r_own = law_res[law_specs.index(sp_e)][0]
+            own_rss = float(np.sum(r_own**2))
+            own_folds = np.array([float(np.sum(x**2)) for x in split_folds(folds, r_own)])
+        gain_own = float(1.0 - np.sqrt(rss / own_rss)) if own_rss > 0 else 0.0
+        improved = int(np.sum(ef.fold_rss < own_folds * (1 - 1e-9)))
         sig = bool(ic_e - base_ic <= -min_delta_ic and improved == len(folds)
-                   and ef.failed_runs == 0 and gain >= min_gain)
+                   and ef.failed_runs == 0 and gain_own >= min_gain)
         ranking.append(EffectScore(
             effect=e.name, kind="effect", error_before=rel(base_rss), error_after=rel(rss),
             coefficients={c: float(v) for c, v in zip(e.coefficients, ef.theta, strict=True)},
             uncertainty={c: float(v) for c, v in zip(e.coefficients, ef.stderr, strict=True)},
             significant=sig, delta_ic=float(ic_e - base_ic),
             n_params=sp_e.n_params(n_rods) + len(inc_theta) + e.n_coef - p_base,
-            gain=gain, law=sp_e.label, folds_improved=improved, n_folds=len(folds),
-            explanation=e.explanation))
+            gain=gain, gain_same_law=gain_own, law=sp_e.label, folds_improved=improved,
+            n_folds=len(folds), explanation=e.explanation))
     # richer control laws (only while no effect is included: their θ would need refitting)
     if not included:
         for k, sc in enumerate(scores):
@@ -612,16 +625,18 @@ def diagnose(
                 gain=float(1.0 - np.sqrt(rss / base_rss)) if base_rss > 0 else 0.0,
                 law=sp.label, folds_improved=improved, n_folds=len(folds),
                 explanation=f"More control instead of a new effect: the {sp.label} law."))
-    # confounding: candidates within min_delta_ic of a significant one that also beat the base
+    # confounding: what explains the held-out motion about as well as a significant
+    # candidate (another significant effect, or more control) is listed beside it
     out = []
     for sc in ranking:
         conf = ()
         if sc.significant:
             conf = tuple(o.effect for o in ranking if o.effect != sc.effect
-                         and o.delta_ic <= -min_delta_ic
-                         and abs(ics[o.effect] - ics[sc.effect]) < min_delta_ic)
+                         and (o.significant or o.kind == "control")
+                         and o.error_after <= sc.error_after * CONFOUND_RATIO)
         out.append(_replace(sc, confounded_with=conf))
-    ranking = sorted(out, key=lambda x: (x.delta_ic, x.effect))
+    # best first: significant effects by the error they leave, then the rest
+    ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.error_after))
 
     # where it fails: the whole recording, the chosen law, by rod × phase bin
     t0 = time.perf_counter()

@@ -1,4 +1,4 @@
-"""The effect library: candidate physics missing from the paper's linear force law (MODEL.md §6).
+"""The effect library: candidate physics missing from the paper's linear force law (docs/model.md §5).
 
 Like a feature library in sparse identification, each effect turns a known motion into
 *features*: its contribution to the relative forces Q^rel, linear in its coefficients θ,
@@ -202,7 +202,7 @@ class _RFT:
     Point σ of rod k: r = Σ_{j<k} e_j + σ e_k, e = (sin φ, cos φ), n = (cos φ, −sin φ).
     Its velocity is u = Σ_j β_kj φ̇_j n_j, the force density f = −g(y)[ξ_t (u·e_k)e_k +
     ξ_n (u·n_k)n_k], and Q_i = Σ_k ∫ β_ki n_i·f dσ, by Gauss–Legendre quadrature (exact
-    for g ≡ 1 with two nodes). This is Q = −G(φ)φ̇ of MODEL.md §6.
+    for g ≡ 1 with two nodes). This is Q = −G(φ)φ̇ of docs/model.md §5.
     """
 
     def __init__(self, n_nodes: int, g: Callable | None = None, dg: Callable | None = None):

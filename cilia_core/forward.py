@@ -271,6 +271,7 @@ def simulate(
     aux0: np.ndarray | None = None,
     use_kernel: bool = True,
     kappa: np.ndarray | None = None,
+    max_rhs: int | None = None,
 ) -> ForwardResult:
     """Integrate eq. 2 from (φ0, φ̇0) over t_span (phases; periodic control), by interval.
 
@@ -287,7 +288,9 @@ def simulate(
     or zeros give the pure BDF (the paper's), ``_kernels.NDF_KAPPA`` scipy's NDF. An
     interval where BDF3 would need more than ``_kernels.BDF_BUDGET_STEPS`` steps (a stiff,
     lightly damped oscillation, which BDF3, not A-stable, resolves at h ~ 1/ω) is redone
-    by the L-stable Rodas3, and ``message`` says how many were.
+    by the L-stable Rodas3, and ``message`` says how many were. ``max_rhs`` caps the
+    right-hand-side evaluations of the Python paths (a run over it fails with a message):
+    a search over coefficients may try some that make the chain extremely stiff.
     """
     n = control.c.shape[1]
     phi0 = np.asarray(phi0, dtype=float)
@@ -301,6 +304,8 @@ def simulate(
         t_eval = np.linspace(t0, t1, 201)
     t_eval = np.asarray(t_eval, dtype=float)
     dyn = ChainDynamics(n, damping, extras)
+    if max_rhs is not None:
+        dyn.rhs = _budgeted(dyn.rhs, int(max_rhs))
     dyn.control_fn = getattr(control, "at", None)
     ex = compiled_extras(dyn.extras) if not dyn.n_aux else None
     harm = np.zeros((0, n))
@@ -392,7 +397,7 @@ def simulate(
                     y_end, vals, st = rodas3(
                         dyn.rhs, dyn.jac, y, a, b, t_eval=t_eval[inner], rtol=rtol, atol=atol
                     )
-                except RuntimeError as exc:
+                except (RuntimeError, _OverBudget) as exc:
                     ok, msg = False, f"interval {idx + 1}: {exc}"
                     break
             out[inner] = vals
@@ -402,11 +407,15 @@ def simulate(
             steps += st["n_steps"]
             y = y_end
             continue
-        sol = solve_ivp(
-            dyn.rhs, (a, b), y, method="Radau" if method == "BDF3" else method, jac=dyn.jac,
-            rtol=rtol, atol=atol,
-            dense_output=bool(sel.any()),
-        )
+        try:
+            sol = solve_ivp(
+                dyn.rhs, (a, b), y, method="Radau" if method == "BDF3" else method, jac=dyn.jac,
+                rtol=rtol, atol=atol,
+                dense_output=bool(sel.any()),
+            )
+        except _OverBudget as exc:
+            ok, msg = False, f"interval {idx + 1}: {exc}"
+            break
         nfev += sol.nfev
         njev += sol.njev
         nlu += sol.nlu
@@ -434,6 +443,22 @@ def simulate(
         aux=out[:, 2 * n :],
         method=method,
     )
+
+
+class _OverBudget(Exception):
+    """The right-hand-side budget of one simulation is spent."""
+
+
+def _budgeted(rhs, budget: int):
+    count = [0]
+
+    def wrapped(t, y):
+        count[0] += 1
+        if count[0] > budget:
+            raise _OverBudget(f"over the budget of {budget} right-hand-side evaluations")
+        return rhs(t, y)
+
+    return wrapped
 
 
 def simulate_periodic(

@@ -13,7 +13,7 @@ with target y = Q^rel + bψ̇ from the inverse dynamics. Writing d = cψ⁰, it 
   J(θ) = min_{c,d} ‖·‖² is convex in θ with gradient −2Fᵀr (envelope theorem), so a bounded
   quasi-Newton search over the few θ reaches the joint optimum.
 - ``smooth``: constant c_i and d_i(t) = c_iψ⁰_i(t) with M harmonics. Few parameters, so a
-  missing effect cannot hide in the control (MODEL.md §6). Bounded linear least squares
+  missing effect cannot hide in the control (docs/model.md §4). Bounded linear least squares
   over (c_i ∈ [0, C], harmonic coefficients, θ within its bounds).
 """
 
@@ -280,8 +280,11 @@ def identify_free_effects(
     solve = _free_parts(psi, target, n_intervals, stiffness_max, bounds)
     if p and weak is not None:
         phi_w, dphi_w, b_w = weak
-        scale = np.sqrt(np.sum(feats**2, axis=(0, 1)))
-        scale = np.where(scale > 0, scale, 1.0)
+        # u = θ·scale with u = 1 a force of 10% of the target's RMS: differences of the
+        # profiled cost are then well above its rounding
+        rms_f = np.sqrt(np.mean(feats**2, axis=(0, 1)))
+        rms_y = float(np.sqrt(np.mean(target**2))) or 1.0
+        scale = np.where(rms_f > 0, rms_f / (0.1 * rms_y), 1.0)
         tlo, thi = _theta_bounds(theta_bounds, p)
 
         def weak_cost(u):
@@ -294,7 +297,7 @@ def identify_free_effects(
         u0 = np.clip(np.zeros(p), tlo * scale, thi * scale)
         res = minimize(lambda u: weak_cost(u) / j0, u0, method="L-BFGS-B",
                        bounds=list(zip(tlo * scale, thi * scale, strict=True)),
-                       options={"ftol": 1e-12, "gtol": 1e-9, "maxiter": 200, "eps": 1e-6})
+                       options={"ftol": 1e-12, "gtol": 1e-9, "maxiter": 200, "eps": 1e-4})
         if not res.success and "ABNORMAL" not in str(res.message):
             raise CiliaSolverError(f"free law + effects (weak form): L-BFGS-B failed: {res.message}")
         theta = res.x / scale

@@ -40,6 +40,7 @@ SAMPLES_PER_CYCLE = 800  # phase grid of the identification: divisible by every 
 RTOL, ATOL = 1e-4, 1e-6  # forward tolerances (as fit's verification)
 FAILED_RESIDUAL = 1.0  # rad: a forward run that fails scores as if every angle were 1 rad off
 SEGMENTS = 4  # multiple shooting: each quarter cycle starts from the training spline's state
+MAX_RHS = 20_000  # per segment on the Python paths: a θ that stiffens the chain that much fails
 SCAN_SIZES = (0.1, 0.5, 2.0, 8.0)  # θ scan, in units of coefficient_scale (10% of the force)
 
 
@@ -236,7 +237,7 @@ def fold_residual(
         try:
             fw = simulate(ctl, damping=fold.damping, phi0=phi0, dphi0=dphi0, t_span=(a, b),
                           t_eval=uniq, extras=extras, method="BDF3", rtol=RTOL, atol=ATOL,
-                          aux0=aux0)
+                          aux0=aux0, max_rhs=MAX_RHS)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError, RuntimeError):
             return np.full(fold.test_phi.shape, FAILED_RESIDUAL), False
         if not fw.success or not np.all(np.isfinite(fw.phi)):
@@ -321,7 +322,7 @@ def fit_effect(
     start: np.ndarray | None = None,
     stiffness_max: float = np.inf,
     functional: Literal["weak", "strong"] = "weak",
-    max_nfev: int = 6,
+    max_nfev: int = 12,
     cancel: Callable[[], None] | None = None,
 ) -> EffectFit:
     """Bounded trust-region least squares over θ of the held-out trajectory residual.
@@ -356,14 +357,16 @@ def fit_effect(
     d = np.where(np.isfinite(d), d, 0.0)
     d = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-9 else np.ones(effect.n_coef) / np.sqrt(
         effect.n_coef)
+    points = [sign * mag * d for sign in ((1.0, -1.0) if np.any(u_lo < 0) else (1.0,))
+              for mag in SCAN_SIZES]
+    if start is not None and np.all(np.isfinite(start)) and np.any(start != 0):
+        points.append(np.asarray(start, dtype=float) / scale)
     best_u, best_cost = None, np.inf
-    signs = (1.0, -1.0) if np.any(u_lo < 0) else (1.0,)
-    for sign in signs:
-        for mag in SCAN_SIZES:
-            u = np.clip(sign * mag * d, inner_lo, inner_hi)
-            cost = float(np.sum(fun(u) ** 2))
-            if cost < best_cost:
-                best_u, best_cost = u, cost
+    for p in points:
+        u = np.clip(p, inner_lo, inner_hi)
+        cost = float(np.sum(fun(u) ** 2))
+        if cost < best_cost:
+            best_u, best_cost = u, cost
     res = least_squares(fun, best_u, bounds=(u_lo, u_hi), method="trf", x_scale=1.0,
                         diff_step=0.05, max_nfev=max_nfev, ftol=1e-3, xtol=1e-3, gtol=1e-8)
     if res.status < 0:

@@ -164,3 +164,28 @@ def test_rod_that_never_bends_does_not_break_the_fit():
     assert np.all(np.isfinite(res.c)) and np.all(np.isfinite(res.psi0))
     assert res.solver_stats["success"] is False or np.all(np.isfinite(res.K))
     json.dumps(res.to_json())
+
+
+def test_fit_honours_the_functional_with_effects_and_the_smooth_law():
+    """Issue 10: the weak form is used (and recorded) for every law, effects included."""
+    from pathlib import Path
+
+    tr = load_trace(Path(__file__).resolve().parent.parent / "sample_data" / "hidden_1.csv")
+    out = {}
+    for functional in ("weak", "strong"):
+        res = fit(tr, control="smooth", effects=("fluid_drag",), functional=functional,
+                  verify=False)
+        assert res.params["functional"] == functional
+        out[functional] = res.effects["fluid_drag"]
+    # both find the hidden drag (ξ_t 10, ξ_n 20), by different criteria
+    assert out["weak"]["xi_n"] == pytest.approx(20.0, rel=0.15)
+    assert out["strong"]["xi_n"] == pytest.approx(20.0, rel=0.15)
+    assert out["weak"]["xi_n"] != out["strong"]["xi_n"]
+    # the free law with an effect: the identified control follows the functional asked for
+    free = {f: fit(tr, n_intervals=10, effects=("quadratic_damping",), functional=f,
+                   verify=False) for f in ("weak", "strong")}
+    assert {f: r.params["functional"] for f, r in free.items()} == {"weak": "weak",
+                                                                   "strong": "strong"}
+    plain = fit(tr, n_intervals=10, functional="weak", verify=False)
+    assert np.allclose(free["weak"].c, plain.c)  # b2 = 0 here: exactly the weak base fit
+    assert not np.allclose(free["weak"].c, free["strong"].c)
