@@ -46,6 +46,9 @@ TRUTHS = {
 }
 QD = {"smooth": {"b2": 250.0}, "paper": {"b2": 2000.0}}
 QUALITIES = ((100, 0.1), (13, 1.0))
+# the coefficient each effect is mainly judged by (ξ_t of drag: the chain hardly slides
+# along itself, so the tangential coefficient is weakly determined)
+MAIN = {"fluid_drag": "xi_n", "quadratic_damping": "b2", "cubic_stiffness": "k3"}
 PHASE_OFFSET = {"smooth": 0.21, "paper": 0.37}
 
 
@@ -73,10 +76,11 @@ def clean_beats(family: str, truth: str, n_rods: int):
             for fpb, _ in QUALITIES}
 
 
-def run(n_rods: int, draws: int, jobs: int, families, truths) -> list[dict]:
+def run(n_rods: int, draws: int, jobs: int, families, truths, path: Path) -> list[dict]:
+    """Every cell in turn; each row is appended to ``path`` as soon as it is measured."""
     rows = []
-    for family in families:
-        for truth in truths:
+    for truth in truths:
+        for family in families:
             t0 = time.perf_counter()
             beats = clean_beats(family, truth, n_rods)
             print(f"# {family}/{truth}: beats made in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -100,14 +104,22 @@ def run(n_rods: int, draws: int, jobs: int, families, truths) -> list[dict]:
                     false = [e for e in sig if e != target]
                     wrong = bool(top.significant and not top.confounded_with
                                  and top.effect != target)
-                    err = np.nan
+                    err = err_main = np.nan
                     if coef:
                         own = next(s for s in effs if s.effect == target)
-                        err = float(np.max([abs(own.coefficients[k] / v - 1) for k, v in coef.items()]))
+                        errs = {k: abs(own.coefficients[k] / v - 1) for k, v in coef.items()}
+                        err = float(max(errs.values()))
+                        err_main = float(errs[MAIN[truth]])
                     rows.append(dict(family=family, truth=truth, fpb=fpb, noise_deg=noise,
                                      draw=draw, law=d.control["label"], top=top.effect,
                                      found=found, false=";".join(false), wrong_pick=wrong,
-                                     coef_err=err, seconds=secs, base_error=d.base_error))
+                                     coef_err=err, coef_err_main=err_main, seconds=secs,
+                                     base_error=d.base_error))
+                    with path.open("a", newline="") as fh:
+                        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                        if fh.tell() == 0:
+                            w.writeheader()
+                        w.writerow(rows[-1])
                     print(f"{family:6s} {truth:18s} {fpb:3d} {noise:3.1f}° #{draw} law {d.control['label']:16s} "
                           f"top {top.effect:18s} sig {','.join(sig) or '-':30s} found {found!s:5s} "
                           f"coef err {err:6.2f}  {secs:5.1f} s", flush=True)
@@ -116,7 +128,8 @@ def run(n_rods: int, draws: int, jobs: int, families, truths) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     out = ["| family | truth | frames/beat, noise | found | false discoveries | wrong picks "
-           "| coef. error (median) | seconds (median) |", "|---|---|---|---|---|---|---|---|"]
+           "| main coef. error (median) | all coef. (median max) | seconds (median) |",
+           "|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["family"], r["truth"], r["fpb"], r["noise_deg"]) for r in rows},
                   key=lambda k: (k[0], list(TRUTHS).index(k[1]), -k[2]))
     for fam, tru, fpb, noise in keys:
@@ -126,9 +139,11 @@ def table(rows: list[dict]) -> str:
         false = sum(bool(r["false"]) for r in rs)
         wrong = sum(r["wrong_pick"] for r in rs)
         errs = [r["coef_err"] for r in rs if np.isfinite(r["coef_err"])]
+        mains = [r["coef_err_main"] for r in rs if np.isfinite(r["coef_err_main"])]
         err = f"{100 * np.median(errs):.0f}%" if errs else "–"
-        out.append(f"| {fam} | {tru} | {fpb}, {noise:g}° | {found} | {false}/{n} | {wrong}/{n} | {err} | "
-                   f"{np.median([r['seconds'] for r in rs]):.1f} |")
+        main = f"{100 * np.median(mains):.0f}%" if mains else "–"
+        out.append(f"| {fam} | {tru} | {fpb}, {noise:g}° | {found} | {false}/{n} | {wrong}/{n} | {main} "
+                   f"| {err} | {np.median([r['seconds'] for r in rs]):.1f} |")
     return "\n".join(out)
 
 
@@ -139,14 +154,22 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--families", default="smooth,paper")
     ap.add_argument("--truths", default=",".join(TRUTHS))
+    ap.add_argument("--table", type=Path, default=None,
+                    help="only print the table of a CSV written before (e.g. a partial run)")
     args = ap.parse_args()
-    rows = run(args.rods, args.draws, args.jobs, args.families.split(","), args.truths.split(","))
+    if args.table:
+        with args.table.open() as fh:
+            rows = [dict(r, fpb=int(r["fpb"]), noise_deg=float(r["noise_deg"]),
+                         found=r["found"] == "True", wrong_pick=r["wrong_pick"] == "True",
+                         coef_err=float(r["coef_err"]), coef_err_main=float(r["coef_err_main"]),
+                         seconds=float(r["seconds"])) for r in csv.DictReader(fh)]
+        print(table(rows))
+        return
     OUT.mkdir(exist_ok=True)
     path = OUT / "diagnose_matrix.csv"
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    path.unlink(missing_ok=True)
+    rows = run(args.rods, args.draws, args.jobs, args.families.split(","), args.truths.split(","),
+               path)
     print(table(rows))
     print(f"wrote {path}")
 

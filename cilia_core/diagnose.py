@@ -217,6 +217,7 @@ class Diagnosis:
     timings: dict[str, float] = field(default_factory=dict)
     _trace: Trace | None = field(default=None, repr=False)
     _options: dict[str, Any] = field(default_factory=dict, repr=False)
+    _pair_laws: dict[str, LawSpec] = field(default_factory=dict, repr=False)
 
     @property
     def ok(self) -> bool:
@@ -239,15 +240,16 @@ class Diagnosis:
     def add(self, effect: str | Effect) -> Diagnosis:
         """Add an effect to the model, refit, re-rank the rest; the history grows by one.
 
-        The control law chosen for this model is kept, so the errors stay comparable.
+        The new model keeps the law the effect was scored with in this ranking.
         """
         if self._trace is None:
             raise ValueError("this diagnosis has no trace attached")
         opts = dict(self._options)
         opts["effects"] = tuple(self._options.get("effects", ())) + (effect,)
-        opts["control"] = self.control["law"]
-        opts["law_size"] = self.control["size"]
-        opts["law_offset"] = self.control.get("offset", 0.0)
+        name = effect if isinstance(effect, str) else effect.name
+        spec = self._pair_laws.get(name)
+        if spec is not None:  # the law this effect was scored with
+            opts["control"], opts["law_size"], opts["law_offset"] = spec.law, spec.size, spec.offset
         return diagnose(self._trace, history=self.history, **opts)
 
     def flags_by_kind(self) -> dict[str, int]:
@@ -469,7 +471,7 @@ def diagnose(
     ladder = _ladder(control, law_size)
     if law_offset is not None and law_size is not None:
         ladder = [LawSpec(control, int(law_size), float(law_offset))]
-    n_units = (len(ladder) if not included else 1) + len(included) + len(cand)
+    n_units = len(ladder) + len(included) + len(cand)
     done = [0]
 
     def step(text: str) -> None:
@@ -488,11 +490,21 @@ def diagnose(
         step(f"control law {ladder[key].label}")
 
     inc_theta = np.zeros(sum(e.n_coef for e in included))
-    if included and law_size is not None and control != "auto":
-        law_specs = ladder
-    else:
-        law_specs = ladder
-    _map_tasks([("law", k, dict(spec=sp, effects=(), theta=None, **common))
+    law_specs = ladder
+
+    def start_theta(sp: LawSpec) -> np.ndarray:
+        """The included effects' force-space θ under law sp, one after another."""
+        th = np.zeros(0)
+        for j, e in enumerate(included):
+            th = np.concatenate([th, force_space_start(folds[0], sp, e, fixed=included[:j],
+                                                        fixed_theta=th,
+                                                        stiffness_max=stiffness_max)])
+        return th
+
+    # with effects already in the model, each law is scored with them (at their
+    # force-space θ for that law): the law that absorbed them before need not be the best
+    starts_in = [start_theta(sp) for sp in law_specs] if included else [None] * len(law_specs)
+    _map_tasks([("law", k, dict(spec=sp, effects=included, theta=starts_in[k], **common))
                 for k, sp in enumerate(law_specs)], folds, n_jobs=jobs, on_done=law_done,
                cancel=cancel)
     # independent residuals: from the best-fitting law's held-out residual
@@ -508,7 +520,7 @@ def diagnose(
         r, failed = law_res[k]
         rss = float(np.sum(r**2))
         scores.append(LawScore(sp.label, sp.law, sp.size, sp.n_params(n_rods), rel(rss),
-                               ic(rss, sp.n_params(n_rods)), failed))
+                               ic(rss, sp.n_params(n_rods) + len(inc_theta)), failed))
     ok_laws = [k for k, sc in enumerate(scores) if sc.failed_runs == 0] or list(range(len(scores)))
     kbest = min(ok_laws, key=lambda k: scores[k].ic)
     spec = law_specs[kbest]
@@ -525,7 +537,7 @@ def diagnose(
         if cancel is not None and cancel.is_set():
             raise CiliaCancelled("diagnosis cancelled")
         ef = fit_effect(folds, spec, e, fixed=included[:j], fixed_theta=inc_theta[:k0],
-                        max_nfev=max_nfev, **common)
+                        start=starts_in[kbest][k0 : k0 + e.n_coef], max_nfev=max_nfev, **common)
         inc_theta[k0 : k0 + e.n_coef] = ef.theta
         k0 += e.n_coef
         coefs_in[e.name] = {c: float(v) for c, v in zip(e.coefficients, ef.theta, strict=True)}
@@ -680,6 +692,7 @@ def diagnose(
                 "n_observations": n_obs, "n_effective": float(n_eff), "residual_lag1": rho,
                 "n_jobs": jobs, "source": trace.source},
         problems=problems, timings=timings, _trace=trace, _options=options,
+        _pair_laws={e.name: chosen[k][0] for k, e in enumerate(cand)},
     )
     hist.add(diag)
     say(1.0, "done")
