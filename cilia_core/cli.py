@@ -106,7 +106,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--effects", default="", help="effects already included, comma-separated (default: none)")
     d.add_argument("--min-delta-ic", type=_number, default=10.0,
                    help="information-criterion drop an effect needs to be significant (default: %(default)g)")
-    d.add_argument("--min-gain", type=_number, default=0.15,
+    d.add_argument("--min-gain", type=_number, default=0.25,
                    help="least share of the held-out error an effect must remove to be significant "
                    "(default: %(default)g)")
     d.add_argument("--jobs", type=int, default=None,

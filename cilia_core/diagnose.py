@@ -19,14 +19,15 @@ dissipative effect could "explain").
    stands for it.
 3. **Significant** means ΔIC ≤ −``min_delta_ic`` against the base (10: "very strong"
    evidence on the usual scale), and, against the effect's own law without it, a lower
-   error in every held-out fold and a gain of at least ``min_gain`` (15%) in held-out RMS
+   error in every held-out fold and a gain of at least ``min_gain`` (25%) in held-out RMS
    error. The floor is there because the inverse method's own bias (smoothing across
    switches, the identification) leaves errors of a few per cent that any flexible force
    absorbs; such a residual is smooth in phase, not noise, and the IC alone would count a
    small gain many times over.
-4. **Confounding.** Significant candidates are ranked by the error they leave; what
-   explains the held-out motion within 5% as well (another significant effect, or a
-   richer law) is listed in ``confounded_with``, and ``best`` is then None.
+4. **Confounding.** Significant candidates are ranked by the error they leave. Another
+   significant effect is listed in ``confounded_with`` unless this one leaves a 10%
+   lower held-out error *and* a lower one in every fold; a richer law, if it leaves an
+   error as low. ``best`` is None when the top effect is confounded with another effect.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ DEFAULT_LADDER: tuple[LawSpec, ...] = (
     *(LawSpec("free", size, off) for size in (5, 10, 20) for off in GRID_OFFSETS),
 )
 ControlChoice = Literal["auto", "free", "smooth"]
-CONFOUND_RATIO = 1.05  # candidates whose held-out errors lie within 5% are not told apart
+CONFOUND_RATIO = 1.10  # a candidate is told apart only if its error is 10% lower, in every fold
 EFFECT_LAW_WINDOW = 10.0  # effects are also tried on simpler laws whose error is within this factor
 
 
@@ -408,7 +409,7 @@ def diagnose(
     period: float | None = None,
     functional: Literal["weak", "strong"] = "weak",
     min_delta_ic: float = 10.0,
-    min_gain: float = 0.15,
+    min_gain: float = 0.25,
     n_bins: int = 20,
     simulate_angles: bool = True,
     history: ErrorHistory | None = None,
@@ -639,13 +640,28 @@ def diagnose(
                 explanation=f"More control instead of a new effect: the {sp.label} law."))
     # confounding: what explains the held-out motion about as well as a significant
     # candidate (another significant effect, or more control) is listed beside it
+    fold_rss = {k.effect: None for k in ranking}
+    for k, e in enumerate(cand):
+        fold_rss[e.name] = chosen[k][1].fold_rss
+    for k, sp in enumerate(law_specs):
+        if sp.label in fold_rss:
+            fold_rss[sp.label] = np.array([float(np.sum(x**2))
+                                           for x in split_folds(folds, law_res[k][0])])
+
+    def told_apart(a: EffectScore, b: EffectScore) -> bool:
+        """a beats b decisively: by more than the ratio, and in every held-out fold."""
+        fa, fb = fold_rss[a.effect], fold_rss[b.effect]
+        return bool(a.error_after * CONFOUND_RATIO < b.error_after
+                    and fa is not None and fb is not None and np.all(fa < fb))
+
     out = []
     for sc in ranking:
         conf = ()
         if sc.significant:
             conf = tuple(o.effect for o in ranking if o.effect != sc.effect
                          and (o.significant or o.kind == "control")
-                         and o.error_after <= sc.error_after * CONFOUND_RATIO)
+                         and not told_apart(sc, o)
+                         and (o.kind == "effect" or o.error_after <= sc.error_after))
         out.append(_replace(sc, confounded_with=conf))
     # best first: significant effects by the error they leave, then the rest
     ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.error_after))

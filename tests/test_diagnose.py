@@ -101,18 +101,21 @@ def test_json_contract(diagnoses):
 
 
 def test_confounded_effects_are_listed(diagnoses):
+    """hidden_6 (the paper's law + fluid drag): wall drag explains it about as well."""
     from cilia_core.diagnose import CONFOUND_RATIO
 
     for name in ("hidden_1", "hidden_6"):
         d = diagnoses(name)
-        for s in d.ranking:
+        effects = {s.effect: s for s in d.ranking if s.kind == "effect"}
+        for s in effects.values():
             for other in s.confounded_with:
-                o = next(x for x in d.ranking if x.effect == other)
-                assert o.error_after <= s.error_after * CONFOUND_RATIO
+                if other in effects:  # confounding between effects goes both ways
+                    assert s.effect in effects[other].confounded_with
         top = d.ranking[0]
-        if any(next(x for x in d.ranking if x.effect == c).kind == "effect"
-               for c in top.confounded_with):
-            assert d.best is None
+        assert "fluid_drag" in (top.effect, *top.confounded_with)
+        if top.effect == "wall_drag":
+            assert effects["fluid_drag"].error_after < top.error_after * CONFOUND_RATIO
+            assert d.best is None  # never a confident wrong pick
 
 
 def test_no_false_discovery_at_hand_trace_quality():
