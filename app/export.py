@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import io
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+import viser
+from viser import _messages
 
-if TYPE_CHECKING:
-    from .session import Session
+from .scene import CAMERA_LOOK_AT, CAMERA_POSITION, ChainScene
 
 EXPORT_FRAMES = 60
 """Frames recorded per beat in the HTML export."""
@@ -48,32 +50,34 @@ def _write_block(out: io.StringIO, name: str, phase: np.ndarray, values: np.ndar
         out.write(f"{name},{r},{p:.6g},{v:.10g}\n")
 
 
-def record_beat_html(session: Session, result: Any, *, frames: int = EXPORT_FRAMES) -> str:
-    """Replay one beat of ``session``'s scene into viser's serializer; return HTML.
+def record_beat_html(
+    client: viser.ClientHandle,
+    scene: ChainScene,
+    draw_frame: Callable[[float], None],
+    seconds: float,
+    *,
+    frames: int = EXPORT_FRAMES,
+) -> str:
+    """Replay one beat of ``client``'s scene into viser's serializer; return HTML.
 
-    viser 1.1.1 offers a scene serializer on the server only, which would record the
-    *shared* scene; this tab's chains live in its client scope, so the recorder is
-    attached to the client's own connection (``_websock_connection``), the scene is
+    ``draw_frame(phase)`` draws the chains at a phase; ``seconds`` is one beat's
+    duration in the page. viser 1.1 offers a scene serializer on the server only,
+    which would record the *shared* scene; this tab's chains live in its client
+    scope, so the recorder is attached to the client's own connection
+    (``_websock_connection``, hence the viser pin in pyproject), the scene is
     re-emitted once and the beat is drawn frame by frame with sleeps in between.
     """
-    conn = session.client._websock_connection  # noqa: SLF001 -- no public per-client recorder
+    conn = client._websock_connection  # noqa: SLF001 -- no public per-client recorder
     serializer = conn.get_message_serializer(filter=lambda message: message.include_in_scene_serialization)
     try:
         # The page opens with the app's start view.
-        from viser import _messages
-
-        from .server import CAMERA_LOOK_AT, CAMERA_POSITION
-
         conn.queue_message(_messages.SetCameraPositionMessage(CAMERA_POSITION, initial=True))
         conn.queue_message(_messages.SetCameraLookAtMessage(CAMERA_LOOK_AT, initial=True))
-        session.scene.rebuild()
-        seconds = 1.0 / max(float(session.speed.value), 0.05)
+        scene.rebuild()
         for k in range(frames):
-            session.draw_scene(phase=k / frames)
+            draw_frame(k / frames)
             serializer.insert_sleep(seconds / frames)
     except BaseException:
         serializer.serialize()  # detaches the recorder
         raise
-    html = serializer.as_html()
-    session.draw_scene()
-    return html
+    return serializer.as_html()

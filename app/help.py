@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
@@ -50,3 +51,13 @@ def figure_svg() -> str:
     """The chain sketch from ``static/chain.svg`` as inline HTML (viser cannot fetch files)."""
     path = STATIC_DIR / "chain.svg"
     return path.read_text(encoding="utf-8") if path.exists() else ""
+
+
+def plain(text: str) -> str:
+    """Markdown emphasis removed: viser shows tooltips as plain text."""
+    return re.sub(r"\*{1,2}([^*]+)\*{1,2}", r"\1", text).strip()
+
+
+def hint(key: str) -> str:
+    """The tooltip of a control: its help text without markdown."""
+    return plain(CONTROLS[key])

@@ -16,6 +16,10 @@ import viser
 
 from cilia_core.chain import joint_positions
 
+CAMERA_POSITION = (0.3, -1.55, 0.75)
+CAMERA_LOOK_AT = (0.05, 0.0, 0.42)
+"""The start view of every tab and of the exported animation."""
+
 MEASURED_RGB = (52, 120, 246)
 SIMULATED_RGB = (255, 140, 40)
 WALL_RGB = (180, 170, 160)
@@ -37,9 +41,23 @@ def colormap(values: np.ndarray, *, lo: float | None = None, hi: float | None = 
     span = hi - lo if hi > lo else 1.0
     u = np.clip(np.where(finite, (v - lo) / span, 0.0), 0.0, 1.0)
     stops = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
-    rgb = np.array([[48, 18, 59], [40, 140, 220], [60, 210, 120], [250, 200, 40], [200, 30, 20]], float)
+    rgb = np.array(_RAMP, float)
     out = np.stack([np.interp(u, stops, rgb[:, k]) for k in range(3)], axis=-1)
     return out.astype(np.uint8)
+
+
+def colour_key_html(lo: float, hi: float, label: str) -> str:
+    """The colour scale of :func:`colormap` as an HTML bar with its end values."""
+    stops = ", ".join(f"rgb{tuple(c)}" for c in _RAMP)
+    return (
+        f'<div style="font-size:0.8em;margin:2px 0 6px">{label}'
+        f'<div style="height:12px;border-radius:3px;background:linear-gradient(to right, {stops})"></div>'
+        f'<div style="display:flex;justify-content:space-between"><span>{lo:.3g}</span><span>{hi:.3g}</span></div>'
+        "</div>"
+    )
+
+
+_RAMP = ((48, 18, 59), (40, 140, 220), (60, 210, 120), (250, 200, 40), (200, 30, 20))
 
 
 def diverging(values: np.ndarray) -> np.ndarray:
@@ -128,6 +146,12 @@ class _Chain:
         self._rods.batched_colors = rod_rgb
         self._hinges.batched_positions = world
 
+    def set_opacity(self, opacity: float | None) -> None:
+        """Change the opacity (the meshes are rebuilt at the next draw)."""
+        if opacity != self._opacity:
+            self._opacity = opacity
+            self.forget()
+
     def set_visible(self, visible: bool) -> None:
         self.visible = visible
         for handle in (self._rods, self._hinges):
@@ -179,7 +203,12 @@ class ChainScene:
         *,
         sim_colours: np.ndarray | None = None,
     ) -> None:
-        """Draw one phase of the beat; a NaN simulation (verify off) is hidden."""
+        """Draw one phase of the beat; a NaN simulation (verify off) is hidden.
+
+        While the simulated chain carries a colour scale, the measured chain turns
+        faint so that it never hides the colours.
+        """
+        self.measured.set_opacity(None if sim_colours is None else 0.25)
         self.measured.draw(phi_measured)
         if phi_simulated is not None and np.all(np.isfinite(phi_simulated)):
             self.simulated.draw(phi_simulated, sim_colours)

@@ -12,13 +12,13 @@ from typing import TYPE_CHECKING, Any
 import viser
 
 from .fitting import FitParams, FitService
-from .session import Session, load_trace_file
+from .loading import TraceFile, load_trace_file
+from .scene import CAMERA_LOOK_AT, CAMERA_POSITION
+from .session import Session
 
 if TYPE_CHECKING:
     from cilia_core.trace import Trace
 
-CAMERA_POSITION = (0.3, -1.55, 0.75)
-CAMERA_LOOK_AT = (0.05, 0.0, 0.42)
 SAMPLE_TRACE = Path(__file__).resolve().parent.parent / "sample_data" / "ciliary_beat.csv"
 
 
@@ -44,8 +44,10 @@ class CiliaApp:
         params: FitParams | None = None,
         service: FitService | None = None,
         verbose: bool = False,
+        source: TraceFile | None = None,
     ) -> None:
         self.trace = trace
+        self.source = source  # the file behind ``trace``, re-read when a tab changes its units
         self.default_params = params or FitParams(n_rods=trace.n_rods)
         self.service = service or FitService()
         self.sessions: dict[int, Session] = {}
@@ -77,7 +79,9 @@ class CiliaApp:
 
     def _connect(self, client: viser.ClientHandle) -> None:
         try:
-            session = Session(client, self)
+            session = Session(
+                client, trace=self.trace, params=self.default_params, service=self.service, source=self.source
+            )
         except Exception as exc:  # tell the tab instead of leaving it blank
             traceback.print_exc()
             client.add_notification("Cilia Beat Lab failed to start", f"{type(exc).__name__}: {exc}")
@@ -132,10 +136,12 @@ def serve(
         )
     if trace is None:
         trace = SAMPLE_TRACE
+    source = None
     if isinstance(trace, str | Path):
+        source = TraceFile.local(Path(trace))
         trace = load_trace_file(Path(trace))
     params = FitParams(n_rods=n_rods or trace.n_rods, n_intervals=n_intervals)
-    app = CiliaApp(trace, host=host, port=port, params=params, verbose=verbose)
+    app = CiliaApp(trace, host=host, port=port, params=params, verbose=verbose, source=source)
     if verbose:
         print(f"Cilia Beat Lab: open {app.url} in a browser (Ctrl+C to stop)")
     if not block:

@@ -27,7 +27,8 @@ from viser import _messages  # noqa: E402
 from app import server as app_server  # noqa: E402
 from app.fitting import FitParams, FitService, LatestOnlyWorker  # noqa: E402
 from app.server import CiliaApp, is_loopback  # noqa: E402
-from app.session import Session, load_trace_file  # noqa: E402
+from app.loading import load_trace_file  # noqa: E402
+from app.session import Session  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_data" / "ciliary_beat.csv"

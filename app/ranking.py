@@ -1,0 +1,373 @@
+"""The Effects tab: rank candidate effects in the background, with progress and cancel.
+
+:func:`run_ranking` is the one place the app calls ``cilia_core.diagnose``. The
+:class:`RankingPanel` runs it on its own worker (a slider move never discards a
+ranking, and the rest of the tab stays usable), shows a progress bar with what it is
+doing and the time left, can be cancelled, and forgets or marks stale every ranking
+that no longer belongs to the trace and settings on screen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import viser
+
+from cilia_core.diagnose import ErrorHistory, diagnose
+from cilia_core.errors import CiliaInputError
+
+from . import figures
+from .fitting import FitParams, FitService, LatestOnlyWorker, trace_key
+
+if TYPE_CHECKING:
+    from cilia_core.trace import Trace
+
+Progress = Callable[[float, str], None]
+
+
+class RankingCancelled(Exception):
+    """The user cancelled the ranking."""
+
+
+def ranking_key(trace: Trace, params: FitParams) -> tuple[Any, ...]:
+    """What a ranking depends on: the trace and every setting diagnose takes."""
+    return (trace_key(trace), params.n_rods, params.n_intervals, params.damping, params.stiffness_max,
+            params.smoothing, frozenset(params.effects))
+
+
+def run_ranking(
+    trace: Trace,
+    settings: FitParams,
+    *,
+    progress: Progress,
+    cancel: threading.Event,
+    history: ErrorHistory | None = None,
+    add: Any = None,
+) -> Any:
+    """Rank the effects for ``trace`` under ``settings`` (or add ``add`` to a diagnosis).
+
+    ``progress(fraction, text)`` and ``cancel`` are the protocol the panel relies on.
+    Today's ``diagnose`` has neither, so progress is reported at start and end and
+    ``cancel`` is checked before and after; once diagnose takes ``progress=`` and
+    ``cancel=``, this function passes them through and nothing else changes.
+    """
+    if cancel.is_set():
+        raise RankingCancelled
+    if add is not None:
+        diagnosis, name = add
+        progress(0.0, f"adding {name} and re-ranking the other effects…")
+        result = diagnosis.add(name)
+    else:
+        progress(0.0, f"fitting the smooth law with each candidate effect on {trace.n_frames} frames…")
+        # The angle simulation per effect would cost ~5× more; the ranking uses forces.
+        result = diagnose(
+            trace,
+            n_rods=settings.n_rods,
+            damping=settings.damping,
+            n_intervals=settings.n_intervals,
+            stiffness_max=settings.stiffness_max,
+            smoothing=settings.smoothing,
+            effects=settings.effects,
+            simulate_angles=False,
+            history=history,
+        )
+    if cancel.is_set():
+        raise RankingCancelled
+    progress(1.0, "done")
+    return result
+
+
+class _Job:
+    """One ranking run: its cancel flag and its progress, read by the ticker."""
+
+    def __init__(self, key: tuple[Any, ...], what: str) -> None:
+        self.key = key
+        self.cancel = threading.Event()
+        self.started = time.monotonic()
+        self.fraction = 0.0
+        self.text = what
+
+    def report(self, fraction: float, text: str) -> None:
+        self.fraction, self.text = float(fraction), text
+
+
+class RankingPanel:
+    """GUI and state of the ranking of one tab (built inside the Effects tab)."""
+
+    _last_seconds: float | None = None  # the last ranking's duration, shared: it seeds the estimate
+
+    def __init__(
+        self,
+        client: viser.ClientHandle,
+        service: FitService,
+        *,
+        current: Callable[[], tuple[Trace, FitParams]],
+        notify: Callable[..., None],
+        on_add: Callable[[str], None],
+        font: Callable[[], int],
+    ) -> None:
+        self.client = client
+        self.service = service
+        self._current = current
+        self._notify = notify
+        self._on_add = on_add
+        self._font = font
+        self._lock = threading.RLock()
+        self.diagnosis: Any = None
+        self.diag_key: tuple[Any, ...] | None = None
+        self.stale = False
+        self._history: ErrorHistory | None = None
+        self._history_key: tuple[Any, ...] | None = None
+        self._job: _Job | None = None
+        self.worker: LatestOnlyWorker[Any] = LatestOnlyWorker(name=f"cilia-rank-{client.client_id}")
+        self.add_buttons: dict[str, viser.GuiButtonHandle] = {}
+        self.diag_plot: viser.GuiPlotlyHandle | None = None
+        gui = client.gui
+        self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
+        self.cancel_button = gui.add_button("Cancel ranking", icon=viser.Icon.X, color="red", visible=False)
+        self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+        self.progress_md = gui.add_markdown("", visible=False)
+        self.ranking_md = gui.add_markdown(
+            "Press *Rank effects* to see which missing physics explains most of the "
+            "model's failure (held-out force error, smooth control law)."
+        )
+        self.add_folder = gui.add_folder("Add an effect")
+        self.diag_folder = gui.add_folder("Error as effects are added")
+        with self.diag_folder:
+            self.diag_md = gui.add_markdown("", order=100)
+        gui.add_markdown(
+            "<small>The held-out error is that of the *smooth* control law (a constant c_i and a "
+            "few harmonics of ψ⁰_i per rod), scored on beats left out of its fit. Mean K and the "
+            "residual in the status line are those of the fit with the law chosen in *Model*: "
+            "with the free law (2NL parameters) an added effect can raise them, because the free "
+            "law already absorbs the effect's forces and the effect's coefficients come from the "
+            "smooth law's ranking.</small>"
+        )
+        self.rank_button.on_click(lambda _: self.rank())
+        self.cancel_button.on_click(lambda _: self.cancel())
+        self._ticker = threading.Thread(target=self._tick, name=f"cilia-rank-tick-{client.client_id}", daemon=True)
+        self._closed = threading.Event()
+        self._ticker.start()
+
+    # -------------------------------------------------------------- actions
+    def rank(self) -> None:
+        """Rank the effects for the trace and settings now on screen."""
+        trace, params = self._current()
+        key = ranking_key(trace, params)
+        base = key[:-1]
+        with self._lock:
+            if self._history_key != base:  # a new trace or new settings start a new history
+                self._history, self._history_key = ErrorHistory(), base
+            history = self._history
+        self._start(key, "ranking", lambda job: run_ranking(trace, params, progress=job.report,
+                                                          cancel=job.cancel, history=history))
+
+    def add(self, name: str) -> None:
+        """Add an effect: the fit takes it too, and the rest is re-ranked."""
+        with self._lock:
+            diagnosis, stale = self.diagnosis, self.stale
+        if diagnosis is None or stale:
+            self._notify("Rank effects first", f"{name} can be added after a ranking of this trace and settings.")
+            return
+        button = self.add_buttons.pop(name, None)
+        if button is not None:
+            button.remove()
+        trace, params = self._current()
+        key = ranking_key(trace, dataclasses.replace(params, effects=(*params.effects, name)))
+        self._on_add(name)
+        self._start(key, f"adding {name}", lambda job: run_ranking(trace, params, progress=job.report,
+                                                                  cancel=job.cancel, add=(diagnosis, name)))
+
+    def cancel(self) -> None:
+        """Cancel the running ranking: its result is dropped and the button is back at once."""
+        with self._lock:
+            job, self._job = self._job, None
+        if job is not None:
+            job.cancel.set()
+        self._show_idle("Ranking cancelled." if job is not None else "")
+
+    def _start(self, key: tuple[Any, ...], what: str, run: Callable[[_Job], Any]) -> None:
+        job = _Job(key, what)
+        with self._lock:
+            old, self._job = self._job, job
+        if old is not None:
+            old.cancel.set()
+        with self.client.atomic():
+            self.rank_button.disabled = True
+            self.rank_button.label = "Ranking effects…"
+            self.cancel_button.visible = True
+            self.progress.value, self.progress.visible = 0.0, True
+            self.progress_md.visible = True
+            self.progress_md.content = f"<small>{what}: starting…</small>"
+
+        def work() -> Any:
+            if job.cancel.is_set():
+                raise RankingCancelled
+            result = self.service.run(lambda: run(job))
+            return job, result
+
+        self.worker.submit(work, self._done, self._failed)
+
+    # ------------------------------------------------------------- results
+    def _done(self, out: tuple[_Job, Any]) -> None:
+        job, diagnosis = out
+        with self._lock:
+            if job.cancel.is_set() or self._job is not job or self._closed.is_set():
+                return  # cancelled or replaced: dropped
+            self._job = None
+            RankingPanel._last_seconds = time.monotonic() - job.started
+            self.diagnosis, self.diag_key = diagnosis, job.key
+        trace, params = self._current()
+        self.stale = ranking_key(trace, params) != job.key
+        with self.client.atomic():
+            self._show_idle("")
+            self._draw(diagnosis)
+
+    def _failed(self, exc: BaseException) -> None:
+        if isinstance(exc, RankingCancelled) or self._closed.is_set():
+            return
+        with self._lock:
+            self._job = None
+        self._show_idle("")
+        if isinstance(exc, CiliaInputError):
+            self._notify("Could not rank effects", str(exc), color="red")
+        else:
+            traceback.print_exception(exc)
+            self._notify("Ranking failed (internal error)", f"{type(exc).__name__}: {exc}")
+
+    def _show_idle(self, text: str) -> None:
+        with self.client.atomic():
+            self.rank_button.disabled = False
+            self.rank_button.label = "Rank effects"
+            self.cancel_button.visible = False
+            self.progress.visible = False
+            self.progress_md.content = f"<small>{text}</small>" if text else ""
+            self.progress_md.visible = bool(text)
+
+    def follow(self, trace: Trace, params: FitParams) -> None:
+        """Called for every new fit: forget a ranking of another trace, mark one of other settings stale."""
+        with self._lock:
+            diagnosis, key = self.diagnosis, self.diag_key
+        if diagnosis is None or key is None:
+            return
+        if key[0] != trace_key(trace):
+            with self._lock:
+                self.diagnosis = self.diag_key = None
+                self._history = self._history_key = None
+                self.stale = False
+            with self.client.atomic():
+                self._clear_buttons()
+                self.ranking_md.content = (
+                    f"A new trace (**{trace.source or 'trace'}**) is loaded: the previous ranking was "
+                    "for another trace and has been cleared. Press *Rank effects* to rank for this one."
+                )
+                self.diag_md.content = ""
+                if self.diag_plot is not None:
+                    self.diag_plot.remove()
+                    self.diag_plot = None
+            return
+        stale = ranking_key(trace, params) != key
+        if stale != self.stale:
+            self.stale = stale
+            with self.client.atomic():
+                self._draw(diagnosis)
+
+    # ---------------------------------------------------------------- drawing
+    def _clear_buttons(self) -> None:
+        for button in self.add_buttons.values():
+            button.remove()
+        self.add_buttons.clear()
+
+    def _draw(self, diagnosis: Any) -> None:
+        rows = []
+        if self.stale:
+            rows += ["**⚠ Stale:** the settings changed since this ranking (it used "
+                     f"{_describe(diagnosis.params)}). Press *Rank effects* again; the Add buttons are off.", ""]
+        rows += [
+            f"**Model:** {diagnosis.model_label} · held-out error "
+            f"**{diagnosis.base_error:.4g}** · {diagnosis.n_params} parameters",
+            "",
+            "| effect | before | after | gain | significant |",
+            "|---|---|---|---|---|",
+        ]
+        for score in diagnosis.ranking:
+            rows.append(
+                f"| {score.effect} | {score.error_before:.4g} | {score.error_after:.4g} | "
+                f"{score.gain:+.1%} | {'**yes**' if score.significant else 'no'} |"
+            )
+        flags = diagnosis.flags_by_kind()
+        if flags:
+            rows += ["", "Implausible parameters: " + ", ".join(f"{k} × {v}" for k, v in flags.items())]
+        rows += ["", f"<small>{diagnosis.error_metric}</small>"]
+        self.ranking_md.content = "\n".join(rows)
+        self._clear_buttons()
+        with self.add_folder:
+            for k, score in enumerate(diagnosis.ranking):
+                name = str(score.effect)
+                button = self.client.gui.add_button(
+                    f"Add {name}",
+                    icon=viser.Icon.PLUS,
+                    color="green" if score.significant else None,
+                    hint=f"held-out error {score.error_before:.3g} → {score.error_after:.3g}",
+                    disabled=self.stale,
+                    order=k,
+                )
+                button.on_click(lambda _, n=name: self.add(n))
+                self.add_buttons[name] = button
+        entries = list(diagnosis.history.entries)
+        fig = figures.history_plot([e.model for e in entries], [e.error for e in entries],
+                                   title="Held-out error as effects are added", y_title="held-out error",
+                                   log=False, font=self._font())
+        if self.diag_plot is None:
+            with self.diag_folder:
+                self.diag_plot = self.client.gui.add_plotly(fig, aspect=0.6, order=1)
+        else:
+            self.diag_plot.figure = fig
+        lines = ["| # | model | error | parameters |", "|---|---|---|---|"]
+        for i, e in enumerate(entries, start=1):
+            lines.append(f"| {i} | {e.model} | {e.error:.4g} | {e.n_params} |")
+        self.diag_md.content = "\n".join(lines)
+
+    def _tick(self) -> None:
+        """Twice a second: move the bar and say what runs and how long is left."""
+        while not self._closed.wait(0.5):
+            with self._lock:
+                job = self._job
+            if job is None:
+                continue
+            elapsed = time.monotonic() - job.started
+            expected = RankingPanel._last_seconds
+            if 0.02 < job.fraction < 1.0:
+                left = elapsed * (1.0 - job.fraction) / job.fraction
+                value, eta = 100.0 * job.fraction, f"about {left:.0f} s left"
+            elif expected:
+                left = max(0.0, expected - elapsed)
+                value = min(95.0, 100.0 * elapsed / expected)
+                eta = f"about {left:.0f} s left (the last ranking took {expected:.0f} s)" if left > 0 else "nearly done"
+            else:
+                value, eta = min(90.0, 3.0 * elapsed), "time left known after the first ranking"
+            try:
+                with self.client.atomic():
+                    self.progress.value = value
+                    self.progress_md.content = f"<small>{job.text} · {elapsed:.0f} s · {eta}</small>"
+            except Exception:
+                if self._closed.is_set():
+                    return
+                traceback.print_exc()
+
+    def close(self) -> None:
+        self._closed.set()
+        with self._lock:
+            if self._job is not None:
+                self._job.cancel.set()
+        self.worker.close()
+
+
+def _describe(params: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={params[k]:g}" if isinstance(params.get(k), float) else f"{k}={params.get(k)}"
+                     for k in ("n_rods", "n_intervals", "damping") if k in params)
