@@ -14,20 +14,17 @@ import time
 import warnings
 from pathlib import Path
 
+import msgspec  # noqa: E402
 import numpy as np
 import pytest
-
-pytest.importorskip("cilia_core.pipeline")
-
-import msgspec  # noqa: E402
 import viser  # noqa: E402
 import websockets.sync.client  # noqa: E402
 from viser import _messages  # noqa: E402
 
 from app import server as app_server  # noqa: E402
 from app.fitting import FitParams, FitService, LatestOnlyWorker  # noqa: E402
-from app.server import CiliaApp, is_loopback  # noqa: E402
 from app.loading import load_trace_file  # noqa: E402
+from app.server import CiliaApp, is_loopback  # noqa: E402
 from app.session import Session  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -217,29 +214,29 @@ def test_session_opens_on_fitted_sample(session):
     r = session.result
     assert r.c.shape == (FAST.n_intervals, FAST.n_rods)
     assert np.isfinite(r.K_mean)
-    assert "mean K" in session.status.content
-    assert session.phi_plot is not None and session.k_plot is not None
-    assert session.c_map is not None and session.res_map is not None
+    assert "mean K" in session.gui.status.content
+    assert {"phi", "k", "c_map", "psi0_map", "res_map", "err_map", "c_lines", "history"} <= set(session.figs)
     assert len(session.history) == 1
-    assert session.control.options == ("free",) or "free" in session.control.options
+    assert "period 40 ms" in session.gui.status.content and "confidence" in session.gui.status.content
+    assert session.gui.control.options == ("free",) or "free" in session.gui.control.options
 
 
 def test_slider_refits_and_plots_change(session):
     old = session.result
-    old_c = np.array(session.c_lines.data[1])
-    session.n_intervals.value = 10
+    old_c = session.figs["c_lines"].figure.data[0].y
+    session.gui.n_intervals.value = 10
     settle(session)
     assert session.result is not old
     assert session.result.c.shape[0] == 10
-    assert not np.array_equal(np.array(session.c_lines.data[1]), old_c)
+    assert len(session.figs["c_lines"].figure.data[0].y) != len(old_c)
     assert session.history[-1].label == "L 20→10"
-    assert not session.progress.visible
+    assert not session.gui.progress.visible
 
 
 def test_rapid_changes_are_coalesced(session):
     completed = session.worker.completed
     for L in range(11, 19):
-        session.n_intervals.value = L
+        session.gui.n_intervals.value = L
     settle(session)
     assert session.result.c.shape[0] == 18
     assert session.worker.completed - completed < 8
@@ -261,24 +258,54 @@ def test_last_good_result_stays_while_refitting(running_app, monkeypatch):
 
         monkeypatch.setattr(running_app.service, "_fit_fn", slow)
         before = sess.result
-        sess.damping.value = 4000.0
+        sess.gui.damping.value = 4000.0
         assert slow_started.wait(5)
         assert sess.result is before, "the old fit stays until the new one arrives"
-        assert sess.progress.visible and "refitting" in sess.status.content
+        assert sess.gui.progress.visible and "refitting" in sess.gui.status.content
         settle(sess)
         assert sess.result is not before and sess.result.params["damping"] == 4000.0
-        assert not sess.progress.visible
+        assert not sess.gui.progress.visible
     finally:
         client.close()
 
 
-def test_invalid_setting_notifies_and_keeps_fit(session):
+def test_invalid_setting_is_rejected_and_control_recovers(session):
     before = session.result
-    session.damping.value = 0.0
+    session.gui.damping.value = -5.0
     settle(session)
     assert session.result is before
     title, body = session.notifications[-1]
-    assert "refit" in title.lower() and "damping" in body
+    assert "rejected" in title.lower() and "damping" in body
+    assert session.gui.damping.value == before.params["damping"], "the box goes back to the last valid value"
+    session.gui.damping.value = 4321.0  # a later valid change works (it used to fail with 'got 0.0')
+    settle(session)
+    assert session.result.params["damping"] == 4321.0
+
+
+def test_typed_values_obey_the_slider_range(session):
+    before = session.result
+    session.gui.n_intervals.value = 300
+    settle(session)
+    assert session.result is before and session.gui.n_intervals.value == before.n_intervals
+    assert "2…250" in session.notifications[-1][1]
+
+
+def test_fps_change_rereads_the_current_file(session, tmp_path):
+    lines = ["frame,point,x,y"]
+    for f in range(36):
+        a = 0.6 * np.sin(2 * np.pi * f / 12)
+        for p in range(6):
+            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
+    path = tmp_path / "frames.csv"
+    path.write_text("\n".join(lines) + "\n")
+    session.gui.fps.value = 300.0
+    assert session.on_upload(path.name, path.read_bytes())
+    settle(session)
+    period = session.result.period
+    session.gui.fps.value = 600.0  # no new upload: the same file is read again
+    settle(session)
+    assert session.result.period == pytest.approx(period / 2, rel=1e-6)
+    assert "600 fps" in session.gui.trace_md.content
 
 
 def test_bad_upload_keeps_trace_and_fit(session):
@@ -302,7 +329,7 @@ def test_upload_that_cannot_be_fitted_keeps_trace(session):
     assert session.trace is trace and session.result is result
     title, body = session.notifications[-1]
     assert title == "Could not fit this trace" and "kept" in body
-    assert session.n_rods.value == result.c.shape[1]
+    assert session.gui.n_rods.value == result.c.shape[1]
 
 
 def test_good_upload_replaces_trace(session, tmp_path):
@@ -311,14 +338,16 @@ def test_good_upload_replaces_trace(session, tmp_path):
     settle(session)
     assert session.trace.source == "beat8.csv"
     assert session.result.c.shape[1] == 8
-    assert session.n_rods.value == 8
-    assert "beat8.csv" in session.trace_md.content
+    assert session.gui.n_rods.value == 8
+    assert "beat8.csv" in session.gui.trace_md.content
+    assert session.gui.c_rods.value == "1, 2, 4, 8", "rods for c(t) follow the new trace"
+    assert session.result.to_json()["params"]["source"] == "beat8.csv"
     assert session.history[-1].label.startswith("beat8.csv")
 
 
 def test_units_are_shown_and_pixel_size_is_used(session, tmp_path):
     """Issue 3: the app shows the trace's units, pixel size and frame rate."""
-    assert "units um" in session.trace_md.content and "fps" in session.trace_md.content
+    assert "units um" in session.gui.trace_md.content and "fps" in session.gui.trace_md.content
     lines = ["frame,point,x,y"]
     for f in range(36):
         a = 0.6 * np.sin(2 * np.pi * f / 12)
@@ -326,11 +355,11 @@ def test_units_are_shown_and_pixel_size_is_used(session, tmp_path):
             lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
     path = tmp_path / "pixels.csv"
     path.write_text("\n".join(lines) + "\n")
-    session.fps.value = 300.0
-    session.pixel_size.value = 0.1
+    session.gui.fps.value = 300.0
+    session.gui.pixel_size.value = 0.1
     assert session.on_upload(path.name, path.read_bytes())
     settle(session)
-    text = session.trace_md.content
+    text = session.gui.trace_md.content
     assert "pixel size 0.1 µm" in text and "300 fps" in text and "cilium 10 µm" in text
 
 
@@ -369,31 +398,37 @@ def test_csv_download_round_trips(session):
 
 
 def test_playback_moves_phase_and_slider(session):
-    session.speed.value = 2.0
+    session.gui.speed.value = 2.0
     session.toggle_play()
-    assert session.playing and session.play.label == "Pause"
+    assert session.playing and session.gui.play.label == "Pause"
     p0 = session.phase
     time.sleep(0.4)
     session.toggle_play()
-    assert not session.playing and session.play.label == "Play"
+    assert not session.playing and session.gui.play.label == "Play"
     assert session.phase != p0
-    assert abs(session.phase_slider.value - round(session.phase, 3)) < 0.1
+    assert abs(session.gui.phase_slider.value - round(session.phase, 3)) < 0.1
 
 
 def test_phase_slider_and_colouring(session):
-    for mode in session.colour_by.options:
-        session.colour_by.value = mode
-        session.phase_slider.value = 0.37
+    for mode in session.gui.colour_by.options:
+        session.gui.colour_by.value = mode
+        session.gui.phase_slider.value = 0.37
+        assert session.gui.colour_key.visible == (mode != "chain colour")
     assert session.phase == pytest.approx(0.37)
-    session.show_simulated.value = False
+    assert session.gui.plot_phase.value == pytest.approx(0.37), "the figures' phase follows"
+    session.gui.plot_phase.value = 0.6
+    assert session.phase == pytest.approx(0.6) and session.gui.phase_slider.value == pytest.approx(0.6)
+    assert session.plots_worker.wait_idle(WAIT)
+    assert session.figs["c_map"].figure.layout.shapes[0].x0 == pytest.approx(0.6)
+    session.gui.show_simulated.value = False
     assert not session.scene.simulated.visible
 
 
 def test_rod_choice_changes_phi_plot(session):
-    y1 = np.array(session.phi_plot.data[1])
-    session.plot_rod.value = 5
-    assert not np.allclose(np.array(session.phi_plot.data[1]), y1)
-    assert "Rod 5" in session.phi_plot.title
+    y1 = np.array(session.figs["phi"].figure.data[1].y)
+    session.gui.plot_rod.value = 5
+    assert not np.allclose(np.array(session.figs["phi"].figure.data[1].y), y1)
+    assert "Rod 5" in session.figs["phi"].figure.layout.title.text
 
 
 def test_sessions_are_isolated(running_app, tmp_path):
@@ -401,16 +436,16 @@ def test_sessions_are_isolated(running_app, tmp_path):
     cb, b = open_session(running_app)
     try:
         assert a.client.client_id != b.client.client_id
-        assert a.n_rods is not b.n_rods
+        assert a.gui.n_rods is not b.gui.n_rods
         b_trace, b_result = b.trace, b.result
         path = write_angle_table(tmp_path / "mine.csv", n_rods=6)
         assert a.on_upload(path.name, path.read_bytes())
         settle(a)
-        a.n_intervals.value = 12
+        a.gui.n_intervals.value = 12
         settle(a)
         assert a.trace.source == "mine.csv" and a.result.c.shape == (12, 6)
         assert b.trace is b_trace and b.result is b_result
-        assert b.n_intervals.value == FAST.n_intervals
+        assert b.gui.n_intervals.value == FAST.n_intervals
         assert b.history == b.history[:1]
     finally:
         ca.close()
@@ -429,22 +464,67 @@ def test_disconnect_closes_session(running_app):
 
 
 # ------------------------------------------------------ effects (issue 4)
+def wait_ranking(sess: Session) -> None:
+    time.sleep(0.05)
+    assert sess.ranking.worker.wait_idle(WAIT)
+
+
 def test_rank_and_add_effect_lowers_error(session):
-    """Needs ``cilia_core.diagnose`` (issue 4)."""
-    pytest.importorskip("cilia_core.diagnose")
-    session.rank_effects()
-    time.sleep(0.05)
-    assert session.diag_worker.wait_idle(WAIT)
-    assert session.diagnosis is not None
-    assert set(session.add_effect_buttons) == {s.effect for s in session.diagnosis.ranking}
-    assert "held-out error" in session.ranking_md.content
-    best = session.diagnosis.ranking[0]
-    session.add_effect(best.effect)
-    time.sleep(0.05)
-    assert session.diag_worker.wait_idle(WAIT)
-    entries = session.diagnosis.history.entries
+    panel = session.ranking
+    panel.rank()
+    wait_ranking(session)
+    assert panel.diagnosis is not None
+    assert set(panel.add_buttons) == {s.effect for s in panel.diagnosis.ranking}
+    assert "held-out error" in panel.ranking_md.content
+    best = panel.diagnosis.ranking[0]
+    panel.add(best.effect)
+    wait_ranking(session)
+    settle(session)
+    entries = panel.diagnosis.history.entries
     assert len(entries) == 2 and best.effect in entries[-1].model
     assert entries[-1].error < entries[0].error, "adding the best effect lowers the error"
-    assert best.effect not in session.add_effect_buttons
-    assert session.diag_plot is not None and len(session.diag_plot.data[0]) == 2
-    assert best.effect in session.diag_md.content
+    assert best.effect not in panel.add_buttons
+    assert panel.diag_plot is not None and len(panel.diag_plot.figure.data[0].y) == 2
+    assert best.effect in panel.diag_md.content
+    assert not panel.stale, "the fit took the effect too, so the ranking still matches"
+
+
+def test_ranking_follows_the_trace_and_settings(session, tmp_path):
+    panel = session.ranking
+    panel.rank()
+    wait_ranking(session)
+    assert panel.add_buttons and not panel.stale
+    session.gui.damping.value = 4000.0
+    settle(session)
+    assert panel.stale and "Stale" in panel.ranking_md.content
+    assert all(b.disabled for b in panel.add_buttons.values())
+    path = write_angle_table(tmp_path / "other.csv", n_rods=8)
+    assert session.on_upload(path.name, path.read_bytes())
+    settle(session)
+    assert panel.diagnosis is None and not panel.add_buttons, "a new trace clears the old ranking"
+    assert "other.csv" in panel.ranking_md.content
+    assert len(session.history) == 1, "the history is kept per trace and N"
+
+
+def test_ranking_can_be_cancelled(session, monkeypatch):
+    import app.ranking as ranking
+
+    gate = threading.Event()
+    real = ranking.diagnose
+
+    def slow(*args, **kwargs):
+        gate.wait(20)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ranking, "diagnose", slow)
+    panel = session.ranking
+    panel.rank()
+    assert panel.cancel_button.visible and panel.progress.visible and panel.rank_button.disabled
+    time.sleep(1.2)
+    assert "s ·" in panel.progress_md.content, "the progress text says what runs and for how long"
+    panel.cancel()
+    assert not panel.cancel_button.visible and not panel.rank_button.disabled, "the button is back at once"
+    gate.set()
+    wait_ranking(session)
+    assert panel.diagnosis is None, "a cancelled ranking's result is dropped"
+    assert session.result is not None
