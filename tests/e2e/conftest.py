@@ -146,8 +146,11 @@ class AppPage:
         box.press("Enter")
 
     def plot(self, title: str):
-        """The uPlot chart with this title."""
-        return self.page.locator(".uplot", has=self.page.locator(".u-title", has_text=title))
+        """The plotly figure with this title."""
+        return self.page.locator(".js-plotly-plot", has=self.page.locator(".gtitle", has_text=title)).first
+
+    def number_value(self, label: str) -> str:
+        return self.row(label).locator("input.mantine-NumberInput-input").first.input_value()
 
     def shot(self, name: str) -> Path:
         path = artifacts_dir() / f"{name}.png"

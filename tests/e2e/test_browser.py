@@ -6,6 +6,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from .conftest import AppPage, artifacts_dir
@@ -35,7 +36,7 @@ def test_opens_with_sample_fitted(app_page: AppPage):
     assert app_page.page.locator("canvas").count() >= 1
     app_page.page.wait_for_timeout(1500)  # let swiftshader draw the scene
     app_page.shot("01-start")
-    app_page.tab("Plots")
+    app_page.tab("Lines")
     app_page.plot("Rod 1: measured vs simulated").wait_for()
     app_page.plot("Stiffness waves").scroll_into_view_if_needed()
     app_page.shot("02-plots")
@@ -44,7 +45,7 @@ def test_opens_with_sample_fitted(app_page: AppPage):
 
 
 def test_slider_refits_and_plots_change(app_page: AppPage):
-    app_page.tab("Plots")
+    app_page.tab("Lines")
     lines = app_page.plot("Stiffness waves")
     lines.scroll_into_view_if_needed()
     before = lines.screenshot()
@@ -52,9 +53,8 @@ def test_slider_refits_and_plots_change(app_page: AppPage):
     app_page.set_number("L intervals", 20)
     status = app_page.wait_fit(contains="L=20")
     assert "N=10 L=20" in status
-    app_page.tab("Plots")
     lines.scroll_into_view_if_needed()
-    app_page.page.wait_for_timeout(500)
+    app_page.page.wait_for_timeout(800)
     assert lines.screenshot() != before, "the stiffness plot must redraw after a refit"
     app_page.shot("03-after-L20")
 
@@ -71,7 +71,7 @@ def test_slider_refits_and_plots_change(app_page: AppPage):
     assert app_page.page.locator("canvas").first.screenshot() != before_scene
     assert "refitting" not in app_page.status()
 
-    app_page.tab("Effects")
+    app_page.tab("History")
     table = app_page.page.get_by_text("L 50→20")
     table.first.wait_for()
 
@@ -145,7 +145,6 @@ def test_two_tabs_are_isolated(browser, app_url, tmp_path: Path):
 
 def test_add_effect_makes_error_fall(app_page: AppPage):
     """Rank effects, add the best one and watch the held-out error fall (issue 4)."""
-    pytest.importorskip("cilia_core.diagnose")
     page = app_page.page
     app_page.tab("Effects")
     page.get_by_role("button", name="Rank effects").click()
@@ -164,3 +163,117 @@ def test_add_effect_makes_error_fall(app_page: AppPage):
     assert errors[-1] < errors[0], f"error history must fall: {errors}"
     history.scroll_into_view_if_needed()
     app_page.shot("10-effect-added")
+
+
+# ------------------------------------------- issue 14: one test per defect found
+def frame_numbered(path: Path) -> Path:
+    """A traced polyline numbered by frame (no times): its period depends on the fps box."""
+    lines = ["frame,point,x,y"]
+    for f in range(36):
+        a = 0.6 * np.sin(2 * np.pi * f / 12)
+        for p in range(6):
+            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_ranking_is_cleared_by_a_new_trace(app_page: AppPage, tmp_path: Path):
+    page = app_page.page
+    app_page.tab("Effects")
+    page.get_by_role("button", name="Rank effects").click()
+    page.get_by_role("button", name=re.compile("^Add ")).first.wait_for(timeout=120_000)
+    app_page.tab("Data")
+    page.locator("input[type=file]").first.set_input_files(str(angle_table(tmp_path / "next_beat.csv", n_rods=8)))
+    app_page.wait_fit(contains="next_beat.csv")
+    app_page.tab("Effects")
+    page.get_by_text("previous ranking was for another trace").first.wait_for(timeout=10_000)
+    assert page.get_by_role("button", name=re.compile("^Add ")).count() == 0, "no Add button of the old trace"
+    app_page.shot("11-ranking-cleared")
+
+
+def test_bad_value_is_rejected_and_the_app_recovers(app_page: AppPage):
+    app_page.tab("Model")
+    app_page.set_number("b damping", -5)
+    app_page.notification("Value rejected").wait_for(timeout=20_000)
+    app_page.page.wait_for_function(
+        "el => parseFloat(el.value) === 5000",
+        arg=app_page.row("b damping").locator("input.mantine-NumberInput-input").first.element_handle(),
+        timeout=10_000,
+    )
+    app_page.set_number("L intervals", 30)  # a later change works (it failed with "got 0.0")
+    assert "L=30" in app_page.wait_fit(contains="L=30")
+    assert "b=5000" in app_page.status()
+
+
+def test_fps_change_rereads_the_current_file(app_page: AppPage, tmp_path: Path):
+    app_page.tab("Data")
+    app_page.set_number("fps (0 = file)", 300)
+    app_page.page.locator("input[type=file]").first.set_input_files(str(frame_numbered(tmp_path / "frames.csv")))
+    app_page.wait_fit(contains="frames.csv")
+    page = app_page.page
+    page.get_by_text(re.compile("300 fps")).first.wait_for()
+    page.get_by_text("period 40 ms").first.wait_for()
+    app_page.set_number("fps (0 = file)", 600)  # no new upload
+    page.get_by_text("period 20 ms").first.wait_for(timeout=30_000)
+    page.get_by_text(re.compile("600 fps")).first.wait_for()
+
+
+def test_figures_have_axes_colour_bars_and_legends(app_page: AppPage):
+    app_page.tab("Maps")
+    for title in ("Stiffness c_i(t)", "Equilibrium angle", "Force residual", "Angle error"):
+        fig = app_page.plot(title)
+        fig.wait_for(timeout=20_000)
+        fig.scroll_into_view_if_needed()
+        assert "phase" in fig.locator(".xtitle").text_content()
+        assert "rod" in fig.locator(".ytitle").text_content()
+        assert fig.locator(".colorbar").count() == 1, f"{title} needs a colour bar"
+        assert fig.locator(".cbtitle").first.text_content().strip(), f"{title}: the colour bar names its quantity"
+    app_page.shot("12-maps")
+    app_page.tab("Lines")
+    waves = app_page.plot("Stiffness waves")
+    waves.scroll_into_view_if_needed()
+    assert "log" in waves.locator(".ytitle").text_content()
+    assert waves.locator(".legend .traces").count() >= 2
+    app_page.shot("13-lines")
+
+
+def test_phase_in_the_figures_moves_the_3d_chain(app_page: AppPage):
+    page = app_page.page
+    page.wait_for_timeout(1500)
+    before = page.locator("canvas").first.screenshot()
+    app_page.tab("Maps")
+    cursor = app_page.plot("Stiffness c_i(t)").locator(".shapelayer path").first
+    x0 = cursor.get_attribute("d")
+    app_page.set_number("Phase (3D view)", 0.5)
+    # Plotly redraws its shapes, so the cursor is looked up afresh each time.
+    page.wait_for_function(
+        "d => { const p = [...document.querySelectorAll('.js-plotly-plot')].find(p => "
+        "(p.querySelector('.gtitle') || {}).textContent?.includes('Stiffness c_i(t)'));"
+        " const c = p && p.querySelector('.shapelayer path'); return c && c.getAttribute('d') !== d; }",
+        arg=x0,
+        timeout=20_000,
+    )
+    page.wait_for_timeout(1200)
+    assert page.locator("canvas").first.screenshot() != before, "the 3D chain moved to the new phase"
+    app_page.tab("Beat")
+    assert float(app_page.number_value("Phase")) == pytest.approx(0.5)
+
+
+def test_teacher_hidden_effect_preset_and_screenshots(app_page: AppPage):
+    page = app_page.page
+    for name in ("Beat", "Model", "Data", "Help", "Lines", "History"):
+        app_page.tab(name)
+        app_page.shot(f"tab-{name.lower()}")
+    app_page.tab("Teach")
+    page.get_by_role("button", name="4 · Hidden-effect exercise").click()
+    app_page.wait_fit(contains="hidden_1.csv")
+    assert "law smooth" in app_page.status()
+    page.get_by_role("button", name="Reveal the answer").click()
+    page.get_by_text(re.compile("hidden effect of hidden_1 is fluid_drag")).first.wait_for()
+    page.get_by_role("checkbox", name="Large fonts").check()
+    page.wait_for_timeout(800)
+    app_page.shot("tab-teach")
+    app_page.tab("Effects")
+    app_page.shot("tab-effects")
+    app_page.tab("Maps")
+    app_page.shot("tab-maps")
