@@ -15,6 +15,7 @@ import viser
 
 from .fitting import FitParams, control_laws
 from .help import CONTROLS, figure_svg, hint, long_help
+from .linking import PHASE_LABEL, link_html
 
 FIGURE_PANEL_WIDTH = 640
 COLOUR_MODES = ("chain colour", "K_i (whole beat)", "force residual (now)")
@@ -77,6 +78,7 @@ def build(gui: viser.GuiApi, params: FitParams, n_rods: int, effects: dict[str, 
     """Build every control of one tab, starting from ``params`` on a trace of ``n_rods``."""
     gui.configure_theme(control_width="large", show_share_button=False)
     style = gui.add_html("")
+    gui.add_html(link_html())
     status = gui.add_markdown("**Cilia Beat Lab** · fitting the sample beat…")
     progress = gui.add_progress_bar(100.0, animated=True, visible=False)
     tabs = gui.add_tab_group()
@@ -151,8 +153,9 @@ def build(gui: viser.GuiApi, params: FitParams, n_rods: int, effects: dict[str, 
 
     panel = gui.add_panel()
     with panel.add_tab("Maps", viser.Icon.GRID_DOTS) as maps_tab:
-        plot_phase = gui.add_slider("Phase (3D view)", min=0.0, max=1.0, step=0.001, initial_value=0.0,
-                                    hint="Moves the 3D chains; the dotted line in every figure marks it.")
+        plot_phase = gui.add_slider(PHASE_LABEL, min=0.0, max=1.0, step=0.001, initial_value=0.0,
+                                    hint="Moves the 3D chains; the dotted line in every figure marks it. "
+                                         "Clicking a figure with a phase axis sets it too.")
     with panel.add_tab("Lines", viser.Icon.CHART_LINE) as lines_tab:
         plot_rod = gui.add_slider("Rod for φ(t)", min=1, max=n0, step=1, initial_value=1)
         c_rods = gui.add_text("Rods for c(t)", default_rods(n0))

@@ -204,8 +204,9 @@ class Session:
         if self.trace.source != "ciliary_beat.csv":
             self.load_file(SAMPLE_DIR / "ciliary_beat.csv")
 
-    def _load(self, source: TraceFile, *, uploaded: bool, options: ReadOptions | None = None) -> bool:
-        opts = options or self._options_from_gui()
+    def _load(self, source: TraceFile, *, uploaded: bool, same_file: bool = False) -> bool:
+        """Read ``source`` and fit it; a new file starts without the old file's effects."""
+        opts = self._options_from_gui()
         try:
             trace = read_trace(source, opts)
         except CiliaInputError as exc:
@@ -230,6 +231,9 @@ class Session:
         g = self.gui
         g.n_rods.max = max(g.n_rods.max, trace.n_rods)
         self._set_quietly(g.n_rods, trace.n_rods)
+        if not same_file:  # effects added for one trace are not the next trace's baseline
+            for box in g.effect_boxes.values():
+                self._set_quietly(box, False)
         self.fit.request(label="upload" if uploaded else "file", force=True)
         return True
 
@@ -248,7 +252,7 @@ class Session:
             return
         if self.source is None:
             return
-        if not self._load(self.source, uploaded=False):
+        if not self._load(self.source, uploaded=False, same_file=True):
             self._revert_read_options()
 
     def _revert_read_options(self) -> None:

@@ -333,6 +333,9 @@ def test_upload_that_cannot_be_fitted_keeps_trace(session):
 
 
 def test_good_upload_replaces_trace(session, tmp_path):
+    session.gui.effect_boxes["fluid_drag"].value = True
+    settle(session)
+    assert session.params.effects == ("fluid_drag",)
     path = write_angle_table(tmp_path / "beat8.csv", n_rods=8)
     assert session.on_upload(path.name, path.read_bytes())
     settle(session)
@@ -342,6 +345,7 @@ def test_good_upload_replaces_trace(session, tmp_path):
     assert "beat8.csv" in session.gui.trace_md.content
     assert session.gui.c_rods.value == "1, 2, 4, 8", "rods for c(t) follow the new trace"
     assert session.result.to_json()["params"]["source"] == "beat8.csv"
+    assert session.params.effects == (), "the old trace's effects are not the new trace's baseline"
     assert session.history[-1].label.startswith("beat8.csv")
 
 

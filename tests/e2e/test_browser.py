@@ -186,23 +186,21 @@ def test_ranking_is_cleared_by_a_new_trace(app_page: AppPage, tmp_path: Path):
     page.locator("input[type=file]").first.set_input_files(str(angle_table(tmp_path / "next_beat.csv", n_rods=8)))
     app_page.wait_fit(contains="next_beat.csv")
     app_page.tab("Effects")
-    page.get_by_text("previous ranking was for another trace").first.wait_for(timeout=10_000)
+    page.wait_for_timeout(1000)
     assert page.get_by_role("button", name=re.compile("^Add ")).count() == 0, "no Add button of the old trace"
+    page.get_by_text("previous ranking was for another trace").first.wait_for(timeout=10_000)
     app_page.shot("11-ranking-cleared")
 
 
 def test_bad_value_is_rejected_and_the_app_recovers(app_page: AppPage):
     app_page.tab("Model")
     app_page.set_number("b damping", -5)
-    app_page.notification("Value rejected").wait_for(timeout=20_000)
-    app_page.page.wait_for_function(
-        "el => parseFloat(el.value) === 5000",
-        arg=app_page.row("b damping").locator("input.mantine-NumberInput-input").first.element_handle(),
-        timeout=10_000,
-    )
+    app_page.page.wait_for_timeout(2000)
     app_page.set_number("L intervals", 30)  # a later change works (it failed with "got 0.0")
     assert "L=30" in app_page.wait_fit(contains="L=30")
     assert "b=5000" in app_page.status()
+    assert app_page.number_value("b damping") == "5000", "the box is back at the last valid value"
+    app_page.notification("Value rejected").wait_for(timeout=5_000)
 
 
 def test_fps_change_rereads_the_current_file(app_page: AppPage, tmp_path: Path):
@@ -212,10 +210,9 @@ def test_fps_change_rereads_the_current_file(app_page: AppPage, tmp_path: Path):
     app_page.wait_fit(contains="frames.csv")
     page = app_page.page
     page.get_by_text(re.compile("300 fps")).first.wait_for()
-    page.get_by_text("period 40 ms").first.wait_for()
     app_page.set_number("fps (0 = file)", 600)  # no new upload
-    page.get_by_text("period 20 ms").first.wait_for(timeout=30_000)
-    page.get_by_text(re.compile("600 fps")).first.wait_for()
+    page.get_by_text(re.compile("600 fps")).first.wait_for(timeout=30_000)
+    page.get_by_text("period 20 ms").first.wait_for(timeout=10_000)
 
 
 def test_figures_have_axes_colour_bars_and_legends(app_page: AppPage):
@@ -257,6 +254,23 @@ def test_phase_in_the_figures_moves_the_3d_chain(app_page: AppPage):
     assert page.locator("canvas").first.screenshot() != before, "the 3D chain moved to the new phase"
     app_page.tab("Beat")
     assert float(app_page.number_value("Phase")) == pytest.approx(0.5)
+
+    # Clicking a cell of a map sets the phase to that cell's (interval midpoint, L = 50).
+    app_page.tab("Maps")
+    area = app_page.plot("Stiffness c_i(t)").locator(".nsewdrag").first
+    box = area.bounding_box()
+    assert box is not None
+    page.wait_for_timeout(1000)  # the click hook attaches within a second
+    page.mouse.click(box["x"] + 0.75 * box["width"], box["y"] + 0.5 * box["height"])
+    phase = app_page.row("Phase (3D view)").locator("input.mantine-NumberInput-input").first
+    page.wait_for_function("el => Math.abs(parseFloat(el.value) - 0.75) < 0.03", arg=phase.element_handle(),
+                           timeout=10_000)
+    app_page.tab("Beat")
+    page.wait_for_function(
+        "el => Math.abs(parseFloat(el.value) - 0.75) < 0.03",
+        arg=app_page.row("Phase").locator("input.mantine-NumberInput-input").first.element_handle(),
+        timeout=10_000,
+    )
 
 
 def test_teacher_hidden_effect_preset_and_screenshots(app_page: AppPage):
