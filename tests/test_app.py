@@ -84,6 +84,17 @@ def write_angle_table(path: Path, n_rods: int = 8) -> Path:
     return path
 
 
+def write_frames(path: Path) -> Path:
+    """A 6-point polyline traced in pixels, numbered by frame (no times): 3 beats of 12 frames."""
+    lines = ["frame,point,x,y"]
+    for f in range(36):
+        a = 0.6 * np.sin(2 * np.pi * f / 12)
+        for p in range(6):
+            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 @pytest.fixture(scope="module")
 def running_app():
     app = CiliaApp(load_trace_file(SAMPLE), host="127.0.0.1", port=0, params=FAST)
@@ -291,13 +302,7 @@ def test_typed_values_obey_the_slider_range(session):
 
 
 def test_fps_change_rereads_the_current_file(session, tmp_path):
-    lines = ["frame,point,x,y"]
-    for f in range(36):
-        a = 0.6 * np.sin(2 * np.pi * f / 12)
-        for p in range(6):
-            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
-    path = tmp_path / "frames.csv"
-    path.write_text("\n".join(lines) + "\n")
+    path = write_frames(tmp_path / "frames.csv")
     session.gui.fps.value = 300.0
     assert session.on_upload(path.name, path.read_bytes())
     settle(session)
@@ -352,13 +357,7 @@ def test_good_upload_replaces_trace(session, tmp_path):
 def test_units_are_shown_and_pixel_size_is_used(session, tmp_path):
     """Issue 3: the app shows the trace's units, pixel size and frame rate."""
     assert "units um" in session.gui.trace_md.content and "fps" in session.gui.trace_md.content
-    lines = ["frame,point,x,y"]
-    for f in range(36):
-        a = 0.6 * np.sin(2 * np.pi * f / 12)
-        for p in range(6):
-            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
-    path = tmp_path / "pixels.csv"
-    path.write_text("\n".join(lines) + "\n")
+    path = write_frames(tmp_path / "pixels.csv")
     session.gui.fps.value = 300.0
     session.gui.pixel_size.value = 0.1
     assert session.on_upload(path.name, path.read_bytes())

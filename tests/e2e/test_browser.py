@@ -258,6 +258,7 @@ def test_phase_in_the_figures_moves_the_3d_chain(app_page: AppPage):
     # Clicking a cell of a map sets the phase to that cell's (interval midpoint, L = 50).
     app_page.tab("Maps")
     area = app_page.plot("Stiffness c_i(t)").locator(".nsewdrag").first
+    area.scroll_into_view_if_needed()
     box = area.bounding_box()
     assert box is not None
     page.wait_for_timeout(1000)  # the click hook attaches within a second
