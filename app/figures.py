@@ -81,14 +81,17 @@ def heatmap(
         if finite.size:
             ticks = np.arange(np.floor(finite.min()), np.ceil(finite.max()) + 1)
             bar.update(tickvals=ticks.tolist(), ticktext=[f"1e{int(k)}" for k in ticks])
+    # float32 arrays travel as compact binary (plotly ≥ 6); NaN cells stay empty.
     trace: dict[str, Any] = {
-        "z": np.where(np.isfinite(shown), shown, None).tolist(),
-        "x": np.asarray(x, float).tolist(),
-        "y": rods.tolist(),
-        "customdata": np.where(np.isfinite(z), z, None).tolist(),
-        "hovertemplate": f"rod %{{y}}<br>phase %{{x:.3f}}<br>{quantity} = %{{customdata:.4g}} {unit}<extra></extra>",
+        "z": shown.astype(np.float32),
+        "x": np.asarray(x, np.float32),
+        "y": rods,
+        "hovertemplate": f"rod %{{y}}<br>phase %{{x:.3f}}<br>{quantity} = %{{z:.4g}} {unit}<extra></extra>",
         "colorbar": bar,
     }
+    if log:  # hover shows c itself, not its log
+        trace["customdata"] = z.astype(np.float32)
+        trace["hovertemplate"] = trace["hovertemplate"].replace("%{z:.4g}", "%{customdata:.4g}")
     if diverging:
         trace.update(colorscale="RdBu", reversescale=True, zmid=0.0)
     else:
@@ -154,7 +157,7 @@ def stiffness_lines(result: Any, rods: Sequence[int], *, phase: float | None = N
     fig = go.Figure()
     for i, r in enumerate(rods):
         y = np.append(c[:, r - 1], c[-1, r - 1])
-        fig.add_scatter(x=edges, y=np.where(y > 0, y, None), name=f"rod {r}", line_shape="hv",
+        fig.add_scatter(x=edges, y=np.where(y > 0, y, np.nan), name=f"rod {r}", line_shape="hv",
                         line={"color": LINE_COLOURS[i % len(LINE_COLOURS)], "width": 2},
                         hovertemplate=f"rod {r}<br>phase %{{x:.3f}}<br>c = %{{y:.4g}}<extra></extra>")
     fig.update_layout(**_layout("Stiffness waves c_i(t)", font=font, x_title=PHASE_AXIS,
@@ -167,7 +170,7 @@ def stiffness_lines(result: Any, rods: Sequence[int], *, phase: float | None = N
 def k_per_rod(result: Any, *, font: int = 13) -> go.Figure:
     """K_i, the verification error of each rod, on a log axis."""
     k = np.asarray(result.K, float)
-    fig = go.Figure(go.Scatter(x=np.arange(1, k.size + 1), y=np.where(k > 0, k, None), mode="lines+markers",
+    fig = go.Figure(go.Scatter(x=np.arange(1, k.size + 1), y=np.where(k > 0, k, np.nan), mode="lines+markers",
                                name="K_i", line={"color": _hex(SIMULATED_RGB), "width": 2},
                                hovertemplate="rod %{x}<br>K = %{y:.3g}<extra></extra>"))
     fig.update_layout(**_layout("Verification error K_i per rod", font=font, x_title="rod i (1 = base)",
@@ -183,7 +186,7 @@ def history_plot(
     """An error after each change, numbered, with the change named on hover."""
     x = np.arange(1, len(values) + 1)
     y = np.asarray(values, float)
-    fig = go.Figure(go.Scatter(x=x, y=np.where(np.isfinite(y), y, None), mode="lines+markers", name=y_title,
+    fig = go.Figure(go.Scatter(x=x, y=y, mode="lines+markers", name=y_title,
                                text=list(labels), line={"color": "#222222", "width": 2},
                                hovertemplate="#%{x}: %{text}<br>%{y:.4g}<extra></extra>"))
     fig.update_layout(**_layout(title, font=font, x_title="change #", y_title=y_title, showlegend=False))

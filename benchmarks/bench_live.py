@@ -65,7 +65,7 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=8, help="refits after the first")
     args = ap.parse_args()
 
-    from app.session import load_trace_file  # the app's own loader of the sample
+    from app.loading import load_trace_file  # the app's own loader of the sample
     from cilia_core import fit
 
     sample = load_trace_file(ROOT / "sample_data" / "ciliary_beat.csv")
