@@ -20,12 +20,12 @@ import numpy as np
 import viser
 
 from cilia_core.effects import EFFECTS
-from cilia_core.errors import CiliaInputError
 
 from . import export, figures, layout
 from .controller import Controller
+from .files import Files
 from .fitting import FitParams, FitService, LatestOnlyWorker
-from .loading import ReadOptions, TraceFile, read_trace
+from .loading import TraceFile
 from .playback import Player
 from .ranking import RankingPanel
 from .scene import ChainScene, colormap, colour_key_html
@@ -35,7 +35,6 @@ if TYPE_CHECKING:
     from cilia_core.trace import Trace
 
 DownloadKind = Literal["json", "csv", "html"]
-SHOWN_WARNINGS = 3
 
 
 class Session:
@@ -54,9 +53,6 @@ class Session:
         self.notifications: list[tuple[str, str]] = []  # (title, body), for tests and logs
         self.downloads: list[tuple[str, bytes]] = []
         self.font = 13
-        self.source = source
-        self._source_candidate: TraceFile | None = None
-        self.read_options = ReadOptions()
         self._quiet = threading.local()
         self._closed = threading.Event()
         self._draw_lock = threading.RLock()
@@ -73,9 +69,11 @@ class Session:
                 with client.gui.add_folder("What each effect is", expand_by_default=False):
                     for name, effect in EFFECTS.items():
                         client.gui.add_markdown(f"**{name}** — " + (getattr(effect, "explanation", "") or ""))
+            self.files = Files(g, self.fit, source, notify=self.notify, set_quietly=self._set_quietly,
+                               quietly=self._quietly)
             with g.teach_tab:
                 self.teacher = Teacher(self)
-            self._show_trace(trace)
+            self.files.show_trace(trace)
             self._wire()
         self.plots_worker: LatestOnlyWorker[None] = LatestOnlyWorker(name=f"cilia-plots-{client.client_id}")
         self.player = Player(speed=lambda: float(g.speed.value), on_frame=self._on_play_frame,
@@ -122,8 +120,8 @@ class Session:
         g.plot_rod.on_update(lambda _: self._quietly() or self.redraw_figures(only=("phi",)))
         g.c_rods.on_update(lambda _: self._quietly() or self.redraw_figures(only=("c_lines",)))
         g.upload.on_upload(lambda _: self.on_upload(g.upload.value.name, g.upload.value.content))
-        g.fps.on_update(lambda _: self._on_read_option())
-        g.pixel_size.on_update(lambda _: self._on_read_option())
+        g.fps.on_update(lambda _: self.files.reread())
+        g.pixel_size.on_update(lambda _: self.files.reread())
         g.download_json.on_click(lambda _: self.send_download("json"))
         g.download_csv.on_click(lambda _: self.send_download("csv"))
         g.export_html.on_click(lambda _: self.send_download("html"))
@@ -194,99 +192,23 @@ class Session:
     # --------------------------------------------------------------- files
     def on_upload(self, name: str, content: bytes) -> bool:
         """Read an uploaded trace; on success refit with it, otherwise keep everything."""
-        return self._load(TraceFile.upload(name, content), uploaded=True)
+        return self.files.load(TraceFile.upload(name, content), uploaded=True)
 
     def load_file(self, path: Path) -> bool:
         """Load a file of the server's own (the teacher's presets)."""
-        return self._load(TraceFile.local(path), uploaded=False)
+        return self.files.load(TraceFile.local(path), uploaded=False)
 
     def ensure_sample(self) -> None:
         if self.trace.source != "ciliary_beat.csv":
             self.load_file(SAMPLE_DIR / "ciliary_beat.csv")
-
-    def _load(self, source: TraceFile, *, uploaded: bool, same_file: bool = False) -> bool:
-        """Read ``source`` and fit it; a new file starts without the old file's effects."""
-        opts = self._options_from_gui()
-        try:
-            trace = read_trace(source, opts)
-        except CiliaInputError as exc:
-            title = f"Uploaded, but could not read {source.name}" if uploaded else f"Could not read {source.name}"
-            body = f"{exc} — the current trace and fit are kept."
-            self.gui.upload_md.content = f"⚠ **{title}.** {body}"
-            self.notify(title, body, color="yellow")
-            return False
-        except Exception as exc:  # the core should raise CiliaInputError; be safe anyway
-            traceback.print_exc()
-            self.notify(f"Could not read {source.name}", f"{type(exc).__name__}: {exc}", color="yellow")
-            return False
-        self.gui.upload_md.content = ""
-        if trace.warnings:
-            more = len(trace.warnings) - 1
-            self.notify(f"{source.name}: {len(trace.warnings)} warning(s)",
-                        trace.warnings[0] + (f" (and {more} more in the Data tab)" if more else ""), color="yellow")
-        with self.fit.lock:
-            self.fit.candidate = trace
-            self._source_candidate = source
-            self._candidate_options = opts
-        g = self.gui
-        g.n_rods.max = max(g.n_rods.max, trace.n_rods)
-        self._set_quietly(g.n_rods, trace.n_rods)
-        if not same_file:  # effects added for one trace are not the next trace's baseline
-            for box in g.effect_boxes.values():
-                self._set_quietly(box, False)
-        self.fit.request(label="upload" if uploaded else "file", force=True)
-        return True
-
-    def _options_from_gui(self) -> ReadOptions:
-        fps, px = float(self.gui.fps.value), float(self.gui.pixel_size.value)
-        return ReadOptions(fps=fps if fps > 0 else None, pixel_size=px if px > 0 else None)
-
-    def _on_read_option(self) -> None:
-        """A new frame rate or pixel size re-reads the current file."""
-        if self._quietly():
-            return
-        g = self.gui
-        if float(g.fps.value) < 0 or float(g.pixel_size.value) < 0:
-            self._revert_read_options()
-            self.notify("Value rejected", "fps and µm per pixel must be ≥ 0 (0 = from the file).", color="yellow")
-            return
-        if self.source is None:
-            return
-        if not self._load(self.source, uploaded=False, same_file=True):
-            self._revert_read_options()
-
-    def _revert_read_options(self) -> None:
-        self._set_quietly(self.gui.fps, self.read_options.fps or 0.0)
-        self._set_quietly(self.gui.pixel_size, self.read_options.pixel_size or 0.0)
-
-    def _show_trace(self, trace: Trace) -> None:
-        g = self.gui
-        meta = trace.meta
-        units = [f"format {meta['format']}" if meta.get("format") else "",
-                 f"units {meta['units']}" if meta.get("units") else "",
-                 f"pixel size {meta['pixel_size_um']:g} µm" if meta.get("pixel_size_um") else "pixel size: none",
-                 f"{meta['fps']:g} fps" if meta.get("fps") else "fps: times from the file",
-                 f"cilium {meta['length_um']:.3g} µm" if meta.get("length_um") else ""]
-        period = f"{trace.period * 1e3:.1f} ms (from the file)" if trace.period else "estimated at the fit"
-        warns = list(trace.warnings)
-        shown = "".join(f"\n- ⚠ {w}" for w in warns[:SHOWN_WARNINGS])
-        g.trace_md.content = (f"**Trace** `{trace.source or 'trace'}`: {trace.n_frames} frames, {trace.n_rods} rods, "
-                              f"period {period}.\n\n<small>{' · '.join(u for u in units if u)}</small>{shown}")
-        rest = warns[SHOWN_WARNINGS:]
-        g.warnings_folder.label = f"{len(rest)} more warning(s)"
-        g.warnings_folder.visible = bool(rest)
-        g.warnings_md.content = "\n".join(f"- ⚠ {w}" for w in rest)
 
     # ------------------------------------------------------------ results
     def _on_result(self, trace: Trace, params: FitParams, result: Any, new_trace: bool) -> None:
         g = self.gui
         with self.client.atomic():
             if new_trace:
-                with self.fit.lock:
-                    if self._source_candidate is not None:
-                        self.source, self._source_candidate = self._source_candidate, None
-                        self.read_options = getattr(self, "_candidate_options", self.read_options)
-                self._show_trace(trace)
+                self.files.adopt()
+                self.files.show_trace(trace)
                 self._set_quietly(g.c_rods, layout.default_rods(result.n_rods))
             n = result.n_rods
             g.plot_rod.max = n

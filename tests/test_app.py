@@ -531,3 +531,23 @@ def test_ranking_can_be_cancelled(session, monkeypatch):
     wait_ranking(session)
     assert panel.diagnosis is None, "a cancelled ranking's result is dropped"
     assert session.result is not None
+
+
+# ---------------------------------------------------------- teacher (issue 14)
+def test_teacher_presets_walk_through_the_story(session):
+    teacher = session.teacher
+    teacher.preset("3 · What if the stiffness were constant?")
+    settle(session)
+    assert session.params.control == "smooth" and "law smooth" in session.gui.status.content
+    assert session.gui.colour_key.visible, "colour by K shows its scale"
+    teacher.preset("4 · Hidden-effect exercise")
+    settle(session)
+    assert session.trace.source == "hidden_1.csv" and session.ranking.diagnosis is None
+    assert "/" not in session.gui.trace_md.content.split("`")[1], "the file's name only, no server path"
+    teacher.show_answer()
+    assert "fluid_drag" in teacher.text.content
+    teacher.set_large(True)
+    assert session.font > 13 and "font-size" in session.gui.style.content
+    assert session.figs["c_map"].figure.layout.font.size == session.font
+    session.full_screen()
+    teacher.set_large(False)
