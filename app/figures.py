@@ -96,14 +96,15 @@ def heatmap(
         trace.update(colorscale="RdBu", reversescale=True, zmid=0.0)
     else:
         trace.update(colorscale="Viridis")
-    fig = go.Figure(go.Heatmap(**trace))
-    fig.update_layout(
-        **_layout(title, font=font, x_title=PHASE_AXIS, y_title="rod i"),
-        shapes=_cursor(phase),
-    )
-    fig.update_yaxes(**_rods_axis(n))
-    fig.update_xaxes(range=[0, 1])
-    return fig
+    lay = _layout(title, font=font, x_title=PHASE_AXIS, y_title="rod i", shapes=_cursor(phase))
+    lay["yaxis"] = _rods_axis(n)
+    lay["xaxis"]["range"] = [0, 1]
+    return _figure([{"type": "heatmap", **trace}], lay)
+
+
+def _figure(data: list[dict[str, Any]], layout: dict[str, Any]) -> go.Figure:
+    """One Figure from plain dicts: validated once (update_* calls cost 4× more)."""
+    return go.Figure({"data": data, "layout": layout})
 
 
 def _interval_x(n_intervals: int) -> np.ndarray:
@@ -136,17 +137,18 @@ def phi_lines(result: Any, rod: int, *, phase: float | None = None, font: int = 
     """φ_rod(t): smoothed measurement, the frames it came from, and the simulation."""
     k = int(np.clip(rod, 1, result.phi_smooth.shape[1])) - 1
     t = np.asarray(result.t, float)
-    fig = go.Figure()
-    fig.add_scatter(x=np.asarray(result.frames_phase, float), y=np.asarray(result.phi_frames)[:, k],
-                    mode="markers", name="measured frames", marker={"size": 4, "color": "#888888"})
-    fig.add_scatter(x=t, y=result.phi_smooth[:, k], name="measured (smoothed)",
-                    line={"color": _hex(MEASURED_RGB), "width": 2.5})
-    fig.add_scatter(x=t, y=result.phi_sim[:, k], name="simulated",
-                    line={"color": _hex(SIMULATED_RGB), "width": 2.5, "dash": "dash"})
-    fig.update_layout(**_layout(f"Rod {k + 1}: measured vs simulated", font=font, x_title=PHASE_AXIS,
-                                y_title="φ (rad)"), shapes=_cursor(phase))
-    fig.update_xaxes(range=[0, 1])
-    return fig
+    data = [
+        {"type": "scatter", "x": np.asarray(result.frames_phase, np.float32), "y": np.asarray(result.phi_frames)[:, k],
+         "mode": "markers", "name": "measured frames", "marker": {"size": 4, "color": "#888888"}},
+        {"type": "scatter", "x": t, "y": result.phi_smooth[:, k], "name": "measured (smoothed)",
+         "line": {"color": _hex(MEASURED_RGB), "width": 2.5}},
+        {"type": "scatter", "x": t, "y": result.phi_sim[:, k], "name": "simulated",
+         "line": {"color": _hex(SIMULATED_RGB), "width": 2.5, "dash": "dash"}},
+    ]
+    lay = _layout(f"Rod {k + 1}: measured vs simulated", font=font, x_title=PHASE_AXIS, y_title="φ (rad)",
+                  shapes=_cursor(phase))
+    lay["xaxis"]["range"] = [0, 1]
+    return _figure(data, lay)
 
 
 def stiffness_lines(result: Any, rods: Sequence[int], *, phase: float | None = None, font: int = 13) -> go.Figure:
@@ -154,30 +156,30 @@ def stiffness_lines(result: Any, rods: Sequence[int], *, phase: float | None = N
     c = np.asarray(result.c, float)
     n_int = c.shape[0]
     edges = np.arange(n_int + 1) / n_int
-    fig = go.Figure()
+    data = []
     for i, r in enumerate(rods):
         y = np.append(c[:, r - 1], c[-1, r - 1])
-        fig.add_scatter(x=edges, y=np.where(y > 0, y, np.nan), name=f"rod {r}", line_shape="hv",
-                        line={"color": LINE_COLOURS[i % len(LINE_COLOURS)], "width": 2},
-                        hovertemplate=f"rod {r}<br>phase %{{x:.3f}}<br>c = %{{y:.4g}}<extra></extra>")
-    fig.update_layout(**_layout("Stiffness waves c_i(t)", font=font, x_title=PHASE_AXIS,
-                                y_title="stiffness c (model units, log)"), shapes=_cursor(phase))
-    fig.update_yaxes(type="log", exponentformat="power")
-    fig.update_xaxes(range=[0, 1])
-    return fig
+        data.append({"type": "scatter", "x": edges, "y": np.where(y > 0, y, np.nan), "name": f"rod {r}",
+                     "line": {"color": LINE_COLOURS[i % len(LINE_COLOURS)], "width": 2, "shape": "hv"},
+                     "hovertemplate": f"rod {r}<br>phase %{{x:.3f}}<br>c = %{{y:.4g}}<extra></extra>"})
+    lay = _layout("Stiffness waves c_i(t)", font=font, x_title=PHASE_AXIS, y_title="stiffness c (model units, log)",
+                  shapes=_cursor(phase))
+    lay["yaxis"].update(type="log", exponentformat="power")
+    lay["xaxis"]["range"] = [0, 1]
+    return _figure(data, lay)
 
 
 def k_per_rod(result: Any, *, font: int = 13) -> go.Figure:
     """K_i, the verification error of each rod, on a log axis."""
     k = np.asarray(result.K, float)
-    fig = go.Figure(go.Scatter(x=np.arange(1, k.size + 1), y=np.where(k > 0, k, np.nan), mode="lines+markers",
-                               name="K_i", line={"color": _hex(SIMULATED_RGB), "width": 2},
-                               hovertemplate="rod %{x}<br>K = %{y:.3g}<extra></extra>"))
-    fig.update_layout(**_layout("Verification error K_i per rod", font=font, x_title="rod i (1 = base)",
-                                y_title="K_i = ∫(φ − φ̃)² dt (rad²)", showlegend=False))
-    fig.update_yaxes(type="log", exponentformat="power")
-    fig.update_xaxes(dtick=1 if k.size <= 12 else 2)
-    return fig
+    data = [{"type": "scatter", "x": np.arange(1, k.size + 1), "y": np.where(k > 0, k, np.nan),
+             "mode": "lines+markers", "name": "K_i", "line": {"color": _hex(SIMULATED_RGB), "width": 2},
+             "hovertemplate": "rod %{x}<br>K = %{y:.3g}<extra></extra>"}]
+    lay = _layout("Verification error K_i per rod", font=font, x_title="rod i (1 = base)",
+                  y_title="K_i = ∫(φ − φ̃)² dt (rad²)", showlegend=False)
+    lay["yaxis"].update(type="log", exponentformat="power")
+    lay["xaxis"]["dtick"] = 1 if k.size <= 12 else 2
+    return _figure(data, lay)
 
 
 def history_plot(
@@ -186,11 +188,10 @@ def history_plot(
     """An error after each change, numbered, with the change named on hover."""
     x = np.arange(1, len(values) + 1)
     y = np.asarray(values, float)
-    fig = go.Figure(go.Scatter(x=x, y=y, mode="lines+markers", name=y_title,
-                               text=list(labels), line={"color": "#222222", "width": 2},
-                               hovertemplate="#%{x}: %{text}<br>%{y:.4g}<extra></extra>"))
-    fig.update_layout(**_layout(title, font=font, x_title="change #", y_title=y_title, showlegend=False))
-    fig.update_xaxes(dtick=1)
+    data = [{"type": "scatter", "x": x, "y": y, "mode": "lines+markers", "name": y_title, "text": list(labels),
+             "line": {"color": "#222222", "width": 2}, "hovertemplate": "#%{x}: %{text}<br>%{y:.4g}<extra></extra>"}]
+    lay = _layout(title, font=font, x_title="change #", y_title=y_title, showlegend=False)
+    lay["xaxis"]["dtick"] = 1
     if log:
-        fig.update_yaxes(type="log", exponentformat="power")
-    return fig
+        lay["yaxis"].update(type="log", exponentformat="power")
+    return _figure(data, lay)
