@@ -14,7 +14,7 @@ from typing import Any
 import viser
 
 from .fitting import FitParams, control_laws
-from .help import CONTROLS, figure_svg, hint, long_help
+from .help import CONTROLS, figure_svg, hint, long_help, plain
 from .linking import PHASE_LABEL, link_html
 
 FIGURE_PANEL_WIDTH = 640
@@ -114,7 +114,8 @@ def build(gui: viser.GuiApi, params: FitParams, n_rods: int, effects: dict[str, 
             with gui.add_folder("Effects on/off"):
                 for name, effect in effects.items():
                     text = (getattr(effect, "explanation", "") or "").strip().splitlines()
-                    effect_boxes[name] = gui.add_checkbox(name, name in params.effects, hint=text[0] if text else None)
+                    effect_boxes[name] = gui.add_checkbox(name, name in params.effects,
+                                                          hint=plain(text[0]) if text else None)
         refit_button = gui.add_button("Refit now", icon=viser.Icon.REFRESH)
         gui.add_markdown("\n\n".join(CONTROLS[k] for k in ("N", "L", "b", "C")))
 

@@ -292,3 +292,30 @@ def test_teacher_hidden_effect_preset_and_screenshots(app_page: AppPage):
     app_page.shot("tab-effects")
     app_page.tab("Maps")
     app_page.shot("tab-maps")
+
+
+def test_context_on_screen_follows_the_trace(app_page: AppPage, tmp_path: Path):
+    """Status with C, effects, period and confidence; rods, history and names follow a new trace."""
+    page = app_page.page
+    status = app_page.status()
+    assert "C=∞" in status and "effects: none" in status
+    page.get_by_text(re.compile(r"period 40 ms \(autocorrelation, confidence \d")).first.wait_for()
+    app_page.tab("Data")
+    page.locator("input[type=file]").first.set_input_files(str(angle_table(tmp_path / "eight.csv", n_rods=8)))
+    app_page.wait_fit(contains="eight.csv")
+    text = page.locator("body").inner_text()
+    assert "cilia-upload" not in text and "/tmp" not in text, "file names only, no server paths"
+    app_page.tab("Lines")
+    waves = app_page.plot("Stiffness waves")
+    waves.scroll_into_view_if_needed()
+    legend = waves.locator(".legend").text_content()
+    assert "rod 8" in legend and "rod 20" not in legend, "rods for c(t) follow the 8-rod trace"
+    app_page.tab("History")
+    history = page.locator("table", has=page.locator("th", has_text="rel. residual"))
+    assert history.locator("tbody tr").count() == 1, "the history of the new trace starts afresh"
+    app_page.tab("Beat")
+    row = app_page.row("Colour rods")
+    row.locator("input, select").first.click()
+    page.get_by_role("option", name="K_i (whole beat)").click()
+    page.get_by_text("log10 K_i, simulated rods").first.wait_for(timeout=10_000)
+    app_page.shot("14-colour-by-K")
