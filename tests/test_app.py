@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import viser  # noqa: E402
 import websockets.sync.client  # noqa: E402
+from make_traces import write_frames  # noqa: E402
 from viser import _messages  # noqa: E402
 
 from app import server as app_server  # noqa: E402
@@ -81,17 +82,6 @@ def write_angle_table(path: Path, n_rods: int = 8) -> Path:
     cols = ",".join(["time", *[f"phi_{i + 1}" for i in range(n_rods)]])
     rows = [",".join(f"{v:.9g}" for v in (t, *p)) for t, p in zip(trace.time, phi, strict=True)]
     path.write_text(cols + "\n" + "\n".join(rows) + "\n")
-    return path
-
-
-def write_frames(path: Path) -> Path:
-    """A 6-point polyline traced in pixels, numbered by frame (no times): 3 beats of 12 frames."""
-    lines = ["frame,point,x,y"]
-    for f in range(36):
-        a = 0.6 * np.sin(2 * np.pi * f / 12)
-        for p in range(6):
-            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
-    path.write_text("\n".join(lines) + "\n")
     return path
 
 

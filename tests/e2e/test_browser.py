@@ -6,8 +6,8 @@ import json
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
+from make_traces import write_frames
 
 from .conftest import AppPage, artifacts_dir
 
@@ -166,17 +166,6 @@ def test_add_effect_makes_error_fall(app_page: AppPage):
 
 
 # ------------------------------------------- issue 14: one test per defect found
-def frame_numbered(path: Path) -> Path:
-    """A traced polyline numbered by frame (no times): its period depends on the fps box."""
-    lines = ["frame,point,x,y"]
-    for f in range(36):
-        a = 0.6 * np.sin(2 * np.pi * f / 12)
-        for p in range(6):
-            lines.append(f"{f},{p},{100 + 20 * p * np.sin(a):.4f},{300 - 20 * p * np.cos(a):.4f}")
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 def test_ranking_is_cleared_by_a_new_trace(app_page: AppPage, tmp_path: Path):
     page = app_page.page
     app_page.tab("Effects")
@@ -206,7 +195,7 @@ def test_bad_value_is_rejected_and_the_app_recovers(app_page: AppPage):
 def test_fps_change_rereads_the_current_file(app_page: AppPage, tmp_path: Path):
     app_page.tab("Data")
     app_page.set_number("fps (0 = file)", 300)
-    app_page.page.locator("input[type=file]").first.set_input_files(str(frame_numbered(tmp_path / "frames.csv")))
+    app_page.page.locator("input[type=file]").first.set_input_files(str(write_frames(tmp_path / "frames.csv")))
     app_page.wait_fit(contains="frames.csv")
     page = app_page.page
     page.get_by_text(re.compile("300 fps")).first.wait_for()
