@@ -308,3 +308,26 @@ def test_context_on_screen_follows_the_trace(app_page: AppPage, tmp_path: Path):
     page.get_by_role("option", name="K_i (whole beat)").click()
     page.get_by_text("log10 K_i, simulated rods").first.wait_for(timeout=10_000)
     app_page.shot("14-colour-by-K")
+
+
+def test_ranking_shows_progress_and_can_be_cancelled(app_page: AppPage):
+    page = app_page.page
+    app_page.tab("Model")
+    app_page.set_number("N rods", 30)  # a ranking that lasts long enough to be cancelled (~4× N = 10)
+    app_page.wait_fit(contains="N=30")
+    app_page.tab("Effects")
+    page.get_by_role("button", name="Rank effects").click()
+    cancel = page.get_by_role("button", name="Cancel ranking")
+    cancel.wait_for(timeout=10_000)
+    page.get_by_text(re.compile(r"fitting the smooth law .* · \d+ s · ")).first.wait_for(timeout=10_000)
+    page.locator(".mantine-Progress-root").first.wait_for(timeout=5_000)
+    app_page.shot("15-ranking-progress")
+    cancel.click()
+    page.get_by_text("Ranking cancelled.").first.wait_for(timeout=3_000)
+    assert page.get_by_role("button", name="Rank effects").is_enabled(), "the button is back at once"
+    app_page.tab("Model")
+    app_page.set_number("L intervals", 40)  # the rest of the app works meanwhile
+    assert "N=30 L=40" in app_page.wait_fit(contains="L=40")
+    app_page.tab("Effects")
+    page.wait_for_timeout(500)
+    assert page.get_by_role("button", name=re.compile("^Add ")).count() == 0, "a cancelled ranking is dropped"
