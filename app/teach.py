@@ -58,11 +58,10 @@ class Teacher:
             "explains what to look at."
         )
         self.buttons: dict[str, viser.GuiButtonHandle] = {}
-        for k, name in enumerate(PRESETS):
-            button = gui.add_button(name, icon=viser.Icon.PRESENTATION, order=None)
+        for name in PRESETS:
+            button = gui.add_button(name, icon=viser.Icon.PRESENTATION)
             button.on_click(lambda _, n=name: self.preset(n))
             self.buttons[name] = button
-            del k
         self.reveal = gui.add_button("Reveal the answer", icon=viser.Icon.EYE, visible=False)
         self.reveal.on_click(lambda _: self.show_answer())
         self.large = gui.add_checkbox("Large fonts", False, hint="Bigger text in the panels and figures")
