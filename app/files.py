@@ -46,6 +46,7 @@ class Files:
         self._set_quietly = set_quietly
         self._quietly = quietly
         self._lock = threading.Lock()
+        self._load_lock = threading.RLock()
 
     def adopt(self) -> None:
         """The file just read is now the current one (its fit arrived)."""
@@ -54,7 +55,15 @@ class Files:
                 (self.source, self.read_options), self._candidate = self._candidate, None
 
     def load(self, source: TraceFile, *, uploaded: bool, same_file: bool = False) -> bool:
-        """Read ``source`` and fit it; a new file starts without the old file's effects."""
+        """Read ``source`` and fit it; a new file starts at its own N and without the old file's effects.
+
+        GUI callbacks run concurrently (an fps change, then an upload): one load at a time,
+        so the later one is the one that stays.
+        """
+        with self._load_lock:
+            return self._load(source, uploaded=uploaded, same_file=same_file)
+
+    def _load(self, source: TraceFile, *, uploaded: bool, same_file: bool) -> bool:
         opts = self.options_from_gui()
         try:
             trace = read_trace(source, opts)
@@ -78,10 +87,10 @@ class Files:
         with self.fit.lock:
             self.fit.candidate = trace
         g = self.gui
-        g.n_rods.max = max(g.n_rods.max, trace.n_rods)
-        self._set_quietly(g.n_rods, trace.n_rods)
-        if not same_file:  # effects added for one trace are not the next trace's baseline
-            for box in g.effect_boxes.values():
+        if not same_file:  # a re-read keeps the user's N and effects
+            g.n_rods.max = max(g.n_rods.max, trace.n_rods)
+            self._set_quietly(g.n_rods, trace.n_rods)
+            for box in g.effect_boxes.values():  # one trace's effects are not the next one's baseline
                 self._set_quietly(box, False)
         self.fit.request(label="upload" if uploaded else "file", force=True)
         return True
@@ -99,9 +108,11 @@ class Files:
             self._revert_read_options()
             self._notify("Value rejected", "fps and µm per pixel must be ≥ 0 (0 = from the file).", color="yellow")
             return
-        if self.source is None:
+        with self._lock:  # the newest file: one still being fitted counts
+            newest = self._candidate[0] if self._candidate is not None else self.source
+        if newest is None:
             return
-        if not self.load(self.source, uploaded=False, same_file=True):
+        if not self.load(newest, uploaded=False, same_file=True):
             self._revert_read_options()
 
     def _revert_read_options(self) -> None:
