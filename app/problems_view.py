@@ -57,6 +57,16 @@ def problems_markdown(result: Any) -> str:
     return "\n".join(lines)
 
 
+def diagnosis_problems(diagnosis: Any) -> str:
+    """A diagnosis' ok / problems, coloured like a fit's in the status line, in full."""
+    problems = list(getattr(diagnosis, "problems", []))
+    if not problems:
+        return '<span style="color:#2b8a3e">Diagnosis ok: no problems found.</span>'
+    n = len(problems)
+    head = f'<span style="color:#c92a2a"><b>Diagnosis not ok: {n} problem{"s" if n > 1 else ""}</b></span>'
+    return "\n".join([head, *(f"- ⚠ `{p.kind}`: {html.escape(p.message)}" for p in problems)])
+
+
 def fourier_zip(result: Any, stem: str) -> bytes:
     """The Fourier coefficient tables (cilia_core.fourier) of the fit, zipped."""
     from cilia_core.fourier import fourier_beat

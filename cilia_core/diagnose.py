@@ -236,10 +236,17 @@ class Diagnosis:
                 return s if s.significant and not rivals else None
         return None
 
-    def add(self, effect: str | Effect) -> Diagnosis:
+    def add(
+        self,
+        effect: str | Effect,
+        *,
+        progress: Callable[[float, str], None] | None = None,
+        cancel: threading.Event | None = None,
+    ) -> Diagnosis:
         """Add an effect to the model, refit, re-rank the rest; the history grows by one.
 
         The control law chosen for this model is kept, so the errors stay comparable.
+        ``progress`` and ``cancel`` are passed to :func:`diagnose`.
         """
         if self._trace is None:
             raise ValueError("this diagnosis has no trace attached")
@@ -248,7 +255,7 @@ class Diagnosis:
         opts["control"] = self.control["law"]
         opts["law_size"] = self.control["size"]
         opts["law_offset"] = self.control.get("offset", 0.0)
-        return diagnose(self._trace, history=self.history, **opts)
+        return diagnose(self._trace, history=self.history, progress=progress, cancel=cancel, **opts)
 
     def flags_by_kind(self) -> dict[str, int]:
         out: dict[str, int] = {}

@@ -31,7 +31,7 @@ from viser import _messages
 
 from app import loader, validate
 from app.server import CiliaApp
-from app.session import MAX_UPLOAD_BYTES
+from app.loading import MAX_UPLOAD_BYTES
 from cilia_core.errors import CiliaInputError
 
 running_app = test_app.running_app  # the same module-scoped app fixture (one server here)
@@ -156,13 +156,13 @@ def tab(running_app):
 def start_upload(tab: Tab, size: int, parts: int, name: str = "big.csv") -> str:
     tid = uuid.uuid4().hex
     tab.send(_messages.FileTransferStartUpload(
-        source_component_uuid=tab.sess.upload._impl.uuid, transfer_uuid=tid, filename=name,
+        source_component_uuid=tab.sess.gui.upload._impl.uuid, transfer_uuid=tid, filename=name,
         mime_type="text/csv", part_count=parts, size_bytes=size))
     return tid
 
 
 def send_part(tab: Tab, tid: str, index: int, content: bytes) -> None:
-    tab.send(_messages.FileTransferPart(source_component_uuid=tab.sess.upload._impl.uuid, transfer_uuid=tid,
+    tab.send(_messages.FileTransferPart(source_component_uuid=tab.sess.gui.upload._impl.uuid, transfer_uuid=tid,
                                         part_index=index, content=content))
 
 
@@ -192,7 +192,7 @@ def test_upload_lying_about_its_size_is_dropped_while_streaming(tab):
     title, body = tab.wait_note(n)
     assert title == "Upload refused" and "declared" in body
     assert tid not in states
-    assert tab.sess.upload.value.content == b""
+    assert tab.sess.gui.upload.value.content == b""
 
 
 def test_upload_over_the_limit_by_parts_is_refused(tab):
@@ -222,7 +222,7 @@ def test_good_upload_through_the_websocket_then_memory_is_released(tab, tmp_path
         time.sleep(0.05)
     settle(tab.sess)
     assert tab.sess.result.c.shape[1] == 6
-    assert tab.sess.upload.value.content == b"", "the upload's bytes are not kept"
+    assert tab.sess.gui.upload.value.content == b"", "the upload's bytes are not kept"
     assert not any("/tmp" in b or "cilia-upload" in b for _, b in tab.sess.notifications)
 
 
@@ -231,47 +231,47 @@ def test_crafted_gui_values_cannot_break_a_tab(tab):
     sess = tab.sess
     before = sess.result
     crafted = [
-        (sess.phase_slider, float("nan")),
-        (sess.phase_slider, float("inf")),
-        (sess.n_rods, 1),
-        (sess.n_rods, 10**9),
-        (sess.n_intervals, -5),
-        (sess.damping, float("nan")),
-        (sess.damping, -1.0),
-        (sess.stiffness_max, float("inf")),
-        (sess.smoothing_auto, False),
-        (sess.smoothing_log, 1e308),
-        (sess.control, "nonsense"),
+        (sess.gui.phase_slider, float("nan")),
+        (sess.gui.phase_slider, float("inf")),
+        (sess.gui.n_rods, 1),
+        (sess.gui.n_rods, 10**9),
+        (sess.gui.n_intervals, -5),
+        (sess.gui.damping, float("nan")),
+        (sess.gui.damping, -1.0),
+        (sess.gui.stiffness_max, float("inf")),
+        (sess.gui.smoothing_auto, False),
+        (sess.gui.smoothing_log, 1e308),
+        (sess.gui.control, "nonsense"),
     ]
     for handle, value in crafted:
         good = handle.value
         n = len(sess.notifications)
         tab.set(handle, value)
-        if handle is sess.smoothing_auto:
+        if handle is sess.gui.smoothing_auto:
             settle(sess)
             continue
         title, body = tab.wait_note(n)
         assert "refused" in title.lower() or "refused" in body, (title, body)
         handle.value = good  # what the user (or the control's revert) does next
     # A crafted max does not widen the range either (viser refuses the prop; N is checked).
-    tab.send(_messages.GuiUpdateMessage(sess.n_rods._impl.uuid, {"max": 10**9}))
+    tab.send(_messages.GuiUpdateMessage(sess.gui.n_rods._impl.uuid, {"max": 10**9}))
     n = len(sess.notifications)
-    tab.set(sess.n_rods, 5000)
+    tab.set(sess.gui.n_rods, 5000)
     assert "N rods" in tab.wait_note(n)[1]
-    sess.n_rods.value = 10
+    sess.gui.n_rods.value = 10
     settle(sess)
     p = sess.params  # only valid settings reached a fit (unticking auto smoothing did)
     assert (p.n_rods, p.n_intervals, p.damping, p.control) == (10, 20, 5000.0, "free")
     assert math.isinf(p.stiffness_max) and (p.smoothing is None or math.isfinite(p.smoothing))
     # The tab still works: valid values refit and redraw.
-    for handle, value in ((sess.smoothing_log, -6.0), (sess.n_intervals, 12)):
+    for handle, value in ((sess.gui.smoothing_log, -6.0), (sess.gui.n_intervals, 12)):
         tab.set(handle, value)
     deadline = time.monotonic() + WAIT
     while sess.result is before or sess.result.c.shape[0] != 12:
         assert time.monotonic() < deadline, sess.notifications[-3:]
         time.sleep(0.05)
     settle(sess)
-    tab.set(sess.phase_slider, 0.25)
+    tab.set(sess.gui.phase_slider, 0.25)
     time.sleep(0.3)
     assert sess.phase == pytest.approx(0.25)
     sess.draw_scene(phase=0.5)
