@@ -30,8 +30,8 @@ from test_app import WAIT, open_session, settle, write_angle_table
 from viser import _messages
 
 from app import loader, validate
-from app.server import CiliaApp
 from app.loading import MAX_UPLOAD_BYTES
+from app.server import CiliaApp
 from cilia_core.errors import CiliaInputError
 
 running_app = test_app.running_app  # the same module-scoped app fixture (one server here)
