@@ -15,14 +15,14 @@ import viser
 from . import security
 from .fitting import FitParams, FitService
 from .loader import cleanup_uploads, hide_paths, sweep_stale_uploads
-from .session import MAX_UPLOAD_BYTES, Session, load_trace_file
+from .loading import MAX_UPLOAD_BYTES, TraceFile, load_trace_file
+from .scene import CAMERA_LOOK_AT, CAMERA_POSITION
+from .session import Session
 from .uploads import forget_upload, guard_uploads
 
 if TYPE_CHECKING:
     from cilia_core.trace import Trace
 
-CAMERA_POSITION = (0.3, -1.55, 0.75)
-CAMERA_LOOK_AT = (0.05, 0.0, 0.42)
 SAMPLE_TRACE = Path(__file__).resolve().parent.parent / "sample_data" / "ciliary_beat.csv"
 
 
@@ -48,8 +48,10 @@ class CiliaApp:
         params: FitParams | None = None,
         service: FitService | None = None,
         verbose: bool = False,
+        source: TraceFile | None = None,
     ) -> None:
         self.trace = trace
+        self.source = source  # the file behind ``trace``, re-read when a tab changes its units
         self.default_params = params or FitParams(n_rods=trace.n_rods)
         self.service = service or FitService()
         self.sessions: dict[int, Session] = {}
@@ -83,7 +85,9 @@ class CiliaApp:
 
     def _connect(self, client: viser.ClientHandle) -> None:
         try:
-            session = Session(client, self)
+            session = Session(
+                client, trace=self.trace, params=self.default_params, service=self.service, source=self.source
+            )
         except Exception as exc:  # tell the tab instead of leaving it blank
             traceback.print_exc()
             client.add_notification(
@@ -103,7 +107,7 @@ class CiliaApp:
             session.notify("Upload refused", f"{name}: {reason}; nothing was changed.", color="red")
 
         guard_uploads(client.gui, limit=MAX_UPLOAD_BYTES, refuse=refuse)
-        button = getattr(session, "upload", None)
+        button = getattr(getattr(session, "gui", None), "upload", None)
         if button is not None:
             impl = button._impl
             impl.update_cb = [_then_forget(cb, button) for cb in impl.update_cb]
@@ -155,14 +159,16 @@ def serve(
         )
     if trace is None:
         trace = SAMPLE_TRACE
+    source = None
     if isinstance(trace, str | Path):
+        source = TraceFile.local(Path(trace))
         trace = load_trace_file(Path(trace))
     if n_intervals is None:  # 50, capped at the trace's frames per beat (as `cilia fit`)
         from cilia_core.pipeline import default_intervals
 
         n_intervals = default_intervals(trace)[0]
     params = FitParams(n_rods=n_rods or trace.n_rods, n_intervals=n_intervals)
-    app = CiliaApp(trace, host=host, port=port, params=params, verbose=verbose)
+    app = CiliaApp(trace, host=host, port=port, params=params, verbose=verbose, source=source)
     if verbose:
         print(f"Cilia Beat Lab: open {app.url} in a browser (Ctrl+C to stop)")
     if not block:

@@ -238,10 +238,17 @@ class Diagnosis:
                 return s if s.significant and not rivals else None
         return None
 
-    def add(self, effect: str | Effect) -> Diagnosis:
+    def add(
+        self,
+        effect: str | Effect,
+        *,
+        progress: Callable[[float, str], None] | None = None,
+        cancel: threading.Event | None = None,
+    ) -> Diagnosis:
         """Add an effect to the model, refit, re-rank the rest; the history grows by one.
 
         The new model keeps the law the effect was scored with in this ranking.
+        ``progress`` and ``cancel`` are passed to :func:`diagnose`.
         """
         if self._trace is None:
             raise ValueError("this diagnosis has no trace attached")
@@ -251,7 +258,7 @@ class Diagnosis:
         spec = self._pair_laws.get(name)
         if spec is not None:  # the law this effect was scored with
             opts["control"], opts["law_size"], opts["law_offset"] = spec.law, spec.size, spec.offset
-        return diagnose(self._trace, history=self.history, **opts)
+        return diagnose(self._trace, history=self.history, progress=progress, cancel=cancel, **opts)
 
     def flags_by_kind(self) -> dict[str, int]:
         out: dict[str, int] = {}
