@@ -495,7 +495,7 @@ def test_rank_add_and_follow_the_trace(session, tmp_path):
     wait_ranking(session)
     settle(session)
     added = panel.diagnosis
-    assert added.control["label"] == diag.control["label"], "adding an effect keeps the chosen law"
+    assert added.control["label"] == top.law, "adding an effect keeps the law it was scored with"
     entries = added.history.entries
     assert len(entries) == 2 and top.effect in entries[-1].model
     assert entries[-1].error < entries[0].error, "adding the best effect lowers the error"

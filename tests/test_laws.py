@@ -125,7 +125,8 @@ def test_fit_routes_the_smooth_law_and_effects():
                               noise_deg=0.0)
     base = fit(beat.trace, control="smooth", n_intervals=20)
     with_eff = fit(beat.trace, control="smooth", effects=("quadratic_damping",), n_intervals=20)
-    assert base.solver_stats["method"] == with_eff.solver_stats["method"] == "Radau"
+    # the smooth law's ψ⁰(t) and quadratic damping are compiled into the BDF3 kernel
+    assert base.solver_stats["method"] == with_eff.solver_stats["method"] == "BDF3"
     assert set(with_eff.effects) == {"quadratic_damping"}
     assert with_eff.effects["quadratic_damping"]["b2"] == pytest.approx(250, rel=0.1)
     assert any("identif" in k for k in with_eff.timings)
