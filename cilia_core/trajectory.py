@@ -189,10 +189,7 @@ def identify_control(
     lf = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size, stiffness_max=stiffness_max,
                          weak_intervals=20 if functional == "weak" else None,
                          phi=s["phi"], dphi=s["dphi"], damping=fold.damping, force=force)
-    if lf.info.get("status", 0) < 0:
-        raise CiliaSolverError(f"bounded least squares of the {spec.label} law failed: "
-                               f"{lf.info.get('message', 'status ' + str(lf.info['status']))}")
-    return lf.control
+    return lf.control  # (identify_smooth raises CiliaSolverError if its solver fails)
 
 
 def fold_residual(
