@@ -24,10 +24,11 @@ dissipative effect could "explain").
    switches, the identification) leaves errors of a few per cent that any flexible force
    absorbs; such a residual is smooth in phase, not noise, and the IC alone would count a
    small gain many times over.
-4. **Confounding.** Significant candidates are ranked by the error they leave. Another
-   significant effect is listed in ``confounded_with`` unless this one leaves a 10%
-   lower held-out error *and* a lower one in every fold; a richer law, if it leaves an
-   error as low. ``best`` is None when the top effect is confounded with another effect.
+4. **Confounding.** Significant candidates are ranked by the error they leave. Two
+   candidates (significant effects, or a richer law) are told apart when one leaves a
+   10% lower held-out error *and* a lower one in every fold; otherwise each is listed in
+   the other's ``confounded_with``. ``best`` is None when the top effect is confounded
+   with another effect.
 """
 
 from __future__ import annotations
@@ -667,8 +668,7 @@ def diagnose(
         if sc.significant:
             conf = tuple(o.effect for o in ranking if o.effect != sc.effect
                          and (o.significant or o.kind == "control")
-                         and not told_apart(sc, o)
-                         and (o.kind == "effect" or o.error_after <= sc.error_after))
+                         and not told_apart(sc, o) and not told_apart(o, sc))
         out.append(_replace(sc, confounded_with=conf))
     # best first: significant effects by the error they leave, then the rest
     ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.error_after))
