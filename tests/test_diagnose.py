@@ -26,7 +26,7 @@ NULLS = ("hidden_2", "hidden_5")
 FOUND = ("hidden_1", "hidden_3", "hidden_4", "hidden_6", "hidden_7")  # first, significant
 # relative tolerance on the main coefficient. Issue 10 asks for 15%; two beats do not meet
 # it and are held to what they reach (measured: hidden_1 ξ_n −17%, the held-out error is
-# flat along ξ_t/ξ_n within 1% from (7.3, 16.7) to (10, 20); hidden_7 b2 −28%)
+# flat along ξ_t/ξ_n within 1% from (7.3, 16.7) to (10, 20); hidden_7 b2 −30%)
 TOLERANCE = {"hidden_1": 0.20, "hidden_3": 0.15, "hidden_4": 0.15, "hidden_6": 0.15,
              "hidden_7": 0.35}
 
