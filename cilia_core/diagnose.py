@@ -39,25 +39,27 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 
-from .chain import resample_chain
+from .chain import resample_chain, to_relative
 from .effects import EFFECTS, Effect, make_effect, make_effects
 from .errors import CiliaCancelled, CiliaInputError
-from .forward import simulate
+from .forward import Control, simulate
 from .identify import identify_free, psi0_bounds
-from .laws import LAWS, LawFit
+from .laws import LAWS, LawFit, identify_smooth
 from .pipeline import check_params, input_problems, resolve_period
 from .problems import HELD_OUT_MAX, Problem
-from .smoothing import fold_phase
+from .smoothing import fold_phase, smooth_periodic
 from .trace import Trace
 from .trajectory import (
     EffectFit,
     Fold,
     LawSpec,
+    bound_effects,
+    effect_force,
     effective_count,
     fit_effect,
     force_space_start,
@@ -669,18 +671,16 @@ def diagnose(
             conf = tuple(o.effect for o in ranking if o.effect != sc.effect
                          and (o.significant or o.kind == "control")
                          and not told_apart(sc, o) and not told_apart(o, sc))
-        out.append(_replace(sc, confounded_with=conf))
+        out.append(replace(sc, confounded_with=conf))
     # best first: significant effects by the error they leave, then the rest
     ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.error_after))
 
     # where it fails: the whole recording, the chosen law, by rod × phase bin
     t0 = time.perf_counter()
-    full = make_folds(phase, phi_frames, np.zeros(phase.size, int), [0], damping=damping,
-                      smoothing=smoothing)[0][0] if len(complete) < 2 else None
     force_map, angle_map, flags = _where_it_fails(
-        folds, phase, phi_frames, spec, included, inc_theta, damping=damping,
+        phase, phi_frames, spec, included, inc_theta, damping=damping,
         stiffness_max=stiffness_max, n_bins=n_bins, simulate_angles=simulate_angles,
-        smoothing=smoothing, full=full)
+        smoothing=smoothing)
     timings["maps"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
 
@@ -722,23 +722,12 @@ def diagnose(
     return diag
 
 
-def _replace(score: EffectScore, **kw) -> EffectScore:
-    from dataclasses import replace
-
-    return replace(score, **kw)
-
-
-def _where_it_fails(folds, phase, phi_frames, spec: LawSpec, included, theta, *, damping,
-                    stiffness_max, n_bins, simulate_angles, smoothing, full):
+def _where_it_fails(phase, phi_frames, spec: LawSpec, included, theta, *, damping,
+                    stiffness_max, n_bins, simulate_angles, smoothing):
     """Force residual and forward angle error by rod × phase bin, and implausible parameters.
 
-    Uses the first fold's training smoothing (all beats but one), or the whole beat.
+    Uses one smoothing of the whole recording under the chosen law.
     """
-    from .chain import to_relative
-    from .laws import identify_smooth
-    from .smoothing import smooth_periodic
-    from .trajectory import bound_effects, effect_force
-
     sb = smooth_periodic(phase, phi_frames, lam=smoothing)
     fold = Fold(sb, phase, phi_frames, damping)
     g = spec.grid()
@@ -749,8 +738,6 @@ def _where_it_fails(folds, phase, phi_frames, spec: LawSpec, included, theta, *,
         ident = identify_free(s["psi"], y, spec.size, stiffness_max=stiffness_max)
         m = g // spec.size
         model = -np.repeat(ident.c, m, 0) * s["psi"] + np.repeat(ident.d, m, 0)
-        from .forward import Control
-
         ctl = Control(ident.c, ident.psi0)
         lawfit = None
     else:
