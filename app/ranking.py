@@ -55,6 +55,7 @@ def run_ranking(
     cancel: threading.Event,
     history: ErrorHistory | None = None,
     add: Any = None,
+    calibrate: bool = False,
 ) -> Any:
     """Rank the effects for ``trace`` under ``settings`` (or add ``add`` to a diagnosis).
 
@@ -79,6 +80,7 @@ def run_ranking(
                 smoothing=settings.smoothing,
                 effects=settings.effects,
                 history=history,
+                calibrate=calibrate,
                 progress=progress,
                 cancel=cancel,
             )
@@ -135,6 +137,10 @@ class RankingPanel:
         self.add_buttons: dict[str, viser.GuiButtonHandle] = {}
         self.diag_plot: viser.GuiPlotlyHandle | None = None
         gui = client.gui
+        self.calibrate_box = gui.add_checkbox(
+            "Calibrate", initial_value=False,
+            hint="p-values from null beats simulated without each screened effect (minutes); "
+                 "off: the screen alone decides, and the table says the verdicts are uncalibrated")
         self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
         self.cancel_button = gui.add_button("Cancel ranking", icon=viser.Icon.X, color="red", visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
@@ -173,8 +179,10 @@ class RankingPanel:
             if self._history_key != base:  # a new trace or new settings start a new history
                 self._history, self._history_key = ErrorHistory(), base
             history = self._history
+        calibrate = bool(self.calibrate_box.value)
         self._start(key, "ranking", lambda job: run_ranking(trace, params, progress=job.report,
-                                                          cancel=job.cancel, history=history))
+                                                          cancel=job.cancel, history=history,
+                                                          calibrate=calibrate))
 
     def add(self, name: str) -> None:
         """Add an effect: the fit takes it too, and the rest is re-ranked."""
@@ -309,13 +317,16 @@ class RankingPanel:
             "",
             problems_view.diagnosis_problems(diagnosis),
             "",
-            "| candidate | kind | law | before | after | gain | ΔIC | significant | confounded with |",
-            "|---|---|---|---|---|---|---|---|---|",
+            f"**Verdicts:** {html.escape(diagnosis.calibration_text().removeprefix('verdicts: '))}",
+            "",
+            "| candidate | kind | law | before | after | gain | ΔIC | p (Holm) | significant | confounded with |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for score in diagnosis.ranking:
+            pv = "–" if score.p_value is None else f"{score.p_value:.2g} ({score.p_adjusted:.2g})"
             rows.append(
                 f"| {score.effect} | {score.kind} | {score.law} | {score.error_before:.4g} | "
-                f"{score.error_after:.4g} | {score.gain:+.1%} | {score.delta_ic:+.1f} | "
+                f"{score.error_after:.4g} | {score.gain:+.1%} | {score.delta_ic:+.1f} | {pv} | "
                 f"{'**yes**' if score.significant else 'no'} | {', '.join(score.confounded_with) or '–'} |"
             )
         flags = diagnosis.flags_by_kind()

@@ -109,6 +109,18 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--min-gain", type=_number, default=0.25,
                    help="least share of the held-out error an effect must remove to be significant "
                    "(default: %(default)g)")
+    d.add_argument("--fast", action="store_true",
+                   help="skip the calibration (no null beats, no p-values): quicker, and the verdicts "
+                   "are uncalibrated")
+    d.add_argument("--alpha", type=_number, default=0.01,
+                   help="family-wise error rate of the calibrated test, Holm over the effects tried "
+                   "(default: %(default)g)")
+    d.add_argument("--null-beats", type=int, default=100,
+                   help="null replicates per screened effect for its p-value (default: %(default)d)")
+    d.add_argument("--seed", type=int, default=0, help="seed of the null replicates' noise")
+    d.add_argument("--calibration-budget", type=_number, default=1800.0,
+                   help="seconds the null replicates may take; an effect left incomplete is not judged "
+                   "significant (default: %(default)g)")
     d.add_argument("--jobs", type=int, default=None,
                    help="worker processes for the candidates (default: every core)")
     d.add_argument("--functional", choices=["weak", "strong"], default="weak",
@@ -233,7 +245,9 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
                       law_size=args.law_size, effects=_effects(args.effects),
                       min_delta_ic=args.min_delta_ic, min_gain=args.min_gain, n_jobs=args.jobs,
-                      functional=args.functional, progress=progress)
+                      functional=args.functional, calibrate=not args.fast, n_null=args.null_beats,
+                      alpha=args.alpha, seed=args.seed, calibration_budget=args.calibration_budget,
+                      progress=progress)
     finally:
         if bar is not None:
             bar.close()

@@ -43,10 +43,12 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
+from .calibrate import bootstrap_p_value, estimate_noise, holm_adjust, null_motion, score_replicate
 from .chain import resample_chain, to_relative
 from .effects import EFFECTS, Effect, make_effect, make_effects
-from .errors import CiliaCancelled, CiliaInputError
+from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .forward import Control, simulate
 from .identify import identify_free, psi0_bounds
 from .laws import LAWS, LawFit, identify_smooth
@@ -84,6 +86,9 @@ DEFAULT_LADDER: tuple[LawSpec, ...] = (
 )
 ControlChoice = Literal["auto", "free", "smooth"]
 CONFOUND_RATIO = 1.10  # a candidate is told apart only if its error is 10% lower, in every fold
+DEFAULT_NULL_REPLICATES = 100
+DEFAULT_ALPHA = 0.01
+DEFAULT_CALIBRATION_BUDGET = 1800.0  # s of null replicates per diagnosis
 EFFECT_LAW_WINDOW = 10.0  # effects are also tried on simpler laws whose error is within this factor
 
 
@@ -108,7 +113,9 @@ class EffectScore:
     folds_improved: int = 0
     n_folds: int = 0
     explanation: str = ""
-    p_value: float | None = None
+    p_value: float | None = None  # bootstrap p (calibrated runs; None: not tested)
+    p_adjusted: float | None = None  # Holm-adjusted over the effects tried
+    p_method: str = ""
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -120,7 +127,8 @@ class EffectScore:
             "delta_ic": _f(self.delta_ic), "n_params": int(self.n_params), "law": self.law,
             "gain_same_law": _f(self.gain_same_law),
             "folds_improved": int(self.folds_improved), "n_folds": int(self.n_folds),
-            "p_value": self.p_value, "explanation": self.explanation,
+            "p_value": self.p_value, "p_adjusted": self.p_adjusted, "p_method": self.p_method,
+            "explanation": self.explanation,
         }
 
 
@@ -217,6 +225,7 @@ class Diagnosis:
     flags: list[ImplausibleFlag]
     history: ErrorHistory
     params: dict[str, Any]
+    calibration: dict[str, Any] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     _trace: Trace | None = field(default=None, repr=False)
@@ -295,23 +304,36 @@ class Diagnosis:
             "history": self.history.to_json(),
             "params": self.params,
             "timings_s": {k: float(v) for k, v in self.timings.items()},
+            "calibration": self.calibration,
+            "noise_rad": self.calibration.get("noise_rad"),
         }
+
+    def calibration_text(self) -> str:
+        """One line: how the verdicts were reached."""
+        c = self.calibration
+        if not c.get("calibrated"):
+            return ("verdicts: UNCALIBRATED (screen only: ΔIC, every fold, gain floor; run without "
+                    "--fast for p-values)")
+        return (f"verdicts: calibrated, {c['n_null']} null beats per screened effect, "
+                f"{c['correction']}, alpha {c['alpha']:g}; noise σ̂ = {c['noise_deg']:.3g}°")
 
     def summary(self) -> str:
         """Plain-text table of the ranking, as the CLI prints it."""
         lines = [f"control law: {self.control['label']} ({self.control['reason']})",
                  f"model: {self.model_label}   held-out error {self.base_error:.4g} "
                  f"({self.base_error_deg:.3g}°)",
-                 f"{'candidate':26s} {'before':>8s} {'after':>8s} {'gain':>7s} {'ΔIC':>8s}  sig  "
-                 f"{'with law':16s} coefficients"]
+                 self.calibration_text(),
+                 f"{'candidate':26s} {'before':>8s} {'after':>8s} {'gain':>7s} {'ΔIC':>8s} "
+                 f"{'p':>8s}  sig  {'with law':16s} coefficients"]
         for s in self.ranking:
             co = ", ".join(f"{k}={v:.4g}±{s.uncertainty.get(k, np.nan):.2g}"
                            for k, v in s.coefficients.items())
             name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
             sig = "yes" if s.significant else " no"
             extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""
+            pv = "–" if s.p_value is None else f"{s.p_value:.2g}"
             lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
-                         f"{s.delta_ic:8.1f}  {sig}  {s.law:16s} {co}{extra}")
+                         f"{s.delta_ic:8.1f} {pv:>8s}  {sig}  {s.law:16s} {co}{extra}")
         if self.problems:
             lines.append("problems:")
             lines += [f"  - {p.kind}: {p.message}" for p in self.problems]
@@ -330,12 +352,27 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(payload: dict[str, Any]) -> None:
+    # one BLAS thread per worker: the identification's small dense products are 10-90×
+    # slower when OpenBLAS threads compete with the other workers for the cores (measured
+    # on the 2-core machine: 0.44 s against 0.005 s for one 6400 × 48 normal matrix)
+    threadpool_limits(limits=1)
     _WORKER.clear()
     _WORKER.update(payload)
 
 
 def _run_task(task: tuple) -> tuple:
     kind, key, kw = task
+    if kind == "null":  # one bootstrap replicate: fresh noise on the null motion, scored anew
+        nul = _WORKER["null"]
+        rng = np.random.default_rng(kw["seed"])
+        clean = nul["clean"][kw["law"]]
+        phi = clean + nul["sigma"] * rng.standard_normal(clean.shape)
+        try:
+            lam, gain = score_replicate(nul["phase"], phi, nul["beat"], nul["beats"], kw["spec"],
+                                        kw["effect"], **nul["options"])
+        except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
+            lam, gain = np.nan, np.nan
+        return key, (lam, gain)
     folds = _WORKER["folds"]
     if kind == "law":
         r, failed = heldout_residual(folds, kw.pop("spec"), **kw)
@@ -343,19 +380,23 @@ def _run_task(task: tuple) -> tuple:
     return key, fit_effect(folds, kw.pop("spec"), kw.pop("effect"), **kw)
 
 
-def _map_tasks(tasks: list[tuple], folds: list[Fold], *, n_jobs: int,
-               on_done: Callable[[Any, Any], None], cancel: threading.Event | None) -> None:
+def _map_tasks(tasks: list[tuple], folds: list[Fold] | None, *, n_jobs: int,
+               on_done: Callable[[Any, Any], None], cancel: threading.Event | None,
+               payload: dict[str, Any] | None = None) -> None:
     """Run tasks (in worker processes when n_jobs > 1); call on_done(key, result) as each ends."""
     def check() -> None:
         if cancel is not None and cancel.is_set():
             raise CiliaCancelled("diagnosis cancelled")
 
+    data = {"folds": folds, **(payload or {})}
     if n_jobs <= 1 or len(tasks) <= 1:
-        _init_worker({"folds": folds})
-        for t in tasks:
-            check()
-            key, res = _run_task(t)
-            on_done(key, res)
+        _WORKER.clear()
+        _WORKER.update(data)
+        with threadpool_limits(limits=1):
+            for t in tasks:
+                check()
+                key, res = _run_task(t)
+                on_done(key, res)
         return
     # fork is cheapest and works from unguarded scripts; with other threads alive (the
     # app) a fork could copy a held lock, so a fork server (preloaded with us) is used
@@ -365,7 +406,7 @@ def _map_tasks(tasks: list[tuple], folds: list[Fold], *, n_jobs: int,
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["cilia_core.diagnose"])
     pool = ctx.Pool(min(n_jobs, len(tasks)), initializer=_init_worker,
-                    initargs=({"folds": folds},))
+                    initargs=(data,))
     try:
         pending = pool.imap_unordered(_run_task, tasks)
         for _ in range(len(tasks)):
@@ -425,6 +466,11 @@ def diagnose(
     history: ErrorHistory | None = None,
     n_jobs: int | None = None,
     max_nfev: int = 12,
+    calibrate: bool = False,
+    n_null: int = DEFAULT_NULL_REPLICATES,
+    alpha: float = DEFAULT_ALPHA,
+    seed: int = 0,
+    calibration_budget: float = DEFAULT_CALIBRATION_BUDGET,
     progress: Callable[[float, str], None] | None = None,
     cancel: threading.Event | None = None,
 ) -> Diagnosis:
@@ -436,6 +482,14 @@ def diagnose(
     way); ``candidates`` defaults to every registered effect. ``n_jobs`` worker processes
     (default: every core) score the candidates; ``progress(fraction, text)`` is called as
     work ends, and setting ``cancel`` stops the work with :class:`CiliaCancelled`.
+
+    ``calibrate`` tests every effect that passes the screen (ΔIC, every fold, ``min_gain``)
+    by a parametric bootstrap of ``n_null`` null beats (:mod:`cilia_core.calibrate`): it is
+    significant when its Holm-adjusted p-value over the candidates tried is below
+    ``alpha``. Without it (the default here, ``--fast`` in the CLI) the screen alone
+    decides, and the diagnosis says its verdicts are uncalibrated. An effect whose
+    replicates do not all finish within ``calibration_budget`` seconds is not judged
+    significant, and says so.
     """
     t_start = time.perf_counter()
     n_rods = trace.n_rods if n_rods is None else n_rods
@@ -451,6 +505,12 @@ def diagnose(
         raise CiliaInputError(f"min_gain must be in [0, 1), got {min_gain}")
     if not (np.isfinite(min_delta_ic) and min_delta_ic >= 0):
         raise CiliaInputError(f"min_delta_ic must be a number ≥ 0, got {min_delta_ic}")
+    if not (isinstance(alpha, float | int) and 0 < alpha < 1):
+        raise CiliaInputError(f"alpha must be in (0, 1), got {alpha}")
+    if not (isinstance(calibration_budget, float | int) and calibration_budget > 0):
+        raise CiliaInputError(f"calibration budget must be a number of seconds > 0, got {calibration_budget}")
+    if calibrate and not (isinstance(n_null, int | np.integer) and 2 <= n_null <= 10_000):
+        raise CiliaInputError(f"n_null (null replicates) must be an integer in 2…10000, got {n_null}")
     effects_in = tuple(effects)
     included = make_effects(effects_in)
     names_in = {e.name for e in included}
@@ -461,7 +521,8 @@ def diagnose(
                    effects=effects_in, candidates=candidates, stiffness_max=stiffness_max,
                    smoothing=smoothing, period=period, functional=functional,
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
-                   n_jobs=n_jobs, max_nfev=max_nfev)
+                   n_jobs=n_jobs, max_nfev=max_nfev, calibrate=calibrate, n_null=n_null,
+                   alpha=alpha, seed=seed, calibration_budget=calibration_budget)
     jobs = os.cpu_count() or 1 if n_jobs is None else max(1, int(n_jobs))
     timings: dict[str, float] = {}
     say = progress or (lambda frac, text: None)
@@ -487,7 +548,8 @@ def diagnose(
 
     def step(text: str) -> None:
         done[0] += 1
-        say(min(0.98, 0.02 + 0.96 * done[0] / max(n_units, 1)), text)
+        top = 0.88 if calibrate else 0.98
+        say(min(top, 0.02 + (top - 0.02) * done[0] / max(n_units, 1)), text)
 
     def rel(rss: float) -> float:
         return float(np.sqrt(rss / n_obs)) / scale
@@ -648,6 +710,17 @@ def diagnose(
                 gain=float(1.0 - np.sqrt(rss / base_rss)) if base_rss > 0 else 0.0,
                 law=sp.label, folds_improved=improved, n_folds=len(folds),
                 explanation=f"More control instead of a new effect: the {sp.label} law."))
+    # calibration: the screened effects' gains against null beats of the model without them
+    calib: dict[str, Any] = {"calibrated": False, "alpha": float(alpha)}
+    if calibrate:
+        t0 = time.perf_counter()
+        calib.update(_calibrate(
+            ranking, cand, law_specs, law_res, phase, phi_frames, bidx, complete, included,
+            inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
+            jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev, common=common,
+            base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel))
+        calib["seconds"] = time.perf_counter() - t0
+        timings["calibration"] = calib["seconds"]
     # confounding: what explains the held-out motion about as well as a significant
     # candidate (another significant effect, or more control) is listed beside it
     fold_rss = {k.effect: None for k in ranking}
@@ -714,12 +787,125 @@ def diagnose(
                 "period_method": per_info.get("method"), "cv": cv_text,
                 "n_observations": n_obs, "n_effective": float(n_eff), "residual_lag1": rho,
                 "n_jobs": jobs, "source": trace.source},
+        calibration=calib,
         problems=problems, timings=timings, _trace=trace, _options=options,
         _pair_laws={e.name: chosen[k][0] for k, e in enumerate(cand)},
     )
     hist.add(diag)
     say(1.0, "done")
     return diag
+
+
+def _calibrate(ranking: list[EffectScore], cand: list[Effect], law_specs: list[LawSpec], law_res,
+               phase, phi_frames, bidx, complete, included, inc_theta, *, n_obs: int, n_null: int,
+               alpha: float, seed: int, jobs: int, damping: float, smoothing, max_nfev: int,
+               common: dict, base_rss: float, rho: float, budget: float, say,
+               cancel) -> dict[str, Any]:
+    """p-values of the screened effects by a parametric bootstrap; updates ``ranking`` in place.
+
+    The null beats of an effect come from the closest law (lowest held-out error) among
+    those that explain the motion at least as well as the (law, effect) pair, when there
+    is one: then "more control, no effect" is an account of the data as good as the
+    effect, and its null beats carry what the effect's simpler law misses, as the data
+    do (measured on a 13-frame paper-law null: null beats of the effect's own smooth M=3
+    lay 1.5° from the trace and gave gains of 0–1% where the trace showed 26%; those of
+    free L=20, within the noise, gave 16–23%). When no law does as well as the pair, the
+    null beats are the effect's own law without it. A candidate stops drawing replicates
+    once its raw p can no longer fall below alpha (the Holm-adjusted p is never smaller).
+    """
+    noise = estimate_noise(phase, phi_frames, smoothing=smoothing)
+    out: dict[str, Any] = {**noise.to_json(), "calibrated": True, "alpha": alpha, "n_null": n_null}
+    screened = [i for i, sc in enumerate(ranking) if sc.kind == "effect" and sc.significant]
+    ok = [k for k in range(len(law_specs)) if law_res[k][1] == 0] or list(range(len(law_specs)))
+    law_rss = {law_specs[k].label: float(np.sum(law_res[k][0] ** 2)) for k in ok}
+    spec_of = {sp.label: sp for sp in law_specs}
+    gen_of: dict[int, str] = {}
+    for i in screened:  # the generator of each screened effect's null beats
+        rss_pair = (1.0 - ranking[i].gain) ** 2 * base_rss
+        rivals = [lab for lab, r in law_rss.items() if r <= rss_pair]
+        gen_of[i] = min(rivals, key=law_rss.get) if rivals else ranking[i].law
+    clean: dict[str, np.ndarray | None] = {}
+    out["null_law"], out["null_distance_rad"] = {}, {}
+    for lab in sorted(set(gen_of.values())):
+        try:
+            clean[lab], dist = null_motion(phase, phi_frames, spec_of[lab], damping=damping,
+                                           effects=included,
+                                           theta=inc_theta if len(inc_theta) else None,
+                                           smoothing=smoothing, **common)
+            out["null_distance_rad"][lab] = dist
+        except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
+            clean[lab] = None
+            out.setdefault("null_failed", {})[lab] = str(exc)[:200]
+    for i in screened:
+        out["null_law"][ranking[i].effect] = gen_of[i]
+    cand_of = {e.name: e for e in cand}
+    lam_obs = {i: float(-n_obs * np.log(max((1.0 - ranking[i].gain_same_law) ** 2, 1e-300)))
+               for i in screened}
+    null_lam: dict[int, list[float]] = {i: [] for i in screened}
+    active = [i for i in screened if clean[gen_of[i]] is not None]
+    payload = {"null": dict(
+        clean=clean, sigma=noise.noise_rad, phase=phase, beat=bidx, beats=complete,
+        options=dict(damping=damping, included=tuple(included), inc_theta=inc_theta,
+                     smoothing=smoothing, max_nfev=max_nfev, **common))}
+
+    def null_done(key, res):
+        null_lam[key[0]].append(res[0])
+        frac = sum(len(v) for v in null_lam.values()) / max(1, n_null * len(screened))
+        say(0.88 + 0.1 * frac, f"null beat {len(null_lam[key[0]])}/{n_null} for {ranking[key[0]].effect}")
+
+    batch = max(2 * jobs, 4)
+    t_start = time.perf_counter()
+    while active and time.perf_counter() - t_start < budget:
+        tasks = []
+        for i in active:
+            start = len(null_lam[i])
+            for b in range(start, min(n_null, start + batch)):
+                tasks.append(("null", (i, b), dict(
+                    seed=seed * 1_000_003 + 7919 * i + b, law=gen_of[i],
+                    spec=spec_of[ranking[i].law], effect=cand_of[ranking[i].effect])))
+        _map_tasks(tasks, None, n_jobs=jobs, on_done=null_done, cancel=cancel, payload=payload)
+        still = []
+        for i in active:
+            x = np.asarray(null_lam[i], dtype=float)
+            n_ge = int(np.sum(~(x < lam_obs[i])))  # a failed replicate counts against
+            if (1 + n_ge) / (n_null + 1) >= alpha or len(x) >= n_null:
+                continue  # settled: cannot be significant any more, or all replicates drawn
+            still.append(i)
+        active = still
+    pvals: list[float | None] = []
+    how: dict[int, str] = {}
+    eff_idx = [i for i, sc in enumerate(ranking) if sc.kind == "effect"]
+    for i in eff_idx:
+        if i not in screened:
+            pvals.append(None)
+        elif clean[gen_of[i]] is None:
+            pvals.append(1.0)
+            how[i] = "the null model could not be simulated: not testable"
+        else:
+            x = null_lam[i]
+            pv, how[i] = bootstrap_p_value(
+                lam_obs[i], [v if np.isfinite(v) else np.inf for v in x],
+                df=cand_of[ranking[i].effect].n_coef, inflation=(1 + rho) / (1 - rho))
+            if i in active:  # the budget ran out before its replicates were all drawn
+                pv = 1.0
+                how[i] = (f"calibration incomplete: {len(x)} of {n_null} null beats within the "
+                          f"{budget:g} s budget, so not judged significant")
+            elif len(x) < n_null:
+                how[i] += f" (stopped after {len(x)} of {n_null}: cannot reach alpha)"
+            pvals.append(pv)
+    adj = holm_adjust(pvals)
+    for j, i in enumerate(eff_idx):
+        if pvals[j] is not None:
+            ranking[i] = replace(ranking[i], p_value=float(pvals[j]), p_adjusted=adj[j],
+                                 p_method=how.get(i, ""), significant=bool(adj[j] < alpha))
+    out["correction"] = f"Holm over the {len(eff_idx)} effects tried"
+    out["incomplete"] = [ranking[i].effect for i in active]
+    out["tests"] = {ranking[i].effect: {
+        "lambda": lam_obs[i], "null_law": gen_of[i], "replicates": len(null_lam[i]),
+        "null_mean": _f(np.mean(null_lam[i])) if null_lam[i] else None,
+        "null_max": _f(np.max(null_lam[i])) if null_lam[i] else None} for i in screened}
+    out["replicates_run"] = int(sum(len(v) for v in null_lam.values()))
+    return out
 
 
 def _where_it_fails(phase, phi_frames, spec: LawSpec, included, theta, *, damping,

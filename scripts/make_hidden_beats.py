@@ -6,7 +6,9 @@ cycles differ by less than 1e-5 rad (``synthetic.generate_beat``), then sampled 
 100 frames per beat for 3 beats, with 0.15° Gaussian angle noise. Beats 5-7 are the
 paper's own law instead (``synthetic.paper_law_beat``: c and ψ⁰ piecewise constant on 10
 intervals, each rod's stiffness resetting at its own ψ maximum, recorded from 0.37 of
-the control's cycle so that its switch grid is not the analysis grid), 0.1° noise. The file names do not
+the control's cycle so that its switch grid is not the analysis grid), 0.1° noise. Beats
+8 and 9 are the paper's law at hand-trace quality: 13 frames per beat and 1° noise, with no
+effect (8) and with quadratic damping (9). The file names do not
 say which effect is hidden; the truth is in the sidecar ``hidden_*.json`` (not shown to
 users by default) so that ``cilia diagnose`` can be tried blind and checked afterwards.
 
@@ -27,13 +29,15 @@ OUT = Path(__file__).resolve().parent.parent / "sample_data"
 # file number → hidden effect (None: the base model only)
 BEATS: dict[int, str | None] = {
     1: "fluid_drag", 2: None, 3: "quadratic_damping", 4: "cubic_stiffness",
-    5: None, 6: "fluid_drag", 7: "quadratic_damping",
+    5: None, 6: "fluid_drag", 7: "quadratic_damping", 8: None, 9: "quadratic_damping",
 }
-PAPER_LAW = (5, 6, 7)
+PAPER_LAW = (5, 6, 7, 8, 9)
+HAND_QUALITY = (8, 9)
 PAPER_EFFECTS = {"fluid_drag": {"xi_t": 10.0, "xi_n": 20.0}, "quadratic_damping": {"b2": 2000.0}}
 SETTINGS = dict(n_rods=8, frames_per_beat=100, n_beats=3, noise_deg=0.15, damping=5000.0,
                 period_s=0.04)
 PAPER_SETTINGS = dict(SETTINGS, noise_deg=0.1, n_intervals=10, phase_offset=0.37)
+HAND_SETTINGS = dict(PAPER_SETTINGS, frames_per_beat=13, noise_deg=1.0)
 
 
 def make(number: int, effect: str | None):
@@ -41,7 +45,7 @@ def make(number: int, effect: str | None):
         from cilia_core.effects import make_effect
         from cilia_core.synthetic import paper_law_beat
 
-        settings = PAPER_SETTINGS
+        settings = HAND_SETTINGS if number in HAND_QUALITY else PAPER_SETTINGS
         coefs = PAPER_EFFECTS.get(effect, {}) if effect else {}
         extras = [make_effect(effect).bind(coefs)] if effect else []
         beat = paper_law_beat(extras=extras, seed=number, **settings)

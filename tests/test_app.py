@@ -488,6 +488,7 @@ def test_rank_add_and_follow_the_trace(session, tmp_path):
     text = panel.ranking_md.content
     assert f"**Control law:** {diag.control['label']} (" in text and diag.error_metric[:40] in text
     assert "held-out error" in text and "confounded with" in text
+    assert "**Verdicts:** UNCALIBRATED" in text and "p (Holm)" in text
     controls = [s for s in diag.ranking if s.kind == "control"]
     assert all(s.effect in text and s.effect not in panel.add_buttons for s in controls)
     assert ("Diagnosis ok" in text) == diag.ok

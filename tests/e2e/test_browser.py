@@ -160,7 +160,9 @@ def test_add_effect_makes_error_fall(app_page: AppPage, tmp_path: Path):
     page.get_by_text(re.compile(r"Control law: .+ \(lowest IC of \d+ laws scored\)")).first.wait_for()
     ranking = page.locator("table", has=page.locator("th", has_text="confounded with"))
     first = ranking.locator("tbody tr").first.locator("td").all_inner_texts()
-    assert first[0] == "quadratic_damping" and first[1] == "effect" and first[7] == "yes", first
+    assert first[0] == "quadratic_damping" and first[1] == "effect" and first[8] == "yes", first
+    assert first[7] == "–", "an uncalibrated ranking (Calibrate off) shows no p-value"
+    page.get_by_text(re.compile("Verdicts: UNCALIBRATED")).first.wait_for()
     assert add.inner_text().strip() == "Add quadratic_damping", "the first Add button is the best effect's"
     kinds = ranking.locator("tbody tr td:nth-child(2)").all_inner_texts()
     n_effects = sum(k == "effect" for k in kinds)

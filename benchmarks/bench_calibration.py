@@ -1,0 +1,119 @@
+"""False discoveries of the calibrated diagnosis on null beats, and its power on effect beats.
+
+Beats as in ``bench_diagnose.py`` (the smooth law and the paper's piecewise-constant law;
+100 frames per beat at 0.1° and 13 at 1°; 3 beats), each draw with fresh noise. Every
+beat is diagnosed twice: ``--fast`` (the screen alone, uncalibrated) and calibrated
+(``n_null`` null beats per screened effect, Holm over the effects tried, alpha 0.01).
+
+Reported per cell: beats with any significant effect on nulls (the family-wise false
+discovery rate the calibration promises to hold at alpha), the true effect found first
+and significant on effect beats, and the median seconds.
+
+Run: ``python benchmarks/bench_calibration.py [--rods 8] [--draws 2] [--null-beats 100]
+[--truths none,quadratic_damping]``; rows are appended to
+``benchmarks/out/calibration.csv`` as they are measured (``--table`` prints a CSV's table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+from bench_diagnose import PHASE_OFFSET, QUALITIES, clean_beats, coefficients
+
+from cilia_core.diagnose import diagnose
+from cilia_core.trace import make_trace
+
+OUT = Path(__file__).resolve().parent / "out"
+
+
+def run(args: argparse.Namespace, path: Path) -> list[dict]:
+    rows: list[dict] = []
+    for truth in args.truths.split(","):
+        for family in args.families.split(","):
+            beats = clean_beats(family, truth, args.rods)
+            target = truth if coefficients(family, truth) else None
+            for fpb, noise in QUALITIES:
+                clean = beats[fpb]
+                for draw in range(args.draws):
+                    rng = np.random.default_rng(5000 + draw)
+                    phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
+                    tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
+                                    source=f"{family}-{truth}-{fpb}-{draw}")
+                    row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
+                               phase_offset=PHASE_OFFSET[family])
+                    for mode in ("fast", "calibrated"):
+                        t0 = time.perf_counter()
+                        d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False,
+                                     calibrate=mode == "calibrated", n_null=args.null_beats,
+                                     seed=draw)
+                        secs = time.perf_counter() - t0
+                        effs = [s for s in d.ranking if s.kind == "effect"]
+                        sig = [s.effect for s in effs if s.significant]
+                        row[f"{mode}_significant"] = ";".join(sig)
+                        row[f"{mode}_false"] = bool([e for e in sig if e != target])
+                        row[f"{mode}_found"] = bool(target and effs[0].effect == target and effs[0].significant)
+                        row[f"{mode}_seconds"] = round(secs, 1)
+                        if mode == "calibrated":
+                            row["noise_deg_est"] = round(float(d.calibration["noise_deg"]), 4)
+                            row["p_values"] = ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
+                                                      for s in effs if s.p_value is not None)
+                            row["law"] = d.control["label"]
+                    rows.append(row)
+                    with path.open("a", newline="") as fh:
+                        w = csv.DictWriter(fh, fieldnames=list(row))
+                        if fh.tell() == 0:
+                            w.writeheader()
+                        w.writerow(row)
+                    print(row, flush=True)
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    out = ["| family | truth | frames/beat, noise | beats | fast: false / found | calibrated: false / found "
+           "| noise estimate (median) | seconds fast / calibrated (median) |",
+           "|---|---|---|---|---|---|---|---|"]
+    keys = sorted({(r["family"], r["truth"], int(r["fpb"]), float(r["noise_deg"])) for r in rows})
+    for fam, tru, fpb, noise in keys:
+        rs = [r for r in rows if (r["family"], r["truth"], int(r["fpb"]), float(r["noise_deg"]))
+              == (fam, tru, fpb, noise)]
+        n = len(rs)
+
+        def cnt(k: str, rs=rs) -> int:
+            return sum(str(r[k]) == "True" for r in rs)
+
+        found_f = "–" if tru == "none" else f"{cnt('fast_found')}/{n}"
+        found_c = "–" if tru == "none" else f"{cnt('calibrated_found')}/{n}"
+        est = np.median([float(r["noise_deg_est"]) for r in rs])
+        out.append(f"| {fam} | {tru} | {fpb}, {noise:g}° | {n} | {cnt('fast_false')}/{n} / {found_f} "
+                   f"| {cnt('calibrated_false')}/{n} / {found_c} | {est:.3g}° "
+                   f"| {np.median([float(r['fast_seconds']) for r in rs]):.0f} / "
+                   f"{np.median([float(r['calibrated_seconds']) for r in rs]):.0f} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rods", type=int, default=8)
+    ap.add_argument("--draws", type=int, default=2)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--null-beats", type=int, default=100)
+    ap.add_argument("--families", default="paper,smooth")
+    ap.add_argument("--truths", default="none,quadratic_damping")
+    ap.add_argument("--table", type=Path, default=None)
+    args = ap.parse_args()
+    if args.table:
+        with args.table.open() as fh:
+            print(table(list(csv.DictReader(fh))))
+        return
+    OUT.mkdir(exist_ok=True)
+    path = OUT / "calibration.csv"
+    rows = run(args, path)
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()

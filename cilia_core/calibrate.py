@@ -1,0 +1,192 @@
+"""Calibrated discovery: the noise level, and a parametric bootstrap of an effect's gain.
+
+A fixed rule ("the error falls by 25% in every fold") fires at a rate nobody knows: it
+depends on the noise, the frames per beat, the number of beats and the control law. The
+bootstrap measures that rate for the trace at hand (``docs/model.md``, "Calibrated
+discovery"):
+
+1. **Noise.** The periodic spline of the whole recording leaves residuals r; with its
+   effective degrees of freedom edf (the trace of its hat matrix) the noise variance is
+   σ̂² = Σr² / Σ(n − edf), pooled over rods (:func:`estimate_noise`).
+2. **Null beats.** The model *without* the effect (the law the effect was scored with,
+   and the effects already included) is identified on the whole recording, run until
+   periodic, and sampled at the trace's own frame times; every replicate adds fresh
+   Gaussian noise of σ̂ (:func:`null_motion`).
+3. **The same scoring.** Each replicate goes through exactly what the observation went
+   through: smoothing per fold, the law's held-out error, and the effect's θ search. The
+   statistic is Λ = n·log(RSS_law / RSS_law+effect), n the number of held-out angles.
+4. **p-value.** (1 + #{Λ_null ≥ Λ_obs}) / (B + 1). Beyond the largest replicate, where
+   B replicates cannot resolve the tail, a scaled χ² a·χ²_ν matched to the replicates'
+   mean and variance gives it (:func:`bootstrap_p_value`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy import stats
+
+from .effects import Effect
+from .forward import simulate, simulate_periodic
+from .smoothing import smooth_periodic
+from .trajectory import (
+    Fold,
+    LawSpec,
+    bound_effects,
+    fit_effect,
+    force_space_start,
+    heldout_residual,
+    identify_control,
+    make_folds,
+)
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """Measurement noise of the angles, from the whole recording's smoothing residuals."""
+
+    noise_rad: float  # pooled over rods
+    per_rod: np.ndarray  # (N,) rad
+    method: str
+
+    def to_json(self) -> dict:
+        return {"noise_rad": float(self.noise_rad), "noise_deg": float(np.rad2deg(self.noise_rad)),
+                "per_rod_rad": self.per_rod.tolist(), "method": self.method}
+
+
+def estimate_noise(phase: np.ndarray, phi: np.ndarray, *, smoothing: float | None = None) -> NoiseEstimate:
+    """σ̂ from the periodic spline's residuals over its residual degrees of freedom.
+
+    Where the spline cannot follow the beat (few frames, sharp switches) its bias counts
+    as noise, so σ̂ errs high there; a larger σ̂ makes the test more cautious, never less.
+    """
+    sb = smooth_periodic(phase, phi, lam=smoothing)
+    n = float(np.asarray(phase).size)
+    rss = sb.residual_rms**2 * n
+    dof = np.clip(n - sb.edf, 1.0, None)
+    per_rod = np.sqrt(rss / dof)
+    pooled = float(np.sqrt(np.sum(rss) / np.sum(dof)))
+    return NoiseEstimate(pooled, per_rod, "periodic-spline residuals / (n − edf), pooled over rods")
+
+
+def null_motion(
+    phase: np.ndarray,
+    phi: np.ndarray,
+    spec: LawSpec,
+    *,
+    damping: float,
+    effects: Sequence[Effect] = (),
+    theta: np.ndarray | None = None,
+    stiffness_max: float = np.inf,
+    functional: Literal["weak", "strong"] = "weak",
+    smoothing: float | None = None,
+) -> tuple[np.ndarray, float]:
+    """The noise-free angles (frames, N) of the model without the tested effect, at ``phase``.
+
+    The control of ``spec`` (with ``effects`` at ``theta``) is identified on the whole
+    recording, run until two cycles differ by < 1e-5 rad, and sampled at the frames'
+    phases. Also returns the RMS distance (rad) of this motion from the data: the null is
+    a beat like the measured one only when that is small.
+    """
+    sb = smooth_periodic(phase, phi, lam=smoothing)
+    fold = Fold(sb, phase, phi, damping)
+    ctl = identify_control(fold, spec, effects=effects, theta=theta, stiffness_max=stiffness_max,
+                           functional=functional)
+    extras = bound_effects(fold, effects, theta)
+    phi0, dphi0 = fold.state0(spec.shift)
+    per, _ = simulate_periodic(ctl, damping=damping, phi0=phi0, dphi0=dphi0, extras=extras,
+                               method="BDF3", rtol=1e-6, atol=1e-8, tol=1e-5)
+    s = np.mod(np.asarray(phase) - spec.shift, 1.0)  # the law's own time
+    uniq, inv = np.unique(s, return_inverse=True)
+    aux0 = per.aux[0] if getattr(per, "aux", None) is not None and per.aux.size else None
+    fw = simulate(ctl, damping=damping, phi0=per.phi[0], dphi0=per.dphi[0], t_span=(0.0, 1.0),
+                  t_eval=uniq, extras=extras, method="BDF3", rtol=1e-7, atol=1e-9, aux0=aux0)
+    if not fw.success:
+        raise RuntimeError(f"the null model's forward run failed: {fw.message}")
+    clean = fw.phi[inv]
+    return clean, float(np.sqrt(np.mean((clean - phi) ** 2)))
+
+
+def lr_statistic(rss_law: float, rss_effect: float, n: int) -> float:
+    """Λ = n·log(RSS_law / RSS_law+effect): the Gaussian likelihood ratio, variance profiled."""
+    return float(n * np.log(max(rss_law, 1e-300) / max(rss_effect, 1e-300)))
+
+
+def score_replicate(
+    phase: np.ndarray,
+    phi: np.ndarray,
+    beat: np.ndarray,
+    beats: Sequence[int],
+    spec: LawSpec,
+    effect: Effect,
+    *,
+    damping: float,
+    included: Sequence[Effect] = (),
+    inc_theta: np.ndarray | None = None,
+    stiffness_max: float = np.inf,
+    functional: Literal["weak", "strong"] = "weak",
+    smoothing: float | None = None,
+    max_nfev: int = 12,
+) -> tuple[float, float]:
+    """Λ and the gain of ``effect`` over ``spec`` on one set of angles, scored as diagnose does."""
+    folds, _ = make_folds(phase, phi, beat, beats, damping=damping, smoothing=smoothing)
+    th = np.zeros(0) if inc_theta is None else np.asarray(inc_theta, dtype=float)
+    common = dict(stiffness_max=stiffness_max, functional=functional)
+    r0, _ = heldout_residual(folds, spec, effects=list(included), theta=th if th.size else None,
+                             **common)
+    start = force_space_start(folds[0], spec, effect, fixed=included, fixed_theta=th,
+                              stiffness_max=stiffness_max)
+    ef = fit_effect(folds, spec, effect, fixed=included, fixed_theta=th, start=start,
+                    max_nfev=max_nfev, **common)
+    rss0, rss1 = float(np.sum(r0**2)), float(np.sum(ef.residual**2))
+    gain = float(1.0 - np.sqrt(rss1 / rss0)) if rss0 > 0 else 0.0
+    return lr_statistic(rss0, rss1, r0.size), gain
+
+
+def bootstrap_p_value(
+    observed: float, null: Sequence[float], *, df: int = 1, inflation: float = 1.0
+) -> tuple[float, str]:
+    """p of ``observed`` against the null replicates, and how it was obtained.
+
+    Inside the replicates' range: the empirical (1 + #≥) / (B + 1). Beyond the largest,
+    the tail of a scaled χ² (a·χ²_ν, with aν and 2a²ν the replicates' mean and variance;
+    Satterthwaite's approximation), capped at 1/(B + 1). Where the replicates carry no
+    spread (every one at Λ ≤ 0: the coefficient stays on its bound), the tail is the
+    likelihood-ratio test's own, χ² with ``df`` (the effect's coefficients) degrees of
+    freedom, scaled by ``inflation`` ((1 + ρ)/(1 − ρ) for residuals correlated at lag ρ).
+    """
+    allx = np.asarray([v for v in null if not np.isnan(v)], dtype=float)  # inf: a failed replicate
+    b = allx.size
+    if b == 0:
+        return float("nan"), "no replicate finished"
+    n_ge = int(np.sum(allx >= observed))
+    emp = (1 + n_ge) / (b + 1)
+    if n_ge > 0:
+        return float(emp), f"empirical over {b} null replicates"
+    x = allx[np.isfinite(allx)]
+    y = np.clip(x, 0.0, None)
+    mean, var = float(np.mean(y)), float(np.var(y, ddof=1)) if y.size > 1 else 0.0
+    if mean <= 0 or var <= 0:
+        a, nu = max(float(inflation), 1.0), float(df)
+        tail = float(stats.chi2.sf(max(observed, 0.0) / a, nu))
+        return float(min(tail, emp)), (f"beyond all {b} null replicates, which show no spread: "
+                                       f"χ²({df}) tail scaled by {a:.2g}")
+    a, nu = var / (2 * mean), 2 * mean**2 / var
+    tail = float(stats.chi2.sf(max(observed, 0.0) / a, nu))
+    return float(min(tail, emp)), f"beyond all {b} null replicates: scaled χ² tail (ν = {nu:.2g})"
+
+
+def holm_adjust(p: Sequence[float | None]) -> list[float | None]:
+    """Holm's step-down adjustment over the candidates tried (None: not tested, counted as 1)."""
+    vals = np.array([1.0 if v is None or not np.isfinite(v) else float(v) for v in p])
+    m = vals.size
+    order = np.argsort(vals)
+    adj = np.empty(m)
+    running = 0.0
+    for k, i in enumerate(order):
+        running = max(running, min(1.0, (m - k) * vals[i]))
+        adj[i] = running
+    return [None if v is None else float(a) for v, a in zip(p, adj, strict=True)]

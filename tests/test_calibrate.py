@@ -1,0 +1,141 @@
+"""The calibrated test (issue 13): noise estimate, p-values, Holm, and the calibrated diagnosis.
+
+Truths: shipped beats of known noise (sample_data/hidden_*.json), scipy's χ² distribution
+for the tail approximation, Holm's definition written out by hand, and beats whose hidden
+effect (or its absence) is known.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from cilia_core.calibrate import bootstrap_p_value, estimate_noise, holm_adjust
+from cilia_core.diagnose import diagnose
+from cilia_core.formats import load_trace
+from cilia_core.pipeline import resolve_period
+from cilia_core.smoothing import fold_phase
+
+SAMPLES = Path(__file__).resolve().parent.parent / "sample_data"
+
+
+@pytest.mark.parametrize("name", ["hidden_3", "hidden_5", "hidden_8"])
+def test_noise_estimate_on_beats_of_known_noise(name):
+    truth = json.loads((SAMPLES / f"{name}.json").read_text())["noise_deg"]
+    tr = load_trace(SAMPLES / f"{name}.csv")
+    per, _ = resolve_period(tr, None)
+    est = np.rad2deg(estimate_noise(fold_phase(tr.time, per), tr.phi).noise_rad)
+    # requirement: the noise the p-values rest on is right within 20% (a cautious, high
+    # estimate is allowed a little more room than a low one)
+    assert 0.85 * truth <= est <= 1.2 * truth, (name, est, truth)
+
+
+def test_empirical_p_value_inside_the_replicates():
+    null = np.arange(1.0, 100.0)  # 99 replicates
+    p, how = bootstrap_p_value(49.5, null)
+    assert p == pytest.approx((1 + 50) / 100) and "empirical" in how
+    assert bootstrap_p_value(0.0, null)[0] == 1.0
+
+
+def test_tail_p_value_follows_a_scaled_chi2():
+    rng = np.random.default_rng(3)
+    a, nu = 3.0, 2.0
+    null = a * rng.chisquare(nu, size=400)
+    for q in (1e-4, 1e-6):
+        x = a * stats.chi2.isf(q, nu)
+        assert x > null.max()
+        p, how = bootstrap_p_value(x, null)
+        assert "scaled χ²" in how
+        assert q / 3 < p < 3 * q, (q, p)
+
+
+def test_no_spread_falls_back_to_the_likelihood_ratio_tail():
+    p, how = bootstrap_p_value(30.0, np.zeros(50), df=1, inflation=2.0)
+    assert "no spread" in how
+    assert p == pytest.approx(stats.chi2.sf(15.0, 1))
+    # a failed replicate (inf) counts as a null beat that did as well
+    assert bootstrap_p_value(30.0, [np.inf, 0.0, 1.0])[0] == pytest.approx(2 / 4)
+
+
+def test_holm_adjustment_by_its_definition():
+    p = [0.01, 0.04, 0.03, None]
+    # sorted raw: 0.01, 0.03, 0.04, 1 (untested) with m = 4: 0.04, 0.09, max(0.09, 0.08), 1
+    adj = holm_adjust(p)
+    assert adj[:3] == pytest.approx([0.04, 0.09, 0.09])
+    assert adj[3] is None
+
+
+CHEAP = ("fluid_drag", "quadratic_damping", "cubic_stiffness")
+
+
+@pytest.mark.slow
+def test_calibration_removes_the_false_discovery_on_a_hand_quality_paper_null():
+    """hidden_8: the paper's law, no effect, 13 frames per beat and 1°.
+
+    The uncalibrated screen calls an effect significant here; the calibrated test must not.
+    """
+    tr = load_trace(SAMPLES / "hidden_8.csv")
+    fast = diagnose(tr, candidates=CHEAP, simulate_angles=False)
+    assert any(s.significant for s in fast.ranking if s.kind == "effect"), fast.summary()
+    cal = diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=100)
+    assert cal.calibration["calibrated"]
+    assert not any(s.significant for s in cal.ranking if s.kind == "effect"), cal.summary()
+    screened = [s for s in cal.ranking if s.p_value is not None]
+    assert screened and all(s.p_adjusted >= 0.01 for s in screened)
+    js = cal.to_json()
+    assert js["noise_rad"] == pytest.approx(cal.calibration["noise_rad"])
+    assert all("p_value" in r for r in js["ranking"])
+
+
+@pytest.mark.slow
+def test_calibrated_p_value_of_a_hidden_effect_is_below_alpha():
+    """hidden_3: the smooth law with quadratic damping (b2 250), 100 frames, 0.15°."""
+    tr = load_trace(SAMPLES / "hidden_3.csv")
+    cal = diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=30)
+    top = cal.ranking[0]
+    assert top.effect == "quadratic_damping" and top.significant, cal.summary()
+    assert top.p_value is not None and top.p_adjusted < 0.01
+    assert "calibrated" in cal.calibration_text()
+
+
+def test_fast_diagnosis_says_it_is_uncalibrated():
+    tr = load_trace(SAMPLES / "hidden_2.csv")
+    d = diagnose(tr, control="smooth", law_size=2, candidates=("quadratic_damping",),
+                 simulate_angles=False)
+    assert not d.calibration["calibrated"]
+    assert "UNCALIBRATED" in d.summary()
+    assert all(s.p_value is None for s in d.ranking)
+
+
+def test_bad_calibration_options_are_refused():
+    from cilia_core.errors import CiliaInputError
+
+    tr = load_trace(SAMPLES / "hidden_2.csv")
+    with pytest.raises(CiliaInputError, match="alpha"):
+        diagnose(tr, calibrate=True, alpha=1.5)
+    with pytest.raises(CiliaInputError, match="n_null"):
+        diagnose(tr, calibrate=True, n_null=1)
+
+
+def test_cli_fast_says_uncalibrated_and_writes_p_values_as_null(tmp_path, capsys):
+    from cilia_core.cli import main
+
+    out = tmp_path / "d.json"
+    rc = main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", "--control", "smooth",
+               "--law-size", "2", "--no-progress", "--json", str(out)])
+    text = capsys.readouterr().out
+    assert rc in (0, 1) and "UNCALIBRATED" in text
+    js = json.loads(out.read_text())
+    assert js["calibration"]["calibrated"] is False and js["noise_rad"] is None
+    assert all(r["p_value"] is None for r in js["ranking"])
+
+
+def test_cli_refuses_a_bad_alpha(capsys):
+    from cilia_core.cli import main
+
+    rc = main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--alpha", "2", "--no-progress"])
+    assert rc == 2 and "alpha" in capsys.readouterr().err
