@@ -11,12 +11,19 @@ c, and a generalised pool-adjacent-violators pass solves that exactly too.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
+from numpy.polynomial import legendre
 from scipy.optimize import isotonic_regression
 
 from ._kernels import HAVE_NUMBA, pava_bounded
+from .chain import forces_to_relative, inertia_products, to_relative
+from .forward import Control
+
+#: The control laws (paper's free law, and constant c with harmonic ψ⁰); defined once here.
+ControlLaw = Literal["free", "smooth"]
 
 _TINY = 1e-300
 
@@ -89,10 +96,6 @@ def weak_parts(
     keeps the cost near the strong form's units. ``force`` (L·m, N) is a known positional
     force (effects at fixed coefficients) moved to the right-hand side.
     """
-    from numpy.polynomial import legendre
-
-    from .chain import forces_to_relative, inertia_products, to_relative
-
     g, n_rods = phi.shape
     m = g // n_intervals
     h = 1.0 / n_intervals
@@ -160,7 +163,16 @@ def weak_interval_stats(
 
 @dataclass(frozen=True)
 class Identification:
-    """Identified control: c and ψ⁰ (L, N), each rod's reset interval, and the LS cost."""
+    """One identified control law, for every law and with or without effects.
+
+    c and ψ⁰ (L, N) are samples at the L interval midpoints (the free law's values; the
+    smooth law's display samples), ``control`` is what the forward simulation runs, and
+    ``cost`` (N,) is Σ w·(model − target)² per rod. ``status`` > 0 means the solver
+    converged (the exact free identification always does); ``message`` says how.
+    ``model``/``residual`` are the positional force model and its misfit on the samples
+    it was fitted to, ``q_model`` the model's Q^rel on the fit's grid (set by
+    :func:`cilia_core.laws.identify_for_fit`), ``extras`` the bound effects for simulation.
+    """
 
     c: np.ndarray
     psi0: np.ndarray
@@ -168,6 +180,43 @@ class Identification:
     reset_interval: np.ndarray  # (N,)
     cost: np.ndarray  # (N,) Σ ∫ (model − target)² per rod
     bound_active: np.ndarray  # (L, N) bool: a ψ⁰ bound binds
+    law: ControlLaw = "free"
+    status: int = 1
+    message: str = "exact isotonic identification"
+    n_params: int = 0  # 0: the free law's 2·L·N
+    control: Control | None = None  # None: the piecewise Control(c, ψ⁰)
+    theta: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (P,) effect coefficients
+    labels: tuple[tuple[str, str], ...] = ()  # (effect, coefficient) per θ entry
+    model: np.ndarray | None = None  # (G, N) positional model force −cψ + d + Fθ
+    residual: np.ndarray | None = None  # (G, N) model − target
+    q_model: np.ndarray | None = None  # (G, N) model Q^rel on the fit's grid
+    extras: tuple = ()  # bound effects for the forward simulation
+    effects: dict[str, dict[str, float]] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)  # solver details (nit, functional…)
+
+    def __post_init__(self) -> None:
+        if self.control is None:
+            object.__setattr__(self, "control", Control(self.c, self.psi0))
+        if not self.n_params:
+            object.__setattr__(self, "n_params", int(2 * self.c.size))
+        object.__setattr__(self, "labels", tuple(tuple(x) for x in self.labels))
+        object.__setattr__(self, "extras", tuple(self.extras))
+
+    @property
+    def ok(self) -> bool:
+        """The solver converged."""
+        return self.status > 0
+
+    @property
+    def total_cost(self) -> float:
+        return float(np.sum(self.cost))
+
+    def coefficients(self) -> dict[str, dict[str, float]]:
+        """θ by effect and coefficient name."""
+        out: dict[str, dict[str, float]] = {}
+        for (e, c), v in zip(self.labels, self.theta, strict=True):
+            out.setdefault(e, {})[c] = float(v)
+        return out
 
 
 def _cost(st: IntervalStats, c: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -19,19 +19,28 @@ with target y = Q^rel + bψ̇ from the inverse dynamics. Writing d = cψ⁰, it 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 from scipy.optimize import lsq_linear, minimize
 
 from .chain import to_relative
+from .effects import extras_for, feature_stack, make_effects
 from .errors import CiliaSolverError
 from .forward import Control
-from .identify import identify_free, psi0_bounds, weak_interval_stats, weak_parts
+from .identify import (
+    ControlLaw,
+    Identification,
+    identify_free,
+    psi0_bounds,
+    weak_interval_stats,
+    weak_parts,
+)
 
-ControlLaw = Literal["free", "smooth"]
-LAWS: tuple[str, ...] = ("free", "smooth")
+LAWS: tuple[ControlLaw, ...] = ("free", "smooth")
+#: The former name of :class:`cilia_core.identify.Identification` (one type for every law).
+LawFit = Identification
 
 
 def band_limit(x: np.ndarray, k: int | None) -> np.ndarray:
@@ -116,29 +125,6 @@ class SmoothControl(Control):
                          n_intervals=n_intervals)
 
 
-@dataclass
-class LawFit:
-    """A control law identified jointly with effect coefficients."""
-
-    law: str
-    control: Control  # SmoothControl for "smooth"; piecewise Control for "free"
-    theta: np.ndarray  # (P,) effect coefficients, in feature-column order
-    labels: list[tuple[str, str]]  # (effect, coefficient) per θ entry
-    model: np.ndarray  # (G, N) fitted positional force −cψ + d + Fθ (≈ y)
-    residual: np.ndarray  # (G, N) model − y
-    cost: float  # Σ w·residual²
-    n_params: int
-    reset_interval: np.ndarray  # (N,)
-    bound_active: np.ndarray  # (L, N) ψ⁰ outside / at its bounds
-    info: dict = field(default_factory=dict)
-
-    def coefficients(self) -> dict[str, dict[str, float]]:
-        out: dict[str, dict[str, float]] = {}
-        for (e, c), v in zip(self.labels, self.theta, strict=True):
-            out.setdefault(e, {})[c] = float(v)
-        return out
-
-
 def _theta_bounds(bounds, p: int) -> tuple[np.ndarray, np.ndarray]:
     if bounds is None:
         return np.full(p, -np.inf), np.full(p, np.inf)
@@ -162,7 +148,7 @@ def identify_smooth(
     dphi: np.ndarray | None = None,
     damping: float | None = None,
     force: np.ndarray | None = None,
-) -> LawFit:
+) -> Identification:
     """Exact bounded least squares for the smooth law, jointly with θ.
 
     ``t`` (G,), ``psi`` and ``target`` (G, N); ``features`` (G, N, P). All samples weigh the
@@ -215,11 +201,12 @@ def identify_smooth(
     ctl = SmoothControl.build(stiff, d_coef, n_intervals=n_intervals)
     plo, phi_ = psi0_bounds(n)
     bound_active = (ctl.psi0 <= plo[None, :]) | (ctl.psi0 >= phi_[None, :])
-    return LawFit(
-        law="smooth", control=ctl, theta=theta, labels=list(labels or [("", "")] * p)[:p],
-        model=model, residual=resid, cost=float(np.sum(resid**2) / g),
-        n_params=int(nv), reset_interval=np.argmax(psi, axis=0) * n_intervals // g,
-        bound_active=bound_active,
+    return Identification(
+        c=ctl.c, psi0=ctl.psi0, d=ctl.c * ctl.psi0,
+        reset_interval=np.argmax(psi, axis=0) * n_intervals // g,
+        cost=np.sum(resid**2, axis=0) / g, bound_active=bound_active, law="smooth",
+        status=int(sol.status), message=str(sol.message), n_params=int(nv), control=ctl,
+        theta=theta, labels=list(labels or [("", "")] * p)[:p], model=model, residual=resid,
         info={"status": int(sol.status), "message": str(sol.message), "n_harmonics": n_harmonics,
               "functional": "strong" if weak_intervals is None else "weak"},
     )
@@ -262,7 +249,7 @@ def identify_free_effects(
     labels: list[tuple[str, str]] | None = None,
     tol: float = 1e-12,
     weak: tuple[np.ndarray, np.ndarray, float] | None = None,
-) -> LawFit:
+) -> Identification:
     """The paper's free law jointly with θ: exact inner identification, convex outer search.
 
     J(θ) = min over (c, d) obeying eqs. 7–8 is convex (partial minimum of a jointly convex
@@ -307,11 +294,12 @@ def identify_free_effects(
         m = g // n_intervals
         model_cd = -np.repeat(ident.c, m, axis=0) * psi + np.repeat(ident.d, m, axis=0)
         r = model_cd + feats @ theta - target
-        return LawFit(
-            law="free", control=Control(ident.c, ident.psi0), theta=theta,
+        return Identification(
+            c=ident.c, psi0=ident.psi0, d=ident.d, reset_interval=ident.reset_interval,
+            cost=w * np.sum(r**2, axis=0), bound_active=ident.bound_active, law="free",
+            status=int(bool(res.success)), message=str(res.message),
+            n_params=int(2 * n * n_intervals + p), theta=theta,
             labels=list(labels or [("", "")] * p)[:p], model=target + r, residual=r,
-            cost=float(w * np.sum(r**2)), n_params=int(2 * n * n_intervals + p),
-            reset_interval=ident.reset_interval, bound_active=ident.bound_active,
             info={"nit": int(res.nit), "success": bool(res.success), "functional": "weak",
                   "message": str(res.message)},
         )
@@ -334,16 +322,18 @@ def identify_free_effects(
             raise CiliaSolverError(f"free law + effects: L-BFGS-B failed: {res.message}")
         theta = res.x / scale
         info = {"nit": int(res.nit), "success": bool(res.success), "message": str(res.message)}
+        status, message = int(bool(res.success)), str(res.message)
     else:
         theta = np.zeros(0)
         info = {}
+        status, message = 1, "exact isotonic identification"
     ident, r = solve(theta, feats)
     model = target + r
-    return LawFit(
-        law="free", control=Control(ident.c, ident.psi0), theta=theta,
-        labels=list(labels or [("", "")] * p)[:p], model=model, residual=r,
-        cost=float(w * np.sum(r**2)), n_params=int(2 * n * n_intervals + p),
-        reset_interval=ident.reset_interval, bound_active=ident.bound_active, info=info,
+    return Identification(
+        c=ident.c, psi0=ident.psi0, d=ident.d, reset_interval=ident.reset_interval,
+        cost=w * np.sum(r**2, axis=0), bound_active=ident.bound_active, law="free",
+        status=status, message=message, n_params=int(2 * n * n_intervals + p), theta=theta,
+        labels=list(labels or [("", "")] * p)[:p], model=model, residual=r, info=info,
     )
 
 
@@ -360,7 +350,7 @@ def identify_law(
     n_harmonics: int = 2,
     stiffness_max: float = np.inf,
     weak: tuple[np.ndarray, np.ndarray, float] | None = None,
-) -> LawFit:
+) -> Identification:
     """Dispatch on the control law (``"free"`` or ``"smooth"``).
 
     ``weak`` = (φ, φ̇, b) on the grid ``t`` (laid out in ``n_intervals`` equal intervals)
@@ -415,21 +405,6 @@ def travelling_wave_control(
     return SmoothControl.from_psi0(np.full(n_rods, stiffness), coef, n_intervals=n_intervals)
 
 
-@dataclass
-class PipelineIdentification:
-    """What ``pipeline.fit`` needs from a law + effects identification."""
-
-    c: np.ndarray  # (L, N)
-    psi0: np.ndarray  # (L, N)
-    reset_interval: np.ndarray
-    bound_active: np.ndarray
-    q_model: np.ndarray  # (G, N) model Q^rel
-    control: Control  # for forward simulation
-    extras: list  # bound effects for forward simulation
-    effects: dict[str, dict[str, float]]
-    n_params: int
-
-
 def identify_for_fit(
     law: str,
     t: np.ndarray,
@@ -444,16 +419,15 @@ def identify_for_fit(
     stiffness_max: float = np.inf,
     band: int | None | Literal["auto"] = "auto",
     functional: Literal["weak", "strong"] = "weak",
-) -> PipelineIdentification:
+) -> Identification:
     """The identification stage of ``pipeline.fit`` for any law, jointly with effects.
 
     ``functional`` "weak" tests the equations against the windows of
     ``identify.weak_parts`` on the L intervals of the grid (for either law); "strong"
     matches forces pointwise, and fits the smooth law in harmonics ≤ K (``band``; "auto":
-    K = 2M). The model force is then evaluated on the full motion.
+    K = 2M). The model force is then evaluated on the full motion: the result's
+    ``q_model`` is the model Q^rel on the grid ``t``.
     """
-    from .effects import extras_for, feature_stack, make_effects
-
     effs = make_effects(effects)
     psi, dpsi = to_relative(phi), to_relative(dphi)
     feats, labels = feature_stack(effs, t, phi, dphi)
@@ -474,8 +448,5 @@ def identify_for_fit(
     if law == "smooth":
         model = (-ctl.stiffness * psi + harmonic_basis(t, n_harmonics) @ ctl.d_coef
                  + feats @ fit.theta)
-    return PipelineIdentification(
-        c=ctl.c, psi0=ctl.psi0, reset_interval=fit.reset_interval,
-        bound_active=fit.bound_active, q_model=model - damping * dpsi, control=ctl,
-        extras=extras_for(effs, coefs, phi.shape[1]), effects=coefs, n_params=fit.n_params,
-    )
+    return replace(fit, q_model=model - damping * dpsi,
+                   extras=tuple(extras_for(effs, coefs, phi.shape[1])), effects=coefs)

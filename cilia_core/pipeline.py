@@ -1,23 +1,26 @@
-"""The five stages composed: trace → smoothing → inverse dynamics → identification → verification.
+"""The stages composed: trace → smoothing → inverse dynamics → identification → verification.
 
-Each stage is a function of its own module; ``fit`` only wires them together and times
-them, and returns everything the app and the reports need in one :class:`FitResult`.
+Each stage is an object of :mod:`cilia_core.stages` (swap any of them through ``fit``'s
+keywords); ``fit`` only wires them together, times them and checks the outcome, and
+returns their typed results in one :class:`FitResult`. Smoothing and inverse forces are
+cached per trace and N, so a refit with other b, C, L, law or effects does not redo them.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Any
 
 import numpy as np
 
-from .chain import resample_chain, to_relative
+from .effects import Effect
 from .errors import CiliaInputError
-from .forward import Control, ForwardResult, simulate
-from .identify import identify_free, weak_interval_stats
-from .inverse import inverse_dynamics
+from .forward import ForwardResult
+from .identify import ControlLaw, Identification
+from .inverse import InverseForces
 from .problems import (
     K_REL_MAX,
     OVERSMOOTH_DEG,
@@ -27,51 +30,64 @@ from .problems import (
     Problem,
     problems_json,
 )
-from .smoothing import _LAM_GRID, SmoothBeat, fold_phase, smooth_periodic
+from .smoothing import _LAM_GRID, SmoothBeat
+from .stages import (
+    DEFAULT_CACHE,
+    WEAK_SAMPLES_PER_INTERVAL,
+    Differentiation,
+    FitStages,
+    ForwardVerifier,
+    Functional,
+    FunctionalName,
+    Law,
+    PeriodInfo,
+    PreparedTrace,
+    SplineSmoother,
+    StageCache,
+    beat_error,
+    forces_prepared,
+    make_functional,
+    make_law,
+    phase_grid,
+    prepare_trace,
+    resolve_period_info,
+    smooth_prepared,
+)
 from .trace import Trace
 
-ControlLaw = Literal["free", "smooth"]
-Functional = Literal["weak", "strong"]
-WEAK_SAMPLES_PER_INTERVAL = 16
+__all__ = [
+    "DEFAULT_INTERVALS", "MAX_INTERVALS", "MAX_RODS", "WEAK_SAMPLES_PER_INTERVAL", "ControlLaw",
+    "FitResult", "check_params", "default_intervals", "fit", "fit_problems", "input_problems",
+    "phase_grid", "resolve_period",
+]
+
 MAX_RODS = 200
 MAX_INTERVALS = 2000
 #: L when none is given, unless the beat has fewer frames (then one interval per frame).
 DEFAULT_INTERVALS = 50
+_DEFAULT: Any = object()  # "build the verifier from verify, rtol and atol"
 
 
-@dataclass
+@dataclass(frozen=True)
 class FitResult:
-    """Everything one fit produced. Arrays on the phase grid ``t`` have shape (G, N)."""
+    """Everything one fit produced: each stage's typed result, the K it computed, the checks.
 
-    params: dict[str, Any]
-    period: float  # seconds
-    t: np.ndarray  # (G,) phase grid (interval midpoints), in [0, 1)
-    phi_smooth: np.ndarray
-    dphi_smooth: np.ndarray
-    ddphi_smooth: np.ndarray
-    psi_smooth: np.ndarray
-    q_rel: np.ndarray  # inverse dynamics
-    q_model: np.ndarray  # identified force model
-    residual: np.ndarray  # q_model − q_rel
-    c: np.ndarray  # (L, N)
-    psi0: np.ndarray  # (L, N)
-    reset_interval: np.ndarray  # (N,)
-    bound_active: np.ndarray  # (L, N)
-    phi_sim: np.ndarray  # forward motion (NaN when not verified)
-    K: np.ndarray  # (N,) ∫(φ − φ̃)² dt per rod
-    K_mean: float
-    residual_rms_rel: float
-    frames_phase: np.ndarray  # (frames,) phase of each input frame
-    phi_frames: np.ndarray  # (frames, N) input angles at this N
+    The attributes of earlier versions (``c``, ``psi0``, ``phi_smooth``, ``q_rel``,
+    ``residual``…) are read-only views of the stage results. Arrays on the phase grid
+    ``t`` have shape (G, N).
+    """
+
+    prepared: PreparedTrace
     smooth: SmoothBeat
+    forces: InverseForces
+    identification: Identification
+    forward: ForwardResult | None  # None: not verified
+    K: np.ndarray  # (N,) ∫(φ − φ̃)² dt per rod
+    damping: float
+    stages: FitStages
+    params: dict[str, Any]
     timings: dict[str, float] = field(default_factory=dict)
-    verified: bool = True
-    solver_stats: dict[str, Any] = field(default_factory=dict)
-    effects: dict[str, dict[str, float]] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
-    #: RMS residual / RMS of Q^rel + bψ̇, the force the control (c, ψ⁰) must supply: the
-    #: share of it the model misses (Q^rel alone can be tiny next to the damping)
-    residual_rms_control: float = float("nan")
     time_unit: str = "s"  # unit of ``period``: "s", or "frames" when no fps was known
     notes: list[str] = field(default_factory=list)  # choices made for the user (e.g. L capped)
 
@@ -79,6 +95,107 @@ class FitResult:
     def ok(self) -> bool:
         """True when no problem was found (see :mod:`cilia_core.problems`)."""
         return not self.problems
+
+    # the stage results under their earlier names
+    @property
+    def period_info(self) -> PeriodInfo:
+        return self.prepared.period_info
+
+    @property
+    def period(self) -> float:  # seconds (or frames, see time_unit)
+        return self.prepared.period
+
+    @property
+    def t(self) -> np.ndarray:  # (G,) phase grid (interval midpoints), in [0, 1)
+        return self.forces.t
+
+    @property
+    def phi_smooth(self) -> np.ndarray:
+        return self.forces.phi
+
+    @property
+    def dphi_smooth(self) -> np.ndarray:
+        return self.forces.dphi
+
+    @property
+    def ddphi_smooth(self) -> np.ndarray:
+        return self.forces.ddphi
+
+    @property
+    def psi_smooth(self) -> np.ndarray:
+        return self.forces.psi
+
+    @property
+    def q_rel(self) -> np.ndarray:  # inverse dynamics
+        return self.forces.q_rel
+
+    @property
+    def q_model(self) -> np.ndarray:  # identified force model
+        return self.identification.q_model
+
+    @cached_property
+    def residual(self) -> np.ndarray:  # q_model − q_rel
+        return self.q_model - self.q_rel
+
+    @property
+    def c(self) -> np.ndarray:  # (L, N)
+        return self.identification.c
+
+    @property
+    def psi0(self) -> np.ndarray:  # (L, N)
+        return self.identification.psi0
+
+    @property
+    def reset_interval(self) -> np.ndarray:  # (N,)
+        return self.identification.reset_interval
+
+    @property
+    def bound_active(self) -> np.ndarray:  # (L, N)
+        return self.identification.bound_active
+
+    @property
+    def effects(self) -> dict[str, dict[str, float]]:
+        return self.identification.effects
+
+    @cached_property
+    def phi_sim(self) -> np.ndarray:  # forward motion (NaN when not verified)
+        return self.forward.phi if self.forward is not None else np.full_like(self.phi_smooth, np.nan)
+
+    @property
+    def K_mean(self) -> float:
+        return float(np.mean(self.K))
+
+    @cached_property
+    def residual_rms_rel(self) -> float:
+        return float(np.sqrt(np.sum(self.residual**2) / max(np.sum(self.q_rel**2), 1e-300)))
+
+    @cached_property
+    def residual_rms_control(self) -> float:
+        """RMS residual / RMS of Q^rel + bψ̇, the force the control (c, ψ⁰) must supply: the
+        share of it the model misses (Q^rel alone can be tiny next to the damping)."""
+        y = self.forces.positional_target(self.damping)
+        return float(np.sqrt(np.sum(self.residual**2) / max(np.sum(y**2), 1e-300)))
+
+    @property
+    def frames_phase(self) -> np.ndarray:  # (frames,) phase of each input frame
+        return self.prepared.phase
+
+    @property
+    def phi_frames(self) -> np.ndarray:  # (frames, N) input angles at this N
+        return self.prepared.phi_frames
+
+    @property
+    def verified(self) -> bool:
+        fw = self.forward
+        return bool(fw is not None and fw.success and np.all(np.isfinite(self.K)))
+
+    @property
+    def solver_stats(self) -> dict[str, Any]:
+        fw, v = self.forward, self.stages.verifier
+        if fw is None or v is None:
+            return {}
+        return {"method": fw.method, "rtol": v.rtol, "atol": v.atol, "n_steps": fw.n_steps,
+                "nfev": fw.nfev, "njev": fw.njev, "success": fw.success, "message": fw.message}
 
     @property
     def n_rods(self) -> int:
@@ -159,39 +276,26 @@ def check_params(
         )
 
 
-def resolve_period(trace: Trace, period: float | None) -> tuple[float, dict[str, Any]]:
-    """The period to use: given, stated by the trace, or estimated from the data."""
-    if period is not None:
-        if not (np.isfinite(period) and period > 0):
-            raise CiliaInputError(f"period must be a positive number of seconds, got {period}")
-        return float(period), {"method": "given"}
-    if trace.period is not None:
-        return float(trace.period), {"method": "trace"}
-    from .period import estimate_period
-
-    est = estimate_period(trace.time, trace.phi)
-    return float(est.period), {"method": est.method, "confidence": float(est.confidence)}
+def resolve_period(trace: Trace, period: float | None, *,
+                   cache: StageCache | None = DEFAULT_CACHE) -> tuple[float, dict[str, Any]]:
+    """The period to use: given, stated by the trace, or estimated from the data (cached)."""
+    info = resolve_period_info(trace, period, cache=cache)
+    return info.period, info.as_dict()
 
 
-def default_intervals(trace: Trace, period: float | None = None) -> tuple[int, str]:
+def default_intervals(trace: Trace, period: float | None = None, *,
+                      cache: StageCache | None = DEFAULT_CACHE) -> tuple[int, str]:
     """L when none is given: :data:`DEFAULT_INTERVALS`, capped at the frames per beat.
 
     Returns L and a note for the user when it was capped ("" otherwise).
     """
-    per_guess, _ = resolve_period(trace, period)
+    per_guess, _ = resolve_period(trace, period, cache=cache)
     fpb = per_guess / float(np.median(np.diff(trace.time)))
     n = int(max(1, min(DEFAULT_INTERVALS, _whole_frames(fpb))))
     if n >= DEFAULT_INTERVALS:
         return n, ""
     return n, (f"L = {n}: capped at the {fpb:.1f} frames per beat (default {DEFAULT_INTERVALS}); "
                "more intervals than frames are not determined by the data")
-
-
-def phase_grid(n_intervals: int, *, min_samples: int = 400, per_interval: int | None = None):
-    """Midpoint grid with the same number of samples in each interval (quadrature for ∫dt)."""
-    m = per_interval or max(4, int(np.ceil(min_samples / n_intervals)))
-    g = m * n_intervals
-    return (np.arange(g) + 0.5) / g
 
 
 def fit(
@@ -207,9 +311,13 @@ def fit(
     verify: bool = True,
     rtol: float = 1e-4,
     atol: float = 1e-6,
-    effects: Sequence[str] = (),
+    effects: Sequence[str | Effect] = (),
     n_harmonics: int = 2,
-    functional: Functional = "weak",
+    functional: FunctionalName | Functional = "weak",
+    differentiation: Differentiation | None = None,
+    law: Law | None = None,
+    verifier: ForwardVerifier | None = _DEFAULT,
+    cache: StageCache | None = DEFAULT_CACHE,
 ) -> FitResult:
     """Fit the paper's model to a trace and verify it by forward simulation.
 
@@ -221,124 +329,84 @@ def fit(
     ``n_intervals=None`` takes :data:`DEFAULT_INTERVALS`, capped at the frames per beat
     (more intervals than frames leave intervals no frame determines); the result's
     ``notes`` say so. ``problems`` lists every reason not to trust the result.
+
+    The stages can be swapped: ``differentiation`` (default ``SplineSmoother(smoothing)``),
+    ``functional`` (a name or ``WeakForm()``/``StrongForm()``), ``law`` (default
+    ``FreeLaw(n_intervals, stiffness_max)`` or ``SmoothLaw(…, n_harmonics)`` from
+    ``control``; a law given wins over those keywords) and ``verifier`` (default
+    ``ForwardVerifier(rtol, atol)`` when ``verify``; None skips the verification).
+    ``cache`` (None: off) keeps the period, resampling, smoothing and inverse forces.
     """
     n_rods = trace.n_rods if n_rods is None else n_rods
     notes: list[str] = []
-    if n_intervals is None:
-        n_intervals, note = default_intervals(trace, period)
+    if law is None:
+        if control not in ("free", "smooth"):
+            raise CiliaInputError(f"unknown control law {control!r}; choose 'free' or 'smooth'")
+        law = make_law(control, n_intervals=n_intervals, stiffness_max=stiffness_max,
+                       n_harmonics=n_harmonics)
+    if law.n_intervals is None:
+        n_int, note = default_intervals(trace, period, cache=cache)
         notes += [note] if note else []
+        law = replace(law, n_intervals=n_int)
+    if differentiation is None:
+        differentiation = SplineSmoother(lam=smoothing)
+    lam = getattr(differentiation, "lam", smoothing)
     check_params(
-        n_rods=n_rods, n_intervals=n_intervals, damping=damping, stiffness_max=stiffness_max,
-        smoothing=smoothing,
+        n_rods=n_rods, n_intervals=law.n_intervals, damping=damping,
+        stiffness_max=law.stiffness_max, smoothing=lam,
     )
-    if control not in ("free", "smooth"):
-        raise CiliaInputError(f"unknown control law {control!r}; choose 'free' or 'smooth'")
-    if functional not in ("weak", "strong"):
-        raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
+    func = make_functional(functional)
+    if verifier is _DEFAULT:
+        verifier = ForwardVerifier(rtol=rtol, atol=atol) if verify else None
+    effects = tuple(effects)
+    stages = FitStages(differentiation=differentiation, functional=func, law=law,
+                       verifier=verifier, effects=effects)
+    n_int = int(law.n_intervals)
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
-    phi_frames = resample_chain(trace.phi, n_rods)
-    per, per_info = resolve_period(trace, period)
-    span = trace.time[-1] - trace.time[0]
-    n_beats = max(span / per, 1e-12) + (np.median(np.diff(trace.time)) / per)
-    if trace.n_frames / n_beats < 3:
-        raise CiliaInputError(
-            f"{trace.source or 'trace'}: {trace.n_frames / n_beats:.1f} frames per beat "
-            f"(period {per:g} s); at least 3 are needed"
-        )
-    phase = fold_phase(trace.time, per)
+    prep = prepare_trace(trace, n_rods, period=period, cache=cache)
     timings["prepare"] = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
-    sb = smooth_periodic(phase, phi_frames, lam=smoothing)
-    t = phase_grid(
-        n_intervals, per_interval=None if functional == "strong" else max(
-            WEAK_SAMPLES_PER_INTERVAL, int(np.ceil(400 / n_intervals)))
-    )
-    phi, dphi, ddphi = sb(t, 0), sb(t, 1), sb(t, 2)
+    sb = smooth_prepared(prep, differentiation, cache=cache)
     timings["smoothing"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    _, q_rel = inverse_dynamics(phi, dphi, ddphi)
-    psi, dpsi = to_relative(phi), to_relative(dphi)
+    forces = forces_prepared(prep, differentiation, sb, func, n_int, cache=cache)
     timings["inverse_dynamics"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    stats = weak_interval_stats(phi, dphi, n_intervals, damping) if functional == "weak" else None
-    ident = identify_free(
-        psi, q_rel + damping * dpsi, n_intervals, stiffness_max=stiffness_max, stats=stats
-    )
-    law = None  # the smooth law and effects: joint identification in laws.py
-    if control != "free" or effects:
-        from .laws import identify_for_fit
-
-        ident = law = identify_for_fit(
-            control, t, phi, dphi, q_rel, damping=damping, effects=effects,
-            n_intervals=n_intervals, n_harmonics=n_harmonics, stiffness_max=stiffness_max,
-            functional=functional)
+    ident = law.identify(forces, damping=damping, effects=effects, functional=func)
     timings["identification"] = time.perf_counter() - t0
 
-    m = t.size // n_intervals
-    c_t = np.repeat(ident.c, m, axis=0)
-    p0_t = np.repeat(ident.psi0, m, axis=0)
-    q_model = -c_t * (psi - p0_t) - damping * dpsi if law is None else law.q_model
-    residual = q_model - q_rel
-    rms_rel = float(np.sqrt(np.sum(residual**2) / max(np.sum(q_rel**2), 1e-300)))
-    rms_ctrl = float(np.sqrt(
-        np.sum(residual**2) / max(np.sum((q_rel + damping * dpsi) ** 2), 1e-300)))
-
     t0 = time.perf_counter()
-    solver_stats: dict[str, Any] = {}
-    if verify:
-        phi0, dphi0 = sb(np.array([0.0]), 0)[0], sb(np.array([0.0]), 1)[0]
-        try:
-            fw = simulate(
-                Control(ident.c, ident.psi0) if law is None else law.control, damping=damping,
-                phi0=phi0, dphi0=dphi0, t_eval=t, rtol=rtol, atol=atol,
-                extras=() if law is None else law.extras, method="BDF3",
-            )
-        except (np.linalg.LinAlgError, FloatingPointError, RuntimeError, ValueError) as exc:
-            # an identified model can be unphysical (e.g. infinite stiffness): report, go on
-            fw = ForwardResult(t=t, phi=np.full_like(phi, np.nan), dphi=np.full_like(phi, np.nan),
-                               nfev=0, njev=0, nlu=0, n_steps=0, success=False, message=str(exc))
-        phi_sim = fw.phi
-        k = np.mean((phi_sim - phi) ** 2, axis=0) if fw.success else np.full(n_rods, np.inf)
-        solver_stats = {
-            "method": fw.method,
-            "rtol": rtol, "atol": atol, "n_steps": fw.n_steps,
-            "nfev": fw.nfev, "njev": fw.njev, "success": fw.success, "message": fw.message,
-        }
-    else:
-        phi_sim = np.full_like(phi, np.nan)
-        k = np.full(n_rods, np.nan)
+    fw = None if verifier is None else verifier.verify(ident, sb, forces.t, damping=damping)
+    k = beat_error(fw, forces.phi)
     timings["verification"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
 
+    per = prep.period
     time_unit = "frames" if trace.meta.get("fps_source") == "default" else "s"
     params = {
-        "n_rods": int(n_rods), "n_intervals": int(n_intervals), "damping": float(damping),
-        "stiffness_max": float(stiffness_max), "smoothing": smoothing, "control": control,
-        "functional": functional,
-        "period_method": per_info.get("method"), "period_confidence": per_info.get("confidence"),
+        "n_rods": int(n_rods), "n_intervals": n_int, "damping": float(damping),
+        "stiffness_max": float(law.stiffness_max), "smoothing": lam, "control": law.name,
+        "functional": func.name,
+        "period_method": prep.period_info.method, "period_confidence": prep.period_info.confidence,
         "frames_per_beat": float(per / np.median(np.diff(trace.time))),
         "source": trace.source,
-        "n_params": int(2 * n_rods * n_intervals if law is None else law.n_params),
-        "effects": list(law.effects) if law else [], "n_harmonics": int(n_harmonics),
+        "n_params": int(ident.n_params),
+        "effects": list(ident.effects), "n_harmonics": int(getattr(law, "n_harmonics", n_harmonics)),
     }
     res = FitResult(
-        params=params, period=per, t=t, phi_smooth=phi, dphi_smooth=dphi, ddphi_smooth=ddphi,
-        psi_smooth=psi, q_rel=q_rel, q_model=q_model, residual=residual, c=ident.c,
-        psi0=ident.psi0, reset_interval=ident.reset_interval, bound_active=ident.bound_active,
-        phi_sim=phi_sim, K=k, K_mean=float(np.mean(k)), residual_rms_rel=rms_rel,
-        frames_phase=phase, phi_frames=phi_frames, smooth=sb, timings=timings,
-        verified=bool(verify and solver_stats.get("success") and np.all(np.isfinite(k))),
-        solver_stats=solver_stats, effects=law.effects if law else {}, time_unit=time_unit,
-        notes=notes, residual_rms_control=rms_ctrl,
+        prepared=prep, smooth=sb, forces=forces, identification=ident, forward=fw, K=k,
+        damping=float(damping), stages=stages, params=params, timings=timings,
+        time_unit=time_unit, notes=notes,
     )
-    res.problems = fit_problems(
-        res, trace, per_info=per_info, verify=verify, law_info=getattr(law, "info", {}) or {},
-    )
-    return res
+    # law_info stays empty, as before this refactor (the identification's own status is in
+    # res.identification.status/message): see the report of issue 15
+    problems = fit_problems(res, trace, per_info=prep.period_info.as_dict(),
+                            verify=verifier is not None, law_info={})
+    return replace(res, problems=problems)
 
 
 def input_problems(
