@@ -1,7 +1,9 @@
 """Cilia Beat Lab numerics: the hinged-rod cilium model of Krivovichev & Tregoubov (2011).
 
-Stages (each callable alone): :func:`smooth_periodic` → :func:`inverse_dynamics` →
-:func:`identify_free` → :func:`simulate`; :func:`fit` composes them.
+Stages (each callable alone, each a swappable object of :mod:`cilia_core.stages`):
+:func:`prepare_trace` → :class:`SplineSmoother` → :func:`forces_on_grid` →
+:class:`FreeLaw` / :class:`SmoothLaw` → :class:`ForwardVerifier` → :func:`beat_error`;
+:func:`fit` composes them, caching the first three per trace and N (:class:`StageCache`).
 """
 
 from .chain import inertia_matrices, joint_positions, resample_chain, to_absolute, to_relative
@@ -10,12 +12,28 @@ from .effects import EFFECTS, Effect, register_effect
 from .errors import CiliaInputError, CiliaWarning
 from .formats import load_trace
 from .forward import Control, ForwardResult, simulate, simulate_periodic
-from .identify import Identification, identify_free
-from .inverse import inverse_dynamics
-from .laws import SmoothControl
+from .identify import ControlLaw, Identification, identify_free
+from .inverse import InverseForces, inverse_dynamics, inverse_forces
+from .laws import SmoothControl, identify_for_fit
 from .period import FoldReport, PeriodEstimate, estimate_period, fold_beats
-from .pipeline import FitResult, fit
+from .pipeline import FitResult, fit, fit_problems
 from .smoothing import SmoothBeat, smooth_periodic
+from .stages import (
+    DEFAULT_CACHE,
+    FitStages,
+    ForwardVerifier,
+    FreeLaw,
+    PeriodInfo,
+    PreparedTrace,
+    SmoothLaw,
+    SplineSmoother,
+    StageCache,
+    StrongForm,
+    WeakForm,
+    beat_error,
+    forces_on_grid,
+    prepare_trace,
+)
 from .trace import Trace, make_trace, read_angle_table
 
 __all__ = [
@@ -26,4 +44,9 @@ __all__ = [
     "fold_beats", "identify_free", "inertia_matrices", "inverse_dynamics", "joint_positions",
     "load_trace", "make_trace", "read_angle_table", "resample_chain", "simulate",
     "simulate_periodic", "smooth_periodic", "to_absolute", "to_relative",
+    # the stages of fit, their results and their cache
+    "DEFAULT_CACHE", "ControlLaw", "FitStages", "ForwardVerifier", "FreeLaw", "InverseForces",
+    "PeriodInfo", "PreparedTrace", "SmoothLaw", "SplineSmoother", "StageCache", "StrongForm",
+    "WeakForm", "beat_error", "fit_problems", "forces_on_grid", "identify_for_fit",
+    "inverse_forces", "prepare_trace",
 ]

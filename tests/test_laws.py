@@ -100,7 +100,7 @@ def test_free_law_with_effects_matches_a_general_solver():
     ref = minimize(cost, x0, method="SLSQP", bounds=bnds, constraints=cons,
                    options={"ftol": 1e-14, "maxiter": 2000})
     assert ref.success
-    assert fit.cost <= ref.fun * (1 + 1e-6) + 1e-9
+    assert fit.total_cost <= ref.fun * (1 + 1e-6) + 1e-9
     assert fit.theta[0] == pytest.approx(ref.x[-1], rel=1e-3, abs=1e-3)
 
 
