@@ -17,7 +17,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any, Generic, TypeVar, get_args
 
-from cilia_core.pipeline import ControlLaw, FitResult, fit
+from cilia_core import ControlLaw, FitResult, fit
 
 if TYPE_CHECKING:
     from cilia_core.trace import Trace

@@ -78,12 +78,14 @@ class StageCache:
     """A thread-safe LRU of stage results, bounded in entries and in bytes.
 
     ``max_bytes`` counts the arrays each result holds (at N = 20, L = 50 one trace's
-    smoothing and forces take about 1 MB); a result larger than the bound is not kept.
+    period, resampling, smoothing and forces are 4 entries of 1.7 MiB in all, so the
+    defaults keep about 16 traces: a class of students on the app's sample and a few
+    uploads); a result larger than the bound is not kept.
     Cached arrays are made read-only, so no caller can change what a later fit reuses.
     ``hits`` and ``misses`` count lookups per stage.
     """
 
-    def __init__(self, *, max_entries: int = 32, max_bytes: int = 128 * 2**20) -> None:
+    def __init__(self, *, max_entries: int = 64, max_bytes: int = 128 * 2**20) -> None:
         self.max_entries = max_entries
         self.max_bytes = max_bytes
         self._lock = threading.Lock()
