@@ -402,8 +402,9 @@ def fit(
         damping=float(damping), stages=stages, params=params, timings=timings,
         time_unit=time_unit, notes=notes,
     )
-    # law_info stays empty, as before this refactor (the identification's own status is in
-    # res.identification.status/message): see the report of issue 15
+    # law_info={} keeps fit's problems as they were: the old identification result had no
+    # ``info``, so "optimiser_failed" never fired from fit. The status is now in
+    # res.identification (status, message, info); passing ident.info here would report it.
     problems = fit_problems(res, trace, per_info=prep.period_info.as_dict(),
                             verify=verifier is not None, law_info={})
     return replace(res, problems=problems)

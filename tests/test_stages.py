@@ -237,3 +237,17 @@ def test_cache_is_bounded():
     assert cache.nbytes <= 10_000 and len(cache) == 2
     cache.clear()
     assert len(cache) == 0 and cache.nbytes == 0
+
+
+def test_app_refit_reuses_the_core_cache(trace):
+    """The app's fit service goes through fit's default cache: a new b reuses the spline."""
+    from app.fitting import FitParams, FitService
+    from cilia_core import DEFAULT_CACHE
+
+    service = FitService(max_parallel=1)
+    params = FitParams(n_rods=5, n_intervals=10)
+    first = service.fit(trace, params)
+    hits = DEFAULT_CACHE.hits["smooth"]
+    again = service.fit(trace, dataclasses.replace(params, damping=4000.0))
+    assert DEFAULT_CACHE.hits["smooth"] == hits + 1 and again.smooth is first.smooth
+    assert again.params["damping"] == 4000.0
