@@ -167,7 +167,7 @@ class PeriodInfo:
 
 
 def resolve_period_info(trace: Trace, period: float | None = None, *,
-                        cache: StageCache | None = None) -> PeriodInfo:
+                        cache: StageCache | None = None, digest: str | None = None) -> PeriodInfo:
     """The period to use: given, stated by the trace, or estimated from the data (cached)."""
     if period is not None:
         if not (np.isfinite(period) and period > 0):
@@ -180,7 +180,9 @@ def resolve_period_info(trace: Trace, period: float | None = None, *,
         est = estimate_period(trace.time, trace.phi)
         return PeriodInfo(float(est.period), est.method, float(est.confidence), est)
 
-    return _cached(cache, "period", trace_digest(trace), estimate)
+    if cache is None:
+        return estimate()
+    return cache.get("period", digest or trace_digest(trace), estimate)
 
 
 @dataclass(frozen=True)
@@ -208,7 +210,7 @@ def prepare_trace(trace: Trace, n_rods: int, *, period: float | None = None,
     digest = trace_digest(trace)
     phi_frames = _cached(cache, "resample", (digest, int(n_rods)),
                          lambda: resample_chain(trace.phi, n_rods))
-    info = resolve_period_info(trace, period, cache=cache)
+    info = resolve_period_info(trace, period, cache=cache, digest=digest)
     per = info.period
     span = trace.time[-1] - trace.time[0]
     n_beats = max(span / per, 1e-12) + (np.median(np.diff(trace.time)) / per)
