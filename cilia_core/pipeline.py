@@ -402,11 +402,13 @@ def fit(
         damping=float(damping), stages=stages, params=params, timings=timings,
         time_unit=time_unit, notes=notes,
     )
-    # law_info={} keeps fit's problems as they were: the old identification result had no
-    # ``info``, so "optimiser_failed" never fired from fit. The status is now in
-    # res.identification (status, message, info); passing ident.info here would report it.
+    # the identification's own solver status (bounded least squares of the smooth law,
+    # L-BFGS-B of θ); L-BFGS-B's "ABNORMAL" line-search stop is at the precision limit of
+    # the cost, not a failure, and other L-BFGS-B failures already raised CiliaSolverError
+    info = dict(ident.info)
+    law_info = {} if "ABNORMAL" in str(info.get("message", "")) else info
     problems = fit_problems(res, trace, per_info=prep.period_info.as_dict(),
-                            verify=verifier is not None, law_info={})
+                            verify=verifier is not None, law_info=law_info)
     return replace(res, problems=problems)
 
 

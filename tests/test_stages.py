@@ -251,3 +251,24 @@ def test_app_refit_reuses_the_core_cache(trace):
     again = service.fit(trace, dataclasses.replace(params, damping=4000.0))
     assert DEFAULT_CACHE.hits["smooth"] == hits + 1 and again.smooth is first.smooth
     assert again.params["damping"] == 4000.0
+
+
+def test_a_smooth_law_solver_that_stops_short_is_flagged(trace, monkeypatch):
+    """lsq_linear's status 0 (iteration limit) reaches the fit's problems as optimiser_failed."""
+    import scipy.optimize
+
+    from cilia_core import laws
+
+    real = scipy.optimize.lsq_linear
+
+    def stops_short(*args, **kwargs):
+        sol = real(*args, **kwargs)
+        sol.status, sol.message = 0, "The maximum number of iterations is exceeded."
+        return sol
+
+    monkeypatch.setattr(laws, "lsq_linear", stops_short)
+    res = fit(trace, control="smooth", n_intervals=10, verify=False, cache=None)
+    assert "optimiser_failed" in [p.kind for p in res.problems] and not res.ok
+    monkeypatch.setattr(laws, "lsq_linear", real)
+    res = fit(trace, control="smooth", n_intervals=10, verify=False, cache=None)
+    assert "optimiser_failed" not in [p.kind for p in res.problems]
