@@ -565,6 +565,29 @@ def test_ranking_can_be_cancelled(session, monkeypatch):
     assert session.result is not None
 
 
+def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypatch):
+    """The Effects tab's Calibrate box reaches diagnose(calibrate=True); off by default."""
+    import app.ranking as ranking
+
+    seen = []
+    real = ranking.diagnose
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("calibrate"))
+        kwargs.update(candidates=("quadratic_damping",), control="smooth", law_size=2, n_null=4)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ranking, "diagnose", spy)
+    panel = session.ranking
+    assert panel.calibrate_box.value is False
+    panel.calibrate_box.value = True
+    panel.rank()
+    wait_ranking(session)
+    assert seen == [True]
+    text = panel.ranking_md.content
+    assert "**Verdicts:** calibrated" in text and "UNCALIBRATED" not in text, text
+
+
 # ---------------------------------------------------------- teacher (issue 14)
 def test_teacher_presets_walk_through_the_story(session):
     teacher = session.teacher
