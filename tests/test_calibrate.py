@@ -83,6 +83,7 @@ def test_calibration_removes_the_false_discovery_on_a_hand_quality_paper_null():
     assert any(s.significant for s in fast.ranking if s.kind == "effect"), fast.summary()
     cal = diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=100)
     assert cal.calibration["calibrated"]
+    assert cal.calibration["incomplete"] == [], "settled by the null beats, not by the time budget"
     assert not any(s.significant for s in cal.ranking if s.kind == "effect"), cal.summary()
     screened = [s for s in cal.ranking if s.p_value is not None]
     assert screened and all(s.p_adjusted >= 0.01 for s in screened)
@@ -99,6 +100,7 @@ def test_calibrated_p_value_of_a_hidden_effect_is_below_alpha():
     top = cal.ranking[0]
     assert top.effect == "quadratic_damping" and top.significant, cal.summary()
     assert top.p_value is not None and top.p_adjusted < 0.01
+    assert cal.calibration["tests"]["quadratic_damping"]["replicates"] == 30
     assert "calibrated" in cal.calibration_text()
 
 
