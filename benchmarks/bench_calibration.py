@@ -2,8 +2,9 @@
 
 Beats as in ``bench_diagnose.py`` (the smooth law and the paper's piecewise-constant law;
 100 frames per beat at 0.1° and 13 at 1°; 3 beats), each draw with fresh noise. Every
-beat is diagnosed twice: ``--fast`` (the screen alone, uncalibrated) and calibrated
-(``n_null`` null beats per screened effect, Holm over the effects tried, alpha 0.01).
+beat is diagnosed once, calibrated (``n_null`` null beats per screened effect, Holm over
+the effects tried, alpha 0.01); what ``--fast`` would have said is each entry's
+``screened`` flag (the screen alone), and its time is the total minus the calibration's.
 
 Reported per cell: beats with any significant effect on nulls (the family-wise false
 discovery rate the calibration promises to hold at alpha), the true effect found first
@@ -45,23 +46,27 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                                     source=f"{family}-{truth}-{fpb}-{draw}")
                     row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
                                phase_offset=PHASE_OFFSET[family])
-                    for mode in ("fast", "calibrated"):
-                        t0 = time.perf_counter()
-                        d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False,
-                                     calibrate=mode == "calibrated", n_null=args.null_beats,
-                                     seed=draw)
-                        secs = time.perf_counter() - t0
-                        effs = [s for s in d.ranking if s.kind == "effect"]
-                        sig = [s.effect for s in effs if s.significant]
+                    t0 = time.perf_counter()
+                    d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False, calibrate=True,
+                                 n_null=args.null_beats, seed=draw)
+                    secs = time.perf_counter() - t0
+                    effs = [s for s in d.ranking if s.kind == "effect"]
+                    # the screen alone (what --fast decides) is each entry's `screened`
+                    # (fast mode ranks the screened effects first, by the error they leave)
+                    fast_top = min((s for s in effs if s.screened), key=lambda s: s.error_after,
+                                   default=None)
+                    for mode, flag in (("fast", "screened"), ("calibrated", "significant")):
+                        sig = [s.effect for s in effs if getattr(s, flag)]
+                        top = fast_top if mode == "fast" else (effs[0] if effs[0].significant else None)
                         row[f"{mode}_significant"] = ";".join(sig)
                         row[f"{mode}_false"] = bool([e for e in sig if e != target])
-                        row[f"{mode}_found"] = bool(target and effs[0].effect == target and effs[0].significant)
-                        row[f"{mode}_seconds"] = round(secs, 1)
-                        if mode == "calibrated":
-                            row["noise_deg_est"] = round(float(d.calibration["noise_deg"]), 4)
-                            row["p_values"] = ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
-                                                      for s in effs if s.p_value is not None)
-                            row["law"] = d.control["label"]
+                        row[f"{mode}_found"] = bool(target and top is not None and top.effect == target)
+                    row["fast_seconds"] = round(secs - d.calibration.get("seconds", 0.0), 1)
+                    row["calibrated_seconds"] = round(secs, 1)
+                    row["noise_deg_est"] = round(float(d.calibration["noise_deg"]), 4)
+                    row["p_values"] = ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
+                                              for s in effs if s.p_value is not None)
+                    row["law"] = d.control["label"]
                     rows.append(row)
                     with path.open("a", newline="") as fh:
                         w = csv.DictWriter(fh, fieldnames=list(row))

@@ -113,6 +113,7 @@ class EffectScore:
     folds_improved: int = 0
     n_folds: int = 0
     explanation: str = ""
+    screened: bool = False  # passed the screen (ΔIC, every fold, min_gain): all --fast asks
     p_value: float | None = None  # bootstrap p (calibrated runs; None: not tested)
     p_adjusted: float | None = None  # Holm-adjusted over the effects tried
     p_method: str = ""
@@ -127,7 +128,8 @@ class EffectScore:
             "delta_ic": _f(self.delta_ic), "n_params": int(self.n_params), "law": self.law,
             "gain_same_law": _f(self.gain_same_law),
             "folds_improved": int(self.folds_improved), "n_folds": int(self.n_folds),
-            "p_value": self.p_value, "p_adjusted": self.p_adjusted, "p_method": self.p_method,
+            "screened": bool(self.screened), "p_value": self.p_value, "p_adjusted": self.p_adjusted,
+            "p_method": self.p_method,
             "explanation": self.explanation,
         }
 
@@ -688,7 +690,7 @@ def diagnose(
             effect=e.name, kind="effect", error_before=rel(base_rss), error_after=rel(rss),
             coefficients={c: float(v) for c, v in zip(e.coefficients, ef.theta, strict=True)},
             uncertainty={c: float(v) for c, v in zip(e.coefficients, ef.stderr, strict=True)},
-            significant=sig, delta_ic=float(ic_e - base_ic),
+            significant=sig, screened=sig, delta_ic=float(ic_e - base_ic),
             n_params=sp_e.n_params(n_rods) + len(inc_theta) + e.n_coef - p_base,
             gain=gain, gain_same_law=gain_own, law=sp_e.label, folds_improved=improved,
             n_folds=len(folds), explanation=e.explanation))
