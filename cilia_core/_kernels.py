@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _pava
+
 try:  # numba is a declared dependency, but the numerics never require it
     from numba import njit
 
@@ -765,100 +767,6 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     return y, out[:k_out], np.array([nfev, njev, nsteps, nlu, 0])
 
 
-@njit(cache=True)
-def _deriv(cval, s2, s1, tn, ts, ta, tb, k):
-    d = 2.0 * s2 * cval + 2.0 * s1
-    for j in range(k):
-        arg = ts[j] * (ta[j] + tb[j] * cval)
-        if arg > 0.0:
-            d += 2.0 * tn[j] * ts[j] * tb[j] * arg
-    return d
-
-
-@njit(cache=True)
-def _block_min(s2, s1, tn, ts, ta, tb, k, c_max):
-    """argmin on [0, c_max] of s2 c² + 2 s1 c + Σ n·relu(s(a + b c))² (see identify).
-
-    The derivative is α + βc between kinks, and each hinge term switches on or off at its
-    kink, so one sweep over the sorted kinks finds the root in O(k log k) (the Python
-    reference evaluates the derivative afresh at every kink, O(k²)).
-    """
-    if _deriv(0.0, s2, s1, tn, ts, ta, tb, k) >= 0.0:
-        return 0.0
-    finite = np.isfinite(c_max)
-    if finite and _deriv(c_max, s2, s1, tn, ts, ta, tb, k) <= 0.0:
-        return c_max
-    alpha = 2.0 * s1
-    beta = 2.0 * s2
-    kinks = np.empty(k)
-    idx = np.empty(k, np.int64)
-    nk = 0
-    for j in range(k):
-        if tb[j] == 0.0:
-            continue  # contributes nothing to the derivative
-        on = ts[j] * ta[j] > 0.0 or (ta[j] == 0.0 and ts[j] * tb[j] > 0.0)  # just above 0
-        if on:
-            alpha += 2.0 * tn[j] * tb[j] * ta[j]
-            beta += 2.0 * tn[j] * tb[j] * tb[j]
-        x = -ta[j] / tb[j]
-        if x > 0.0 and (not finite or x < c_max):
-            kinks[nk] = x
-            idx[nk] = j
-            nk += 1
-    order = np.argsort(kinks[:nk])
-    c_prev = 0.0
-    for q in range(nk):
-        j = idx[order[q]]
-        x = kinks[order[q]]
-        if alpha + beta * x >= 0.0:
-            return max(c_prev, -alpha / beta) if beta > 0.0 else x
-        sign = 1.0 if ts[j] * tb[j] > 0.0 else -1.0  # switches on (+) or off (−) past x
-        alpha += sign * 2.0 * tn[j] * tb[j] * ta[j]
-        beta += sign * 2.0 * tn[j] * tb[j] * tb[j]
-        c_prev = x
-    if beta <= 0.0:
-        return c_max if finite else c_prev
-    return min(-alpha / beta, c_max)
-
-
-@njit(cache=True)
-def pava_bounded(spp, spy, n, mp, my, lo, hi, c_max):
-    """Generalised pool-adjacent-violators for one rod, intervals already in chain order."""
-    L = spp.size
-    # two hinge terms per interval: ψ⁰ above hi, ψ⁰ below lo
-    tn = np.empty(2 * L)
-    ts = np.empty(2 * L)
-    ta = np.empty(2 * L)
-    tb = np.empty(2 * L)
-    for l in range(L):
-        tn[2 * l], ts[2 * l], ta[2 * l], tb[2 * l] = n[l], 1.0, my[l], mp[l] - hi
-        tn[2 * l + 1], ts[2 * l + 1], ta[2 * l + 1], tb[2 * l + 1] = n[l], -1.0, my[l], mp[l] - lo
-    start = np.empty(L, np.int64)
-    val = np.empty(L)
-    s2 = np.empty(L)
-    s1 = np.empty(L)
-    nb = 0
-    for l in range(L):
-        b_start, b2, b1 = l, spp[l], spy[l]
-        v = _block_min(b2, b1, tn[2 * l:], ts[2 * l:], ta[2 * l:], tb[2 * l:], 2, c_max)
-        while nb > 0 and val[nb - 1] > v:
-            nb -= 1
-            b_start = start[nb]
-            b2 += s2[nb]
-            b1 += s1[nb]
-            k = 2 * (l + 1 - b_start)
-            v = _block_min(b2, b1, tn[2 * b_start:], ts[2 * b_start:], ta[2 * b_start:],
-                           tb[2 * b_start:], k, c_max)
-        start[nb], val[nb], s2[nb], s1[nb] = b_start, v, b2, b1
-        nb += 1
-    out = np.empty(L)
-    for j in range(nb):
-        stop = start[j + 1] if j + 1 < nb else L
-        for l in range(start[j], stop):
-            out[l] = val[j]
-    return out
-
-
 def warm_up() -> None:
     """Compile every kernel now (or load it from numba's on-disk cache): ~10-20 s cold."""
     if not HAVE_NUMBA:
@@ -874,4 +782,4 @@ def warm_up() -> None:
               BDF_KAPPA, ex, np.zeros((0, n)))
     bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
               BDF_KAPPA, np.ones(N_EXTRA), np.zeros((3, n)))
-    pava_bounded(np.ones(3), np.ones(3), np.ones(3), np.zeros(3), np.ones(3), -1.0, 1.0, np.inf)
+    _pava.warm_up()  # the identification's kernel, kept in its own module

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import isotonic_regression
 
-from ._kernels import HAVE_NUMBA, pava_bounded
+from ._pava import HAVE_NUMBA, pava_bounded
 
 _TINY = 1e-300
 
