@@ -32,6 +32,9 @@ __all__ = ["LOAD_MEMORY_BYTES", "LOAD_TIMEOUT_S", "LoadReport", "load_isolated",
 LOAD_TIMEOUT_S = 15.0
 #: Address space a load may add on top of the worker's start (bytes).
 LOAD_MEMORY_BYTES = 1024 * 1024 * 1024
+#: Modules the fork server imports once, so no load pays for them (pandas alone is ~32 MB
+#: and ~0.3 s; the loader imports it only when a table is parsed).
+PRELOAD = ("cilia_core.formats", "cilia_core.isolated", "pandas")
 
 Outcome = Literal["ok", "error", "timeout", "memory", "crash"]
 
@@ -51,7 +54,7 @@ class LoadReport:
 
 
 def _context() -> Any:
-    """A fork-server context whose server has ``cilia_core.formats`` (pandas, numpy) loaded.
+    """A fork-server context whose server has :data:`PRELOAD` (the loader, pandas) loaded.
 
     Forking the threaded app server itself is unsafe; a fork server is a clean,
     single-threaded parent, and preloading makes each load start in milliseconds.
@@ -62,7 +65,7 @@ def _context() -> Any:
             method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
             ctx = multiprocessing.get_context(method)
             if method == "forkserver":
-                ctx.set_forkserver_preload(["cilia_core.formats", "cilia_core.isolated"])
+                ctx.set_forkserver_preload(list(PRELOAD))
             _ctx = ctx
         return _ctx
 

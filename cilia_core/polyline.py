@@ -88,6 +88,10 @@ def segment_angles(xy: np.ndarray) -> np.ndarray:
     return np.unwrap(np.arctan2(d[..., 0], d[..., 1]), axis=-1)
 
 
+#: Angles unwrapped at a time by :func:`unwrap_angles`.
+UNWRAP_BLOCK = 65_536
+
+
 def unwrap_angles(phi: np.ndarray) -> np.ndarray:
     """Make φ continuous along the cilium and, through the base rod, in time.
 
@@ -96,11 +100,17 @@ def unwrap_angles(phi: np.ndarray) -> np.ndarray:
     two directions agree. Finally the whole trace is shifted so the mean base angle
     lies in (-π, π].
     """
-    phi = np.unwrap(np.asarray(phi, dtype=float), axis=1)
-    base = phi[:, 0]
-    phi = phi + (np.unwrap(base) - base)[:, None]
-    offset = 2 * np.pi * np.round(np.mean(phi[:, 0]) / (2 * np.pi))
-    return phi - offset
+    phi = np.asarray(phi, dtype=float)
+    out = np.empty_like(phi)
+    # Row blocks: each frame unwraps alone, and np.unwrap's temporaries stay small for a
+    # table of a thousand rods (they were five copies of it).
+    step = max(1, UNWRAP_BLOCK // max(1, phi.shape[1]))
+    for i in range(0, phi.shape[0], step):
+        out[i : i + step] = np.unwrap(phi[i : i + step], axis=1)
+    base = out[:, 0].copy()
+    out += (np.unwrap(base) - base)[:, None]
+    out -= 2 * np.pi * np.round(np.mean(out[:, 0]) / (2 * np.pi))
+    return out
 
 
 def rotation_to_wall(wall_angle: float) -> np.ndarray:

@@ -50,6 +50,21 @@ def _frames_only(sample: bytes) -> bytes:
     return b"\n".join(out)
 
 
+def near_limits_long_text(frames: int = 19_990) -> str:
+    """A long CSV just under the line and frame caps: 10 points a frame (about 5 MB)."""
+    return "time,point,x,y\n" + "".join(
+        f"{f * 1e-3:.3f},{p},{p * 0.1 + 1e-4 * (f % 40):.4f},{p * 0.5:.4f}\n" for f in range(frames) for p in range(10)
+    )
+
+
+def near_limits_wide_text(rows: int = 1500) -> str:
+    """An angle table just under the column cap: 999 angles (about 9 MB at 1500 rows)."""
+    return "time," + ",".join(f"phi_{i}" for i in range(1, 1000)) + "\n" + "".join(
+        f"{t * 1e-3:.3f}," + ",".join(f"{0.001 * ((i + t) % 50):.3f}" for i in range(999)) + "\n"
+        for t in range(rows)
+    )
+
+
 def crafted(root: Path) -> list[Case]:
     """The hand-made cases: every problem issue 12 lists, and their relatives."""
     root.mkdir(parents=True, exist_ok=True)
@@ -103,25 +118,8 @@ def crafted(root: Path) -> list[Case]:
     add("many_frames", "time,point,x,y\n" + "".join(f"{t},{p},{p},{p}\n" for t in range(60_000) for p in (0,)))
     add("many_points_one_frame", "time,point,x,y\n" + "".join(f"0,{p},{p * 1e-3},{p * 1e-3}\n" for p in range(20_000)))
     # Just under the caps: the most work a file may still make (about 5 and 9 MB).
-    add(
-        "near_limits_long",
-        "time,point,x,y\n"
-        + "".join(
-            f"{f * 1e-3:.3f},{p},{p * 0.1 + 1e-4 * (f % 40):.4f},{p * 0.5:.4f}\n"
-            for f in range(19_990)
-            for p in range(10)
-        ),
-    )
-    add(
-        "near_limits_wide",
-        "time,"
-        + ",".join(f"phi_{i}" for i in range(1, 1000))
-        + "\n"
-        + "".join(
-            f"{t * 1e-3:.3f}," + ",".join(f"{0.001 * ((i + t) % 50):.3f}" for i in range(999)) + "\n"
-            for t in range(1500)
-        ),
-    )
+    add("near_limits_long", near_limits_long_text())
+    add("near_limits_wide", near_limits_wide_text())
     bomb = {"f0.txt": b"0\t0\n" * 20_000_000, "f1.txt": b"x", "f2.txt": b"y"}
     _zip(root / "zip_bomb.zip", bomb)
     cases.append(Case("zip_bomb", root / "zip_bomb.zip", {"fps": 100.0}))

@@ -1,0 +1,206 @@
+"""A sniffed table's body parsed once, straight from the file's bytes, into float columns.
+
+Every trace is a table of numbers, so the body is read as float64 (8 bytes a cell; a
+9 MB table held as Python strings took 182 MB). Only when some cell is not a finite
+number is it read again, in chunks, to find the first such cell of each column; its
+text, for the message, is cut out of the file's bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import warnings
+from array import array
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import CiliaInputError
+from ._shared import DECIMAL_COMMA, MAX_COORDINATE, is_number, shorten
+
+#: Tables up to this many cells (an ImageJ frame, a short trace) are parsed without pandas.
+SMALL_TABLE_CELLS = 4096
+#: Cells per chunk when a table with a bad cell is read again to find it.
+CHUNK_CELLS = 100_000
+#: Plain decimals with at most 15 digits convert exactly alike in Python and pandas.
+_PLAIN = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)")
+_PLAIN_CHARS = b"0123456789+-. \t,"
+
+
+@dataclass
+class Table:
+    """A text table as float columns, with the file line of every data row."""
+
+    source: str
+    columns: list[str]
+    values: np.ndarray  # (rows, columns) float64; NaN where a cell is not a number
+    bad: dict[int, int]  # column → first row whose cell is not a finite number
+    lines: np.ndarray  # file line number (1-based) of each row
+    header: bool
+    directives: dict
+    sep: str | None = None
+    text: bytes = b""  # the file's text, kept only to quote a bad cell
+    row_starts: array = field(default_factory=lambda: array("q"))
+    row_ends: array = field(default_factory=lambda: array("q"))
+
+    @property
+    def width(self) -> int:
+        return len(self.columns)
+
+    def release(self) -> None:
+        """Drop the float block and the text once a reader has taken what it needs."""
+        self.values = np.empty((0, self.width))
+        self.text, self.row_starts, self.row_ends = b"", array("q"), array("q")
+
+    def cell_text(self, i: int, j: int) -> str:
+        """Row ``i``, column ``j`` as the file spells it (blanks and double quotes removed)."""
+        line = self.text[self.row_starts[i] : self.row_ends[i]].decode("utf-8")
+        fields = line.split() if self.sep is None else line.rstrip(self.sep + " \r").split(self.sep)
+        text = fields[j].strip() if j < len(fields) else ""
+        return text[1:-1].strip() if len(text) >= 2 and text[0] == text[-1] == '"' else text
+
+
+def _body(data: bytes, starts: array, ends: array) -> bytes:
+    """The data rows joined by newlines: one slice when they are contiguous, as usual."""
+    n = len(starts)
+    contiguous = all(starts[i + 1] == ends[i] + 1 for i in range(n - 1))
+    if contiguous:
+        return data[starts[0] : ends[-1]]
+    view, buf = memoryview(data), bytearray()
+    for s, e in zip(starts, ends, strict=True):
+        buf += view[s:e]
+        buf += b"\n"
+    return bytes(buf[:-1])
+
+
+def _small(data: bytes, starts: array, ends: array, width: int, sep: str | None) -> np.ndarray | None:
+    """A small table of plain decimals parsed in Python (pandas costs a millisecond a call)."""
+    out = np.empty((len(starts), width))
+    for i, (s, e) in enumerate(zip(starts, ends, strict=True)):
+        line_b = data[s:e]
+        if line_b.translate(None, _PLAIN_CHARS):
+            return None
+        line = line_b.decode()
+        fields = line.split() if sep is None else line.rstrip(sep + " \r").split(sep)
+        if len(fields) != width:
+            return None
+        for j, f in enumerate(fields):
+            f = f.strip()
+            if not _PLAIN.fullmatch(f) or sum(c.isdigit() for c in f) > 15:
+                return None
+            out[i, j] = float(f)
+    return out
+
+
+def _read_csv(body: bytes, sep: str | None, **kwargs):
+    import pandas as pd
+
+    common = dict(sep=r"\s+" if sep is None else sep, header=None, skipinitialspace=True, index_col=False,
+                  engine="c", na_filter=False)
+    return pd.read_csv(io.BytesIO(body), **common, **kwargs)
+
+
+def _fast(body: bytes, sep: str | None) -> np.ndarray | None:
+    """The body as one float64 array when every cell is a finite number, else None."""
+    try:
+        values = _read_csv(body, sep, dtype=np.float64).to_numpy()
+    except Exception:  # some cell is not a number (pandas raises many types)
+        return None
+    return values if np.isfinite(values).all() else None
+
+
+def _located(body: bytes, sep: str | None, n_rows: int, width: int, source: str
+             ) -> tuple[np.ndarray, dict[int, int]]:
+    """Floats (NaN where a cell is not a number) and the first bad row of each column, in chunks."""
+    import pandas as pd
+
+    values = np.full((n_rows, width), np.nan)
+    bad: dict[int, int] = {}
+    r0 = 0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for chunk in _read_csv(body, sep, keep_default_na=False, chunksize=max(1, CHUNK_CELLS // width)):
+                m = len(chunk)
+                for j in range(min(chunk.shape[1], width)):
+                    col = chunk.iloc[:, j]
+                    if col.dtype.kind in "fiu":
+                        v = col.to_numpy(float)
+                    else:  # text (or True/False): as the cell reads
+                        v = pd.to_numeric(col.astype(str).str.strip(), errors="coerce").to_numpy(float)
+                    values[r0 : r0 + m, j] = v
+                    if j not in bad:
+                        nonfinite = ~np.isfinite(v)
+                        if nonfinite.any():
+                            bad[j] = r0 + int(np.argmax(nonfinite))
+                r0 += m
+    except Exception as exc:  # pandas raises many types; name the file
+        raise CiliaInputError(f"{source}: cannot be read as a table ({shorten(str(exc), 120)})") from None
+    return values, bad
+
+
+def parse_body(
+    data: bytes, starts: array, ends: array, *, source: str, columns: list[str], lines: np.ndarray,
+    header: bool, directives: dict, sep: str | None,
+) -> Table:
+    """Parse the checked data rows (offsets into ``data``) once into a :class:`Table`."""
+    width = len(columns)
+    n_rows = len(starts)
+    values = _small(data, starts, ends, width, sep) if n_rows * width <= SMALL_TABLE_CELLS else None
+    if values is None:
+        body = _body(data, starts, ends)
+        values = _fast(body, sep)
+        bad: dict[int, int] = {}
+        if values is None:
+            values, bad = _located(body, sep, n_rows, width, source)
+        del body
+    else:
+        bad = {}
+    values = values[:, :width]
+    columns = columns[: values.shape[1]]
+    if not bad:  # nothing to quote: the text can go now
+        data, starts, ends = b"", array("q"), array("q")
+    return Table(source, columns, values, bad, lines, header, directives, sep, data, starts, ends)
+
+
+def numeric(table: Table, col: str, label: str | None = None) -> np.ndarray:
+    """A column as floats; the first empty, non-numeric or non-finite cell is an error."""
+    label = label or col
+    j = table.columns.index(col)
+    if j in table.bad:
+        i = table.bad[j]
+        text = table.cell_text(i, j)
+        where = f"{table.source}, line {table.lines[i]}, column {label!r}"
+        if text == "":
+            raise CiliaInputError(f"{where}: empty value")
+        if DECIMAL_COMMA.match(text):
+            raise CiliaInputError(f"{where}: {text!r} uses a decimal comma; use a decimal point")
+        if is_number(text):
+            raise CiliaInputError(f"{where}: NaN or infinite value {text!r}")
+        raise CiliaInputError(f"{where}: {text!r} is not a number")
+    return table.values[:, j]
+
+
+def check_coordinates(table: Table, cols: dict[str, np.ndarray]) -> None:
+    for label, v in cols.items():
+        big = np.abs(v) > MAX_COORDINATE
+        if big.any():
+            i = int(np.argmax(big))
+            raise CiliaInputError(
+                f"{table.source}, line {table.lines[i]}: {label} = {v[i]:g} is far too large "
+                f"for a cilium trace (|{label}| > {MAX_COORDINATE:g}); likely wrong units "
+                "(nm or m?) or a corrupt file"
+            )
+
+
+def integer_column(table: Table, col: str, label: str) -> np.ndarray:
+    v = numeric(table, col, label)
+    frac = np.abs(v - np.round(v)) > 1e-9
+    if frac.any():
+        i = int(np.argmax(frac))
+        raise CiliaInputError(
+            f"{table.source}, line {table.lines[i]}: {label} must be a whole number, "
+            f"got {v[i]:g}"
+        )
+    return np.round(v).astype(np.int64)
