@@ -260,8 +260,9 @@ def test_length_variation_2x_does_not_break(tmp_path):
 def test_fit_rediscretised_sample():
     """The same traced beat at N = 10, 20 and 40 fits sensibly, with K for every rod."""
     from cilia_core.pipeline import fit
+    from cilia_core.problems import K_REL_MAX
 
-    k_mean = {}
+    k_mean, variance = {}, {}
     for n in (10, 20, 40):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -272,10 +273,17 @@ def test_fit_rediscretised_sample():
         assert result.K.shape == (n,) and np.isfinite(result.K).all()
         assert result.period == pytest.approx(0.040, rel=0.005)
         k_mean[n] = result.K_mean
-    # measured: 3.8e-05, 1.5e-04, 5.8e-03. At N = 40 every other hinge lies inside a traced
-    # segment and hardly bends (ψ range 0.01 rad against 0.3), so its c and ψ⁰ are
-    # undetermined and the tip's forward motion drifts.
-    assert k_mean[10] < 2e-4 and k_mean[20] < 1e-3 and k_mean[40] < 1e-2
+        variance[n] = float(np.mean(np.var(trace.phi, axis=0)))
+    # Requirements, not measured values. K_i is the mean squared angle error (rad²) of the
+    # verified beat. Where every hinge falls on a traced point (N ≤ 20, the sample's 20
+    # segments) the fit must reproduce the beat within hand-tracing error, 3° RMS (the
+    # upper end of the 1-3° that tracing errs, problems.py). At N = 40 every other hinge lies
+    # inside a traced segment and hardly bends, so its c and ψ⁰ are undetermined and the
+    # tip drifts; the fit must still not be flagged as diverged (K_mean below K_REL_MAX of
+    # the beat's own angle variance, i.e. it keeps more than half the RMS motion).
+    tracing_error = np.deg2rad(3.0) ** 2
+    assert k_mean[10] < tracing_error and k_mean[20] < tracing_error
+    assert k_mean[40] < K_REL_MAX * variance[40]
 
 
 # --------------------------------------------------------------------------- bad input

@@ -109,6 +109,7 @@ def test_corpus_has_the_issues_cases(corpus):
 
 def test_corpus_no_traceback_hang_or_blowup(corpus):
     """Every crafted case ends as a trace or a short CiliaInputError, within bounds."""
+    fixed = measure_load(hi.SAMPLE).peak_extra_mb  # what any load costs (see MEMORY_FACTOR)
     for case in corpus.values():
         if case.name.startswith("near_limits"):
             continue  # seconds each: the benchmark measures them
@@ -118,8 +119,39 @@ def test_corpus_no_traceback_hang_or_blowup(corpus):
             assert len(report.message) <= MAX_MESSAGE, case.name
             assert "Traceback" not in report.message
         size = case.path.stat().st_size if case.path.is_file() and not case.path.is_symlink() else 0
-        # ~32 MB is the worker's own start (pandas, numpy pages it touches).
-        assert report.peak_extra_mb is None or report.peak_extra_mb < 64 + 20 * size / 1e6, case.name
+        bound = MEMORY_FACTOR * size / 1e6 + fixed
+        assert report.peak_extra_mb is None or report.peak_extra_mb <= bound, (case.name, report.peak_extra_mb)
+
+
+#: Issue 12's requirement: "a 10 MB adversarial file costs at most about 10x its size in
+#: memory and a few seconds". The fixed allowance is not a number picked here: it is the
+#: peak of loading the shipped sample (74 kB) in the same worker, i.e. what any load costs
+#: (library pages the child touches after the fork, the period fit) whatever the file.
+MEMORY_FACTOR = 10
+SECONDS_PER_LOAD = 20.0  # "a few seconds", with room for two shared, busy cores
+
+
+def test_adversarial_files_cost_at_most_ten_times_their_size(tmp_path):
+    """Files just under the caps (9 MB wide table, with a bad last cell, 4.5 MB long CSV) stay bounded."""
+    fixed = measure_load(hi.SAMPLE, timeout=SECONDS_PER_LOAD)
+    assert fixed.outcome == "ok" and fixed.peak_extra_mb is not None
+    wide = hi.near_limits_wide_text().encode()
+    files = {
+        "wide.csv": (wide, "ok"),
+        "wide_bad.csv": (wide[: wide.rstrip().rfind(b",") + 1] + b"abc\n", "error"),
+        "long.csv": (hi.near_limits_long_text().encode(), "ok"),
+    }
+    for name, (data, outcome) in files.items():
+        path = tmp_path / name
+        path.write_bytes(data)
+        size_mb = len(data) / 1e6
+        assert size_mb > 4
+        r = measure_load(path, timeout=60.0)
+        assert r.outcome == outcome, f"{name}: {r.outcome} {r.message}"
+        bound = MEMORY_FACTOR * size_mb + fixed.peak_extra_mb
+        assert r.peak_extra_mb is not None and r.peak_extra_mb <= bound, (
+            f"{name}: {r.peak_extra_mb:.0f} MB for a {size_mb:.1f} MB file (bound {bound:.0f} MB)")
+        assert r.seconds < SECONDS_PER_LOAD, f"{name}: {r.seconds:.1f} s"
 
 
 def message(case) -> str:
