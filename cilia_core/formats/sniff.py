@@ -58,7 +58,11 @@ def read_bounded(path: Path, max_bytes: int, source: str) -> bytes:
                 f"{source}: {st.st_size / 1e6:.1f} MB, over the limit of {max_bytes / 1e6:g} MB "
                 "(max_bytes); is this really a trace?"
             )
-        raw = fh.read(max_bytes + 1)
+        # Ask for what fstat reports (+1 to see growth), not for max_bytes: a 50 MB buffer
+        # per read would be the largest allocation of a small load.
+        raw = fh.read(st.st_size + 1)
+        if len(raw) > st.st_size:  # it grew while being read: read on, up to the limit
+            raw += fh.read(max_bytes + 1 - len(raw))
     if len(raw) > max_bytes:
         raise CiliaInputError(f"{source}: more than the limit of {max_bytes / 1e6:g} MB (max_bytes)")
     return raw
@@ -89,7 +93,7 @@ def _is_utf8(raw: bytes) -> bool:
 
 def decode(raw: bytes, source: str) -> bytes:
     """Bytes → UTF-8 bytes without BOM, refusing binary files with a message that says what was given."""
-    if not raw.strip():
+    if not raw or raw.isspace():  # what raw.strip() == b"" says, without copying the file
         raise CiliaInputError(f"{source}: the file is empty")
     if raw.startswith((b"\xff\xfe\x00\x00", b"\x00\x00\xfe\xff")):  # UTF-32 with a BOM
         try:
