@@ -54,6 +54,7 @@ def frames_to_trace(
     flip = np.array([1.0, -1.0]) if fr.y_down else np.array([1.0, 1.0])
     scale = pixel_size if pixel_size is not None else 1.0
     polys = [(p - p[0]) * flip * scale for p in raw]
+    del raw  # one list of frames at a time: a 50,000-frame zip holds 50,000 small arrays per list
     if wall_angle is None:
         wall = estimate_wall_angle(polys)
         wall_source = "estimated"
