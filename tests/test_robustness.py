@@ -152,6 +152,8 @@ def test_adversarial_files_cost_at_most_ten_times_their_size(tmp_path):
         assert r.peak_extra_mb is not None and r.peak_extra_mb <= bound, (
             f"{name}: {r.peak_extra_mb:.0f} MB for a {size_mb:.1f} MB file (bound {bound:.0f} MB)")
         assert r.seconds < SECONDS_PER_LOAD, f"{name}: {r.seconds:.1f} s"
+        if outcome == "error":  # found without holding the table as text: still the cell's place
+            assert "line 1501, column 'phi_999'" in r.message and "'abc' is not a number" in r.message
 
 
 def message(case) -> str:

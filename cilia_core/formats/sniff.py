@@ -143,6 +143,7 @@ def _scan_lines(data: bytes, source: str) -> tuple[array, array, array, dict[str
     starts, ends, numbers = array("q"), array("q"), array("q")
     directives: dict[str, str] = {}
     pos, k, n = 0, 0, len(data)
+    ascii_only = data.isascii()  # one scan, no copy: then a line's length in bytes is in characters
     while pos < n:
         e = data.find(b"\n", pos)
         nxt = e + 1 if e >= 0 else n
@@ -150,9 +151,8 @@ def _scan_lines(data: bytes, source: str) -> tuple[array, array, array, dict[str
         k += 1
         if k > MAX_ROWS:
             raise _too_many_lines(source)
-        if nxt - pos > MAX_LINE:  # bytes ≥ characters: decode only the long ones
-            chunk = data[pos:nxt]
-            chars = len(chunk) if chunk.isascii() else len(chunk.decode("utf-8"))
+        if nxt - pos > MAX_LINE:  # bytes ≥ characters: count characters only for the long ones
+            chars = nxt - pos if ascii_only else len(data[pos:nxt].decode("utf-8"))
             if chars > MAX_LINE:
                 raise CiliaInputError(
                     f"{source}, line {k}: {chars:,} characters long; a trace line has at most "
