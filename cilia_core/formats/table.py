@@ -8,6 +8,7 @@ text, for the message, is cut out of the file's bytes.
 
 from __future__ import annotations
 
+import csv
 import io
 import re
 import warnings
@@ -54,11 +55,16 @@ class Table:
         self.text, self.row_starts, self.row_ends = b"", array("q"), array("q")
 
     def cell_text(self, i: int, j: int) -> str:
-        """Row ``i``, column ``j`` as the file spells it (blanks and double quotes removed)."""
+        """Row ``i``, column ``j`` as pandas reads it (blanks and double quotes removed)."""
         line = self.text[self.row_starts[i] : self.row_ends[i]].decode("utf-8")
-        fields = line.split() if self.sep is None else line.rstrip(self.sep + " \r").split(self.sep)
-        text = fields[j].strip() if j < len(fields) else ""
-        return text[1:-1].strip() if len(text) >= 2 and text[0] == text[-1] == '"' else text
+        if self.sep is None:
+            fields = line.split()
+        else:  # quoted fields as pandas reads them ("1,5" is one field)
+            try:
+                fields = next(csv.reader([line], delimiter=self.sep, skipinitialspace=True), [])
+            except csv.Error:  # e.g. a NUL byte: plain splitting still shows the cell
+                fields = line.split(self.sep)
+        return fields[j].strip() if j < len(fields) else ""
 
 
 def _body(data: bytes, starts: array, ends: array) -> bytes:
@@ -117,12 +123,13 @@ def _located(body: bytes, sep: str | None, n_rows: int, width: int, source: str
 
     values = np.full((n_rows, width), np.nan)
     bad: dict[int, int] = {}
-    r0 = 0
+    r0, n_cols = 0, width
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             for chunk in _read_csv(body, sep, keep_default_na=False, chunksize=max(1, CHUNK_CELLS // width)):
                 m = len(chunk)
+                n_cols = min(n_cols, chunk.shape[1])  # fewer when quotes hide separators
                 for j in range(min(chunk.shape[1], width)):
                     col = chunk.iloc[:, j]
                     if col.dtype.kind in "fiu":
@@ -137,7 +144,7 @@ def _located(body: bytes, sep: str | None, n_rows: int, width: int, source: str
                 r0 += m
     except Exception as exc:  # pandas raises many types; name the file
         raise CiliaInputError(f"{source}: cannot be read as a table ({shorten(str(exc), 120)})") from None
-    return values, bad
+    return values[:, :n_cols], {j: i for j, i in bad.items() if j < n_cols}
 
 
 def parse_body(
