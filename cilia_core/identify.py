@@ -18,7 +18,7 @@ import numpy as np
 from numpy.polynomial import legendre
 from scipy.optimize import isotonic_regression
 
-from ._kernels import HAVE_NUMBA, pava_bounded
+from ._pava import HAVE_NUMBA, pava_bounded
 from .chain import forces_to_relative, inertia_products, to_relative
 from .forward import Control
 
