@@ -52,9 +52,9 @@ def extra_cases(root: Path) -> list[hi.Case]:
     add("long_tab_separated", long.replace(",", "\t").encode())
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for k in range(49_990):
+        for k in range(5_000):  # the ImageJ cap (49,990 frames took 59 s before it)
             zf.writestr(f"f{k}.txt", f"0\t0\n1\t{1 + (k % 40) * 1e-3:.3f}\n2\t2\n")
-    add("zip_49990_frames", buf.getvalue(), ".zip", fps=100.0)
+    add("zip_5000_frames", buf.getvalue(), ".zip", fps=100.0)
     return cases
 
 

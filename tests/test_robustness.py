@@ -271,3 +271,17 @@ def test_worker_is_killed_on_the_time_limit(tmp_path):
 def test_corpus_builder_makes_over_200_cases(tmp_path: Path):
     cases = hi.crafted(tmp_path / "c") + hi.mutated(tmp_path / "m", count=120)
     assert len(cases) >= 200
+
+
+def test_imagej_zips_are_capped_before_their_per_frame_parsing(tmp_path):
+    """One file per frame costs ~1 ms each: past 5,000 frames the zip is refused at once,
+    by name, before any member is parsed (requirement: a few seconds, issue 12)."""
+    from cilia_core.errors import CiliaInputError
+    from cilia_core.formats import load_trace
+
+    big = tmp_path / "many.zip"
+    big.write_bytes(hi.zip_of(5_001))
+    t0 = time.perf_counter()
+    with pytest.raises(CiliaInputError, match="5,001 frames, over the limit of 5,000 one-file-per-frame"):
+        load_trace(big, fps=100.0)
+    assert time.perf_counter() - t0 < 5.0

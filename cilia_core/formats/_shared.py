@@ -24,6 +24,10 @@ MAX_ROWS = 200_000
 MAX_COLUMNS = 1_000
 MAX_POINTS_PER_FRAME = 10_000
 MAX_FRAMES = 50_000
+#: ImageJ folders and zips hold one small file per frame, each parsed on its own (about
+#: 1 ms): 5,000 frames load in about 4 s, 50,000 took 59 s. Hand tracing in ImageJ never
+#: reaches this; longer recordings come as one table.
+MAX_IMAGEJ_FRAMES = 5_000
 #: Longest message a load error carries (the whole message, file name included).
 MAX_MESSAGE = 300
 
@@ -126,6 +130,7 @@ def check_points(source: str, where: str, n: int) -> None:
         )
 
 
-def check_frame_count(source: str, n: int) -> None:
-    if n > MAX_FRAMES:
-        raise CiliaInputError(f"{source}: {n:,} frames, over the limit of {MAX_FRAMES:,}")
+def check_frame_count(source: str, n: int, limit: int = MAX_FRAMES) -> None:
+    if n > limit:
+        extra = "" if limit == MAX_FRAMES else " one-file-per-frame files (save them as one CSV table)"
+        raise CiliaInputError(f"{source}: {n:,} frames, over the limit of {limit:,}{extra}")

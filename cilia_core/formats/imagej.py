@@ -12,6 +12,7 @@ from ..errors import CiliaInputError
 from ._shared import (
     DEFAULT_FPS,
     MAX_FRAMES,
+    MAX_IMAGEJ_FRAMES,
     Frames,
     check_frame_count,
     check_points,
@@ -76,7 +77,7 @@ def _folder_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
         if _wanted(p.name) and p.is_file():
             files.append(p)
     files.sort(key=lambda p: natural_key(p.name))
-    check_frame_count(str(path), len(files))
+    check_frame_count(str(path), len(files), MAX_IMAGEJ_FRAMES)
     out, budget = [], max_bytes
     for p in files:
         raw = read_bounded(p, budget, str(p))  # also refuses FIFOs, devices
@@ -98,7 +99,7 @@ def _zip_members(path: Path, max_bytes: int) -> list[tuple[str, bytes]]:
                 (i for i in zf.infolist() if not i.is_dir() and _wanted(i.filename)),
                 key=lambda i: natural_key(i.filename),
             )
-            check_frame_count(str(path), len(infos))
+            check_frame_count(str(path), len(infos), MAX_IMAGEJ_FRAMES)
             total = sum(i.file_size for i in infos)
             if total > max_bytes:
                 raise CiliaInputError(
