@@ -3,9 +3,8 @@
 The profile of a fit is dominated by the verification's integrator: a few thousand
 steps, each a handful of 20×20 operations, where Python's per-call overhead is most of
 the cost. ``bdf3_base`` (the default) is scipy's variable-order BDF capped at order 3,
-the paper's method; ``rodas3_base`` is ``forward.rodas3`` with the same step control.
-``forward.simulate`` falls back to Python or scipy when numba is missing or the model
-has extra effects.
+the paper's method. ``forward.simulate`` falls back to scipy's Radau when numba is
+missing or the model has effects the kernel does not carry.
 """
 
 from __future__ import annotations
@@ -73,15 +72,6 @@ def _chol_solve(a, rhs):
         for i in range(n):
             x[i, c] = col[i]
     return x
-
-
-@njit(cache=True)
-def _lu(a):
-    """LU with partial pivoting of a copy of ``a``; returns (lu, pivots)."""
-    lu = a.copy()
-    piv = np.empty(a.shape[0], np.int64)
-    _lu_inplace(lu, piv)
-    return lu, piv
 
 
 @njit(cache=True)
@@ -305,89 +295,6 @@ def _jac(y, m, adiag, c, psi0, damping, ex):
     return jac
 
 
-@njit(cache=True)
-def _stage_matrix(a, d, s):
-    """s²A − s·D_φ̇ − D_φ: the iteration matrix with the velocity half eliminated."""
-    n = a.shape[0]
-    out = np.empty((n, n))
-    _stage_matrix_into(a, d, s, out)
-    return out
-
-
-@njit(cache=True)
-def _stage_solve(lu, piv, a, d, s, r):
-    """K with (sI − J)K = r for J = [[0, I], [A⁻¹D_φ, A⁻¹D_φ̇]], by one N×N solve."""
-    n = a.shape[0]
-    out = np.empty(2 * n)
-    _stage_solve_into(lu, piv, a, d, s, r, out, np.empty(n))
-    return out
-
-
-@njit(cache=True)
-def rodas3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, ex):
-    """Rodas3 on one interval of constant control; returns (y_end, values at t_eval, stats)."""
-    gamma = 0.5
-    y = y0.copy()
-    t = t0
-    span = t1 - t0
-    size = y.size
-    f0 = _rhs(y, m, adiag, c, psi0, damping, ex)
-    out = np.empty((t_eval.size, size))
-    k_out = 0
-    nfev, njev, nsteps, nrej = 1, 0, 0, 0
-    scale = atol + rtol * np.abs(y)
-    d0 = np.sqrt(np.mean((y / scale) ** 2))
-    d1 = np.sqrt(np.mean((f0 / scale) ** 2))
-    h = 0.01 * d0 / d1 if (d0 > 1e-5 and d1 > 1e-5) else 1e-6
-    h = min(h, 1e-3 * span, span)
-    err = 1.0
-    while t < t1:
-        if t + h > t1 or t1 - (t + h) < 1e-12 * span:
-            h = t1 - t
-        am, dm = _force_jac(y, f0[y.size // 2:], m, adiag, c, psi0, damping, ex)
-        njev += 1
-        while True:
-            sg = 1.0 / (h * gamma)
-            lu, piv = _lu(_stage_matrix(am, dm, sg))
-            k1 = _stage_solve(lu, piv, am, dm, sg, f0)
-            k2 = _stage_solve(lu, piv, am, dm, sg, f0 + (4.0 / h) * k1)
-            f3 = _rhs(y + 2.0 * k1, m, adiag, c, psi0, damping, ex)
-            k3 = _stage_solve(lu, piv, am, dm, sg, f3 + (k1 - k2) / h)
-            y4 = y + 2.0 * k1 + k3
-            f4 = _rhs(y4, m, adiag, c, psi0, damping, ex)
-            k4 = _stage_solve(lu, piv, am, dm, sg, f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
-            y_new = y4 + k4
-            nfev += 2
-            scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))
-            err = np.sqrt(np.mean((k4 / scale) ** 2))
-            if np.isfinite(err) and err <= 1.0:
-                break
-            nrej += 1
-            if np.isfinite(err):
-                h *= max(0.2, 0.9 * err ** (-1.0 / 3.0))
-            else:
-                h *= 0.2
-            if h < 1e-14 * max(1.0, abs(t)):
-                return y, out[:k_out], np.array([nfev, njev, nsteps, nrej, -1])
-        f_new = _rhs(y_new, m, adiag, c, psi0, damping, ex)
-        nfev += 1
-        nsteps += 1
-        t_new = t + h
-        while k_out < t_eval.size and t_eval[k_out] <= t_new + 1e-14 * span:
-            th = (t_eval[k_out] - t) / h
-            h00 = (1 + 2 * th) * (1 - th) ** 2
-            h10 = th * (1 - th) ** 2
-            h01 = th**2 * (3 - 2 * th)
-            h11 = th**2 * (th - 1)
-            out[k_out] = h00 * y + h10 * h * f0 + h01 * y_new + h11 * h * f_new
-            k_out += 1
-        t = t_new
-        y = y_new
-        f0 = f_new
-        h *= min(5.0, max(0.2, 0.9 * max(err, 1e-10) ** (-1.0 / 3.0)))
-    return y, out[:k_out], np.array([nfev, njev, nsteps, nrej, 0])
-
-
 # ---------------------------------------------------------------- BDF of order ≤ 3
 # A port of scipy.integrate._ivp.bdf (Shampine & Reichelt's quasi-constant step NDF/BDF
 # with the difference array D) capped at order 3, the paper's method. Every array a step
@@ -400,7 +307,7 @@ BDF_MAX_FACTOR = 10.0
 # Not in scipy: give up (flag −2) once 500 steps have covered so little of the interval
 # that it would take more than 20 000 -- a lightly damped, very stiff oscillation (an
 # identified stiffness of ~1e15, say), where BDF3, not A-stable, creeps at h ~ 1/ω while an
-# L-stable method steps over it; forward.simulate then hands the interval to Rodas3.
+# L-stable method steps over it; forward.simulate then hands the interval to Radau.
 BDF_BUDGET_MIN_STEPS = 500
 BDF_BUDGET_STEPS = 20_000
 NDF_KAPPA = np.array([0.0, -0.1850, -1.0 / 9.0, -0.0823])  # scipy's NDF coefficients, orders 0..3
@@ -419,7 +326,7 @@ def _rms_scaled(x, scale, factor):
 
 @njit(cache=True)
 def _lu_inplace(lu, piv):
-    """LU with partial pivoting of ``lu`` in place (as ``_lu``); ``piv`` receives the order."""
+    """LU with partial pivoting of ``lu`` in place; ``piv`` receives the order."""
     n = lu.shape[0]
     for i in range(n):
         piv[i] = i
@@ -455,7 +362,7 @@ def _stage_matrix_into(a, d, s, out):
 
 @njit(cache=True)
 def _stage_solve_into(lu, piv, a, d, s, r, out, work):
-    """``_stage_solve`` without allocations: out = K with (sI − J)K = r."""
+    """out = K with (sI − J)K = r, without allocations (the velocity half eliminated)."""
     n = a.shape[0]
     for i in range(n):
         acc = 0.0
@@ -868,8 +775,6 @@ def warm_up() -> None:
     adiag = np.array([4.0 / 3.0, 1.0 / 3.0])
     y = np.zeros(2 * n)
     ex = np.zeros(N_EXTRA)
-    rodas3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
-                ex)
     bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
               BDF_KAPPA, ex, np.zeros((0, n)))
     bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,

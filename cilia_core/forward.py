@@ -3,8 +3,9 @@
 The right-hand side jumps at interval boundaries, so the integration restarts at each
 one. The system is stiff (b = 5000 against inertia of order N), so it uses an implicit
 method with the analytic Jacobian below: by default "BDF3", the paper's variable-order
-BDF of order ≤ 3 (a compiled port of scipy's BDF, ``_kernels.bdf3_base``); "Rodas3" (a
-Rosenbrock method) and scipy's Radau, BDF and LSODA remain available.
+BDF of order ≤ 3 (a compiled port of scipy's BDF, ``_kernels.bdf3_base``); scipy's Radau
+(the fallback where the kernel cannot run, and the tests' reference), BDF and LSODA, each
+with that Jacobian, are the others.
 """
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 from scipy.integrate import solve_ivp
-from scipy.linalg.lapack import dgetrf, dgetrs, dposv
+from scipy.linalg.lapack import dposv
 
-from ._kernels import BDF_KAPPA, HAVE_NUMBA, N_EXTRA, bdf3_base, rodas3_base
+from ._kernels import BDF_KAPPA, HAVE_NUMBA, N_EXTRA, bdf3_base
 from .chain import forces_from_relative, inertia_matrices, lever, relative_matrix, to_relative
 from .errors import CiliaInputError
 
@@ -79,7 +80,9 @@ class ForwardResult:
     message: str = ""
     final_state: np.ndarray = field(default_factory=lambda: np.zeros(0))
     aux: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (len(t), n_aux)
-    method: str = ""  # the method simulate actually ran (it may replace the one asked for)
+    method: str = ""  # what ran: the method asked for, "Radau" (fallback) or "BDF3+Radau"
+    requested: str = ""  # the method asked for
+    fallback: str = ""  # why another method ran instead of (or besides) the one asked for; "" if none
 
 
 class ChainDynamics:
@@ -256,6 +259,26 @@ def compiled_extras(extras: Sequence[ExtraForce]) -> np.ndarray | None:
     return ex
 
 
+Method = Literal["BDF3", "Radau", "BDF", "LSODA"]
+"""Integrators: the compiled BDF3 kernel, or scipy's solve_ivp with the analytic Jacobian."""
+
+FALLBACK_METHOD = "Radau"
+"""What runs where the BDF3 kernel cannot: scipy's Radau (L-stable, order 5) with ``jac``."""
+
+
+def _kernel_gap(dyn: ChainDynamics, ex: np.ndarray | None, harm: np.ndarray, use_kernel: bool) -> str:
+    """Why the BDF3 kernel cannot run this model ("" when it can)."""
+    if dyn.n_aux:
+        return "an effect with auxiliary states (memory) is not compiled"
+    if ex is None:
+        return "an effect outside forward.COMPILED_EFFECTS is not compiled"
+    if dyn.control_fn is not None and harm.shape[0] == 0:
+        return "a time-dependent control without psi0 harmonics is not compiled"
+    if use_kernel and not HAVE_NUMBA:
+        return "numba is not installed (the kernel's loops in plain Python are slow)"
+    return ""
+
+
 def simulate(
     control: Control,
     *,
@@ -265,7 +288,8 @@ def simulate(
     t_span: tuple[float, float] = (0.0, 1.0),
     t_eval: np.ndarray | None = None,
     extras: Sequence[ExtraForce] = (),
-    method: Literal["BDF3", "Rodas3", "Radau", "BDF", "LSODA"] = "BDF3",
+    method: Method = "BDF3",
+    fallback: Literal["Radau", "none"] = "Radau",
     rtol: float = 1e-5,
     atol: float = 1e-7,
     aux0: np.ndarray | None = None,
@@ -276,20 +300,26 @@ def simulate(
     """Integrate eq. 2 from (φ0, φ̇0) over t_span (phases; periodic control), by interval.
 
     A control with a method ``at(t) -> (c, ψ⁰)`` (the smooth law) is time-dependent and
-    has no jumps; Rodas3 here freezes t within a step, so such controls use Radau/BDF.
-    Extras with auxiliary states start from ``aux0`` (zeros by default).
+    has no jumps. Extras with auxiliary states start from ``aux0`` (zeros by default).
 
-    "BDF3" (the default) is the compiled kernel ``_kernels.bdf3_base``, for the base model,
-    the smooth law's ψ⁰(t), and the extras of ``COMPILED_EFFECTS``; ``use_kernel=False``
-    runs the same kernel's driver as plain Python (numba's ``py_func``). With other extras
-    or auxiliary states "BDF3" runs the Python Rodas3 (Radau for a smooth control); without numba
-    it is scipy's solve_ivp "BDF" (NDF of order ≤ 5), since the kernel's loops in plain
-    Python are slow. ``kappa`` (4 values, orders 0..3) selects the kernel's formula: None
-    or zeros give the pure BDF (the paper's), ``_kernels.NDF_KAPPA`` scipy's NDF. An
-    interval where BDF3 would need more than ``_kernels.BDF_BUDGET_STEPS`` steps (a stiff,
-    lightly damped oscillation, which BDF3, not A-stable, resolves at h ~ 1/ω) is redone
-    by the L-stable Rodas3, and ``message`` says how many were. ``max_rhs`` caps the
-    right-hand-side evaluations of the Python paths (a run over it fails with a message):
+    "BDF3" (the default) is the compiled kernel ``_kernels.bdf3_base`` (the paper's BDF of
+    order ≤ 3) for the base model, the smooth law's ψ⁰(t) and the extras of
+    ``COMPILED_EFFECTS``; ``use_kernel=False`` runs the same driver as plain Python
+    (numba's ``py_func``). "Radau", "BDF" and "LSODA" are scipy's ``solve_ivp`` with the
+    analytic Jacobian ``ChainDynamics.jac``. The method that ran is the one asked for,
+    except for one documented fallback, which ``fallback="none"`` refuses:
+
+    * "BDF3" on a model the kernel does not carry (other or memory effects, a control
+      without ψ⁰ harmonics, or no numba) runs scipy's Radau: ``method`` is then "Radau"
+      and ``fallback`` and ``message`` say why (with "none": CiliaInputError);
+    * an interval where BDF3 would need more than ``_kernels.BDF_BUDGET_STEPS`` steps (a
+      stiff, lightly damped oscillation, which BDF3, not A-stable, resolves at h ~ 1/ω)
+      is redone by the L-stable Radau: ``method`` is then "BDF3+Radau" and ``message``
+      says how many intervals (with "none": the run fails).
+
+    ``kappa`` (4 values, orders 0..3) selects the kernel's formula: None or zeros give the
+    pure BDF (the paper's), ``_kernels.NDF_KAPPA`` scipy's NDF. ``max_rhs`` caps the
+    right-hand-side evaluations of the scipy paths (a run over it fails with a message):
     a search over coefficients may try some that make the chain extremely stiff.
     """
     n = control.c.shape[1]
@@ -299,6 +329,10 @@ def simulate(
         raise CiliaInputError(f"initial state must have {n} angles and {n} rates")
     if damping <= 0:
         raise CiliaInputError(f"damping b must be > 0, got {damping}")
+    if method not in ("BDF3", "Radau", "BDF", "LSODA"):
+        raise CiliaInputError(f"unknown method {method!r}: BDF3, Radau, BDF or LSODA")
+    if fallback not in ("Radau", "none"):
+        raise CiliaInputError(f"fallback must be 'Radau' or 'none', got {fallback!r}")
     t0, t1 = map(float, t_span)
     if t_eval is None:
         t_eval = np.linspace(t0, t1, 201)
@@ -312,20 +346,16 @@ def simulate(
     if dyn.control_fn is not None and hasattr(control, "d_coef"):
         c_eff = control._c_eff()
         harm = np.ascontiguousarray(control.d_coef / c_eff[None, :])  # ψ⁰(t) harmonics
-    smooth_ok = dyn.control_fn is None or harm.shape[0] > 0
-    base_model = ex is not None and smooth_ok
+    requested, why = method, ""
     bdf3 = None  # the BDF3 kernel to run
     if method == "BDF3":
-        if not base_model:
-            method = "Rodas3"  # as before BDF3: Rodas3 in Python, or Radau for a smooth control
-        elif HAVE_NUMBA:
-            bdf3 = bdf3_base if use_kernel else bdf3_base.py_func
-        elif not use_kernel:
-            bdf3 = bdf3_base  # numba missing: the kernel is plain Python already
+        why = _kernel_gap(dyn, ex, harm, use_kernel)
+        if why and fallback == "none":
+            raise CiliaInputError(f"BDF3 cannot run here: {why}")
+        if why:
+            method = FALLBACK_METHOD
         else:
-            method = "BDF"  # no numba: scipy's vectorised BDF, not the kernel's Python loops
-    if dyn.control_fn is not None and method == "Rodas3":
-        method = "Radau"
+            bdf3 = bdf3_base.py_func if (HAVE_NUMBA and not use_kernel) else bdf3_base
     kappa = BDF_KAPPA if kappa is None else np.asarray(kappa, dtype=float)
     if kappa.shape != (4,):
         raise CiliaInputError(f"kappa must have 4 values (orders 0..3), got {kappa.shape}")
@@ -339,9 +369,6 @@ def simulate(
         raise CiliaInputError(f"auxiliary initial state must have {dyn.n_aux} values")
     y = np.concatenate([phi0, dphi0, aux0])
     out = np.full((t_eval.size, 2 * n + dyn.n_aux), np.nan)
-    # the base model's Rodas3 runs compiled; extras and smooth controls use the Python path
-    compiled = (method in ("Rodas3", "BDF3") and use_kernel and HAVE_NUMBA and ex is not None
-                and dyn.control_fn is None)
     ex_k = np.zeros(N_EXTRA) if ex is None else ex
     nfev = njev = nlu = steps = handed_over = 0
     ok, msg = True, ""
@@ -375,43 +402,15 @@ def simulate(
                 out[inner] = vals
                 y = y_end
                 continue
-            # -2: over the step budget (a stiff, lightly damped oscillation): Rodas3 redoes it
-            # (Radau for a smooth control, which Rodas3 here would freeze in time)
+            # -2: over the step budget (a stiff, lightly damped oscillation): Radau redoes it
+            if fallback == "none":
+                ok, msg = False, f"interval {idx + 1}: over the BDF3 step budget (fallback='none')"
+                break
             handed_over += 1
-        if method == "Rodas3" or (bdf3 is not None and dyn.control_fn is None):
-            at_start = sel & (t_eval <= a)
-            out[at_start] = y
-            inner = sel & ~at_start
-            if compiled:
-                y_end, vals, arr = rodas3_base(
-                    y, a, b, t_eval[inner], rtol, atol, dyn.m, dyn._adiag, dyn.c, dyn.psi0,
-                    dyn.b, ex_k,
-                )
-                st = {"nfev": int(arr[0]), "njev": int(arr[1]), "nlu": int(arr[2] + arr[3]),
-                      "n_steps": int(arr[2])}
-                if arr[4] < 0:
-                    ok, msg = False, f"interval {idx + 1}: step size underflow"
-                    break
-            else:
-                try:
-                    y_end, vals, st = rodas3(
-                        dyn.rhs, dyn.jac, y, a, b, t_eval=t_eval[inner], rtol=rtol, atol=atol
-                    )
-                except (RuntimeError, _OverBudget) as exc:
-                    ok, msg = False, f"interval {idx + 1}: {exc}"
-                    break
-            out[inner] = vals
-            nfev += st["nfev"]
-            njev += st["njev"]
-            nlu += st["nlu"]
-            steps += st["n_steps"]
-            y = y_end
-            continue
         try:
             sol = solve_ivp(
-                dyn.rhs, (a, b), y, method="Radau" if method == "BDF3" else method, jac=dyn.jac,
-                rtol=rtol, atol=atol,
-                dense_output=bool(sel.any()),
+                dyn.rhs, (a, b), y, method=FALLBACK_METHOD if method == "BDF3" else method,
+                jac=dyn.jac, rtol=rtol, atol=atol, dense_output=bool(sel.any()),
             )
         except _OverBudget as exc:
             ok, msg = False, f"interval {idx + 1}: {exc}"
@@ -426,9 +425,14 @@ def simulate(
         if sel.any():
             out[sel] = sol.sol(t_eval[sel]).T
         y = sol.y[:, -1]
-    if ok and handed_over:
-        msg = (f"BDF3 handed {handed_over} of {len(edges) - 1} intervals to Rodas3 (over its step "
-               "budget: a stiff, lightly damped oscillation)")
+    if handed_over:
+        method = f"BDF3+{FALLBACK_METHOD}"
+        why = (f"BDF3 handed {handed_over} of {len(edges) - 1} intervals to {FALLBACK_METHOD} (over "
+               "its step budget: a stiff, lightly damped oscillation)")
+    elif why:
+        why = f"BDF3 asked, {FALLBACK_METHOD} ran: {why}"
+    if ok and why:
+        msg = why
     return ForwardResult(
         t=t_eval,
         phi=out[:, :n],
@@ -442,6 +446,8 @@ def simulate(
         final_state=y,
         aux=out[:, 2 * n :],
         method=method,
+        requested=requested,
+        fallback=why,
     )
 
 
@@ -471,7 +477,7 @@ def simulate_periodic(
     tol: float = 1e-5,
     max_cycles: int = 400,
     n_eval: int = 200,
-    method: Literal["BDF3", "Rodas3", "Radau", "BDF", "LSODA"] = "Radau",
+    method: Method = "Radau",
     rtol: float = 1e-7,
     atol: float = 1e-9,
 ) -> tuple[ForwardResult, int]:
@@ -499,91 +505,3 @@ def simulate_periodic(
         phi, dphi = res.final_state[:n], res.final_state[n : 2 * n]
         aux = res.final_state[2 * n :]
     raise RuntimeError(f"no periodic beat after {max_cycles} cycles (tolerance {tol} rad)")
-
-
-# Rodas3 (Sandu et al. 1997): 4-stage, order-3, L-stable, stiffly accurate Rosenbrock method
-# with an embedded order-2 error estimate. Written in the KPP form
-#   (I/(hγ) − J) K_i = f(y + Σ_j a_ij K_j) + Σ_j (c_ij / h) K_j,   y_new = y + Σ m_i K_i.
-# a = (a21; a31 a32; a41 a42 a43) = (0; 2 0; 2 0 1), c = (4; 1 −1; 1 −1 −8/3), m = (2 0 1 1),
-# γ = ½, error estimate = K4 (the same tableau is compiled in _kernels.rodas3_base).
-_R3_GAMMA = 0.5
-
-
-def rodas3(
-    rhs,
-    jac,
-    y0: np.ndarray,
-    t0: float,
-    t1: float,
-    *,
-    t_eval: np.ndarray,
-    rtol: float,
-    atol: float,
-    h0: float | None = None,
-) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Adaptive Rodas3 over [t0, t1] with an exact Jacobian; cubic Hermite output at t_eval.
-
-    One LU and three right-hand sides per step, so a step costs a few right-hand-side
-    evaluations, which is what makes verification fast.
-    """
-    y = np.asarray(y0, dtype=float).copy()
-    t = float(t0)
-    span = t1 - t0
-    f0 = rhs(t, y)
-    out = np.empty((t_eval.size, y.size))
-    k_out = 0
-    stats = {"nfev": 1, "njev": 0, "nlu": 0, "n_steps": 0, "n_rejected": 0}
-    if h0 is None:
-        scale = atol + rtol * np.abs(y)
-        d0 = np.sqrt(np.mean((y / scale) ** 2))
-        d1 = np.sqrt(np.mean((f0 / scale) ** 2))
-        h0 = 0.01 * d0 / d1 if d0 > 1e-5 and d1 > 1e-5 else 1e-6
-        h0 = min(h0, 1e-3 * span)
-    h = min(float(h0), span)
-    eye = np.eye(y.size)
-    while t < t1:
-        if t + h > t1 or t1 - (t + h) < 1e-12 * span:
-            h = t1 - t
-        jm = jac(t, y)
-        stats["njev"] += 1
-        while True:
-            lu, piv, _ = dgetrf(eye / (h * _R3_GAMMA) - jm)
-            stats["nlu"] += 1
-
-            def solve(v, lu=lu, piv=piv):
-                return dgetrs(lu, piv, v)[0]
-
-            k1 = solve(f0)
-            k2 = solve(f0 + (4.0 / h) * k1)
-            f3 = rhs(t, y + 2.0 * k1)
-            k3 = solve(f3 + (k1 - k2) / h)
-            y4 = y + 2.0 * k1 + k3
-            f4 = rhs(t, y4)
-            k4 = solve(f4 + (k1 - k2 - (8.0 / 3.0) * k3) / h)
-            y_new = y4 + k4
-            stats["nfev"] += 2
-            scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))
-            err = np.sqrt(np.mean((k4 / scale) ** 2))
-            if np.isfinite(err) and err <= 1.0:
-                break
-            stats["n_rejected"] += 1
-            h *= max(0.2, 0.9 * err ** (-1 / 3)) if np.isfinite(err) else 0.2
-            if h < 1e-14 * max(1.0, abs(t)):
-                raise RuntimeError(f"step size underflow at t = {t:.6g}")
-        f_new = rhs(t + h, y_new)
-        stats["nfev"] += 1
-        stats["n_steps"] += 1
-        t_new = t + h
-        # cubic Hermite output on (t, t_new]
-        while k_out < t_eval.size and t_eval[k_out] <= t_new + 1e-14 * span:
-            th = (t_eval[k_out] - t) / h
-            h00 = (1 + 2 * th) * (1 - th) ** 2
-            h10 = th * (1 - th) ** 2
-            h01 = th**2 * (3 - 2 * th)
-            h11 = th**2 * (th - 1)
-            out[k_out] = h00 * y + h10 * h * f0 + h01 * y_new + h11 * h * f_new
-            k_out += 1
-        t, y, f0 = t_new, y_new, f_new
-        h *= min(5.0, max(0.2, 0.9 * max(err, 1e-10) ** (-1 / 3)))
-    stats["h_last"] = h
-    return y, out[:k_out], stats

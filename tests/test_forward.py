@@ -1,11 +1,11 @@
-"""Forward problem: analytic Jacobian; BDF3 (the default) and Rodas3 against references."""
+"""Forward problem: analytic Jacobian; BDF3 (the default) and scipy's paths against Radau references."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cilia_core.forward import ChainDynamics, Control, rodas3, simulate
+from cilia_core.forward import ChainDynamics, Control, simulate
 from cilia_core.synthetic import travelling_bend_control
 
 
@@ -21,39 +21,41 @@ def test_analytic_jacobian_matches_finite_differences():
     assert np.abs(jac - fd).max() <= 1e-6 * np.abs(jac).max()
 
 
-def test_rodas3_is_third_order():
-    def rhs(t, y):
-        return np.array([-1000.0 * (y[0] - np.cos(y[1])), -y[1]])
-
-    def jac(t, y):
-        return np.array([[-1000.0, -1000.0 * np.sin(y[1])], [0.0, -1.0]])
-
-    from scipy.integrate import solve_ivp
-
-    ref = solve_ivp(rhs, (0, 1), [1.0, 1.0], method="Radau", rtol=1e-13, atol=1e-14, jac=jac).y[:, -1]
-    steps, errs = [], []
-    for tol in (1e-5, 1e-7):
-        y, _, st = rodas3(rhs, jac, np.array([1.0, 1.0]), 0.0, 1.0, t_eval=np.array([]), rtol=tol, atol=tol)
-        steps.append(st["n_steps"])
-        errs.append(np.abs(y - ref).max())
-    order = np.log(errs[0] / errs[1]) / np.log(steps[1] / steps[0])
-    assert order > 2.3  # adaptive steps blur it; a 2nd-order method measures about 2
-
-
-def test_simulate_matches_tight_reference():
+@pytest.mark.parametrize("method", ["BDF", "LSODA"])
+def test_scipy_paths_with_the_analytic_jacobian_match_a_tight_reference(method):
+    """Requirement: every integrator simulate offers is within 1e-5 rad of Radau at rtol 1e-11
+    when run at rtol 1e-7 (the global error of a correct solver is a few times its tolerance)."""
     n, n_int = 8, 20
     ctl = travelling_bend_control(n, n_int, c_min=2e4)
-    t = np.linspace(0, 1, 101)
-    phi0 = np.cumsum(ctl.psi0[0])
-    ref = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, method="Radau",
-                   rtol=1e-11, atol=1e-13)
-    fast = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, rtol=1e-4, atol=1e-6,
-                    method="Rodas3")
-    assert fast.success and ref.success
-    assert np.abs(fast.phi - ref.phi).max() < 1e-4
-    tight = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_eval=t, rtol=1e-7, atol=1e-9,
-                     method="Rodas3")
-    assert np.abs(tight.phi - ref.phi).max() < 1e-6
+    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=np.linspace(0, 1, 101))
+    ref = simulate(ctl, method="Radau", rtol=1e-11, atol=1e-13, **kw)
+    res = simulate(ctl, method=method, rtol=1e-7, atol=1e-9, **kw)
+    assert ref.success and res.success
+    assert (res.method, res.requested, res.fallback) == (method, method, "")
+    assert ref.njev > 0 and res.njev > 0  # the analytic Jacobian was used
+    assert np.abs(res.phi - ref.phi).max() < 1e-5
+
+
+def test_bdf3_on_a_model_the_kernel_lacks_runs_radau_and_says_so():
+    """No silent substitution: a memory effect is not compiled, so BDF3 falls back to Radau,
+    recorded in method, requested, fallback and message; fallback="none" refuses instead."""
+    from cilia_core.effects import make_effect
+    from cilia_core.errors import CiliaInputError
+
+    n = 4
+    ctl = travelling_bend_control(n, 4, c_min=2e4)
+    extras = [make_effect("viscoelastic_memory").bind({"k_m": 1e4}, n_rods=n)]
+    kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=np.linspace(0, 1, 21),
+              extras=extras)
+    res = simulate(ctl, **kw)
+    ref = simulate(ctl, method="Radau", **kw)
+    assert res.success and (res.method, res.requested) == ("Radau", "BDF3")
+    assert "memory" in res.fallback and res.message == res.fallback
+    assert np.array_equal(res.phi, ref.phi)  # exactly the Radau run, nothing else
+    with pytest.raises(CiliaInputError, match="BDF3 cannot run"):
+        simulate(ctl, fallback="none", **kw)
+    with pytest.raises(CiliaInputError, match="unknown method"):
+        simulate(ctl, method="Rodas3", **kw)  # removed: it is refused, not replaced
 
 
 def test_energy_balance_without_drive():
@@ -75,9 +77,8 @@ def test_bad_initial_state():
         simulate(ctl, damping=1.0, phi0=np.zeros(2), dphi0=np.zeros(3))
 
 
-@pytest.mark.parametrize("method", ["Rodas3", "BDF3"])
-def test_compiled_kernel_matches_python_path(method):
-    """The compiled step (rodas3_base, bdf3_base) against the same method in plain Python."""
+def test_compiled_kernel_matches_python_path():
+    """The compiled bdf3_base against the same driver in plain Python (its py_func)."""
     from cilia_core._kernels import HAVE_NUMBA
 
     if not HAVE_NUMBA:
@@ -86,18 +87,15 @@ def test_compiled_kernel_matches_python_path(method):
     ctl = travelling_bend_control(n, n_int, c_min=3e4)
     t = np.linspace(0, 1, 57)
     kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=t, rtol=1e-5, atol=1e-7,
-              method=method)
+              method="BDF3")
     a = simulate(ctl, **kw)
-    b = simulate(ctl, use_kernel=False, **kw)  # forward.rodas3, or bdf3_base.py_func
-    assert a.method == b.method == method
-    assert a.n_steps == b.n_steps
-    if method == "Rodas3":
-        assert np.abs(a.phi - b.phi).max() < 1e-9
-    else:  # the same driver, so every counter and the state agree to rounding
-        assert a.success and b.success
-        assert (a.nfev, a.nlu, a.njev) == (b.nfev, b.nlu, b.njev)
-        assert np.abs(a.phi - b.phi).max() < 1e-12
-        assert np.abs(a.final_state - b.final_state).max() < 1e-12
+    b = simulate(ctl, use_kernel=False, **kw)
+    assert a.method == b.method == "BDF3" and a.fallback == b.fallback == ""
+    # the same driver, so every counter and the state agree to rounding
+    assert a.success and b.success
+    assert (a.n_steps, a.nfev, a.nlu, a.njev) == (b.n_steps, b.nfev, b.nlu, b.njev)
+    assert np.abs(a.phi - b.phi).max() < 1e-12
+    assert np.abs(a.final_state - b.final_state).max() < 1e-12
 
 
 # ---------------------------------------------------------------- BDF3, the default verification
@@ -170,7 +168,7 @@ def test_bdf3_matches_tight_reference(bend_problem):
     assert res.nlu < 0.4 * res.n_steps
     assert res.njev < 0.05 * res.n_steps
     # the fit's tolerances (rtol 1e-4, atol 1e-6): the global error is 1.6e-4 rad here,
-    # against 1.8e-5 for Rodas3 -- far below the fit's misfit (K ~ 2.5e-4 rad², ~0.016 rad)
+    # far below the fit's misfit (K ~ 2.5e-4 rad², ~0.016 rad)
     fit_tol = simulate(ctl, rtol=1e-4, atol=1e-6, **kw)
     assert np.abs(fit_tol.phi - ref.phi).max() < 3e-4
 
@@ -204,15 +202,18 @@ def test_bdf3_rejects_bad_kappa():
         simulate(ctl, damping=1.0, phi0=np.zeros(3), dphi0=np.zeros(3), kappa=np.zeros(6))
 
 
-def test_bdf3_hands_a_stiff_oscillation_to_rodas3():
-    """A nearly undamped 1e11 stiffness: BDF3 (not A-stable) would creep; Rodas3 redoes it."""
+def test_bdf3_hands_a_stiff_oscillation_to_radau():
+    """A nearly undamped 1e11 stiffness: BDF3 (not A-stable) would creep; Radau redoes it."""
     n = 3
     base = travelling_bend_control(n, 4, c_min=2e4)
     ctl = Control(c=np.full_like(base.c, 1e11), psi0=base.psi0)
     kw = dict(damping=5000.0, phi0=np.zeros(n), dphi0=np.zeros(n), t_span=(0.0, 0.002),
               t_eval=np.linspace(0.0, 0.002, 11), rtol=1e-4, atol=1e-6)
     bdf = simulate(ctl, **kw)
-    ros = simulate(ctl, method="Rodas3", **kw)
-    assert bdf.success and "handed 1 of 1 intervals to Rodas3" in bdf.message
-    assert np.array_equal(bdf.phi, ros.phi)
-    assert 0 < bdf.n_steps - ros.n_steps <= 1000  # what BDF3 spent before handing over
+    radau = simulate(ctl, method="Radau", **kw)
+    assert bdf.success and (bdf.method, bdf.requested) == ("BDF3+Radau", "BDF3")
+    assert "handed 1 of 1 intervals to Radau" in bdf.message and bdf.message == bdf.fallback
+    assert np.array_equal(bdf.phi, radau.phi)
+    assert 0 < bdf.n_steps - radau.n_steps <= 1000  # what BDF3 spent before handing over
+    strict = simulate(ctl, fallback="none", **kw)
+    assert not strict.success and "step budget" in strict.message

@@ -56,7 +56,7 @@ def test_sample_beat_fits_and_K_falls_with_L():
     assert r50.verified and r50.solver_stats["success"]
     from cilia_core._kernels import HAVE_NUMBA
 
-    assert r50.solver_stats["method"] == ("BDF3" if HAVE_NUMBA else "BDF")  # what really ran
+    assert r50.solver_stats["method"] == ("BDF3" if HAVE_NUMBA else "Radau")  # what really ran (documented fallback)
     assert r50.K_mean < 1e-3
     assert r250.K_mean < r50.K_mean
     assert r250.residual_rms_rel < r50.residual_rms_rel
