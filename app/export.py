@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import viser
 from viser import _messages
 
@@ -34,24 +35,26 @@ def fit_csv(result: Any) -> bytes:
     out.write(f"# time_unit: {unit}\n# ok: {getattr(result, 'ok', True)}\n")
     for p in getattr(result, "problems", []):
         out.write(f"# problem: {p.kind}: {p.message}\n")
-    out.write("quantity,rod,phase,value\n")
     t = np.asarray(result.t, float)
+    blocks = []
     for name in _PER_PHASE:
         arr = np.asarray(getattr(result, name), float)
-        _write_block(out, name, np.broadcast_to(t[:, None], arr.shape), arr)
+        blocks.append(_block(name, np.broadcast_to(t[:, None], arr.shape), arr))
     for name in _PER_INTERVAL:
         arr = np.asarray(getattr(result, name), float)
         starts = np.arange(arr.shape[0]) / arr.shape[0]
-        _write_block(out, name, np.broadcast_to(starts[:, None], arr.shape), arr)
-    for i, k in enumerate(np.asarray(result.K, float), start=1):
-        out.write(f"K,{i},,{k:.10g}\n")
+        blocks.append(_block(name, np.broadcast_to(starts[:, None], arr.shape), arr))
+    k = np.asarray(result.K, float)
+    blocks.append(pd.DataFrame({"quantity": "K", "rod": np.arange(1, k.size + 1), "phase": "", "value": k}))
+    pd.concat(blocks, ignore_index=True).to_csv(out, index=False, float_format="%.10g", lineterminator="\n")
     return out.getvalue().encode()
 
 
-def _write_block(out: io.StringIO, name: str, phase: np.ndarray, values: np.ndarray) -> None:
+def _block(name: str, phase: np.ndarray, values: np.ndarray) -> pd.DataFrame:
+    """One quantity in long form; phases at 6 significant digits, values (float_format) at 10."""
     rods = np.broadcast_to(np.arange(1, values.shape[1] + 1)[None, :], values.shape)
-    for p, r, v in zip(phase.ravel(), rods.ravel(), values.ravel(), strict=True):
-        out.write(f"{name},{r},{p:.6g},{v:.10g}\n")
+    return pd.DataFrame({"quantity": name, "rod": rods.ravel(), "phase": np.char.mod("%.6g", phase.ravel()),
+                         "value": values.ravel()})
 
 
 def record_beat_html(

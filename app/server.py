@@ -205,19 +205,17 @@ def _then_forget(cb: Any, button: Any) -> Any:
     return run
 
 
-def _main(argv: list[str] | None = None) -> Any:
-    """``python -m app [TRACE] [--host H] [--port P] [--rods N] [--intervals L]``."""
-    import argparse
+def _main(argv: list[str] | None = None) -> None:
+    """``python -m app [TRACE] [--host H] [--port P] [--rods N] [--intervals L]``.
 
-    parser = argparse.ArgumentParser(prog="python -m app.server", description=serve.__doc__)
-    parser.add_argument("trace", nargs="?", default=None)
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8080)
-    parser.add_argument("--rods", type=int, default=None, help="starting N (default: trace's)")
-    parser.add_argument("--intervals", type=int, default=None,
-                        help="starting L (default: 50, at most the frames per beat)")
-    args = parser.parse_args(argv)
-    return serve(args.trace, host=args.host, port=args.port, n_rods=args.rods, n_intervals=args.intervals)
+    The same command as ``cilia serve``: one parser (``cilia_core.cli``), the same port
+    check and kernel warm-up, and its exit status.
+    """
+    import sys
+
+    from cilia_core.cli import main
+
+    raise SystemExit(main(["serve", *(sys.argv[1:] if argv is None else argv)]))
 
 
 if __name__ == "__main__":

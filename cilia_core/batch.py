@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import os
 import socket
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -24,6 +23,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+from tqdm import tqdm
 
 from .errors import CiliaInputError
 from .problems import problems_cell
@@ -151,31 +151,15 @@ def _load_and_fit(path: str, options: BatchOptions) -> BatchRow:
     return row
 
 
-class Progress:
-    """A one-line text progress bar on a stream (stderr): ``[#####.....] 5/10 name``."""
+def _progress_bar(total: int, stream: TextIO | None) -> tqdm:
+    """tqdm's bar on stderr (or ``stream``), one update per finished trace."""
+    return tqdm(total=total, file=stream, unit="trace", mininterval=0.0, leave=True)
 
-    def __init__(self, total: int, *, stream: TextIO | None = None, width: int = 30) -> None:
-        self.total, self.done, self.failed = total, 0, 0
-        self.stream = sys.stderr if stream is None else stream
-        self.width = width
-        self.t0 = time.perf_counter()
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
-    def update(self, row: BatchRow) -> None:
-        self.done += 1
-        self.failed += not row.ok
-        frac = self.done / max(self.total, 1)
-        bar = "#" * int(round(frac * self.width))
-        name = Path(row.trace).name
-        tail = f" ({self.failed} failed)" if self.failed else ""
-        line = (f"[{bar:<{self.width}}] {self.done}/{self.total} "
-                f"{time.perf_counter() - self.t0:6.1f}s {name}: {row.status}{tail}")
-        if self.tty:
-            end = "\n" if self.done == self.total else ""
-            self.stream.write("\r\033[K" + line + end)
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
+def _show_row(bar: tqdm, row: BatchRow, failed: int) -> None:
+    tail = f" ({failed} failed)" if failed else ""
+    bar.set_postfix_str(f"{Path(row.trace).name}: {row.status}{tail}", refresh=False)
+    bar.update(1)
 
 
 def write_summary(rows: Sequence[BatchRow], path: str | Path) -> Path:
@@ -284,24 +268,29 @@ def run_batch(
     out.mkdir(parents=True, exist_ok=True)
     options = BatchOptions(n_rods=n_rods, n_intervals=n_intervals, damping=float(damping),
                            stiffness_max=float(stiffness_max), verify=verify)
-    bar = None
-    if progress:
-        bar = Progress(len(paths), stream=None if progress is True else progress)
+    bar = _progress_bar(len(paths), None if progress is True else progress) if progress else None
+    failed = 0
 
     def on_row(row: BatchRow) -> None:
+        nonlocal failed
+        failed += not row.ok
         if bar is not None:
-            bar.update(row)
+            _show_row(bar, row, failed)
 
-    if scheduler is not None:
-        rows = _run_dask(paths, options, scheduler, on_row, timeout)
-        write_summary(rows, out / SUMMARY_NAME)
-        return rows
-    rows = []
     try:
-        for p in paths:
-            row = _load_and_fit(p, options)
-            rows.append(row)
-            on_row(row)
-    finally:  # an interrupted batch still leaves the rows it finished
-        write_summary(rows, out / SUMMARY_NAME)
-    return rows
+        if scheduler is not None:
+            rows = _run_dask(paths, options, scheduler, on_row, timeout)
+            write_summary(rows, out / SUMMARY_NAME)
+            return rows
+        rows = []
+        try:
+            for p in paths:
+                row = _load_and_fit(p, options)
+                rows.append(row)
+                on_row(row)
+        finally:  # an interrupted batch still leaves the rows it finished
+            write_summary(rows, out / SUMMARY_NAME)
+        return rows
+    finally:
+        if bar is not None:
+            bar.close()

@@ -40,6 +40,17 @@ def _number(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
 
 
+def _port(text: str) -> int:
+    """A TCP port, 0 (any free one) to 65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0-65535, got {port}")
+    return port
+
+
 def _add_trace_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("trace", help="trace file (long CSV, Poon 4-column, angle table) or ImageJ folder/zip")
     p.add_argument("--rods", "-N", type=int, default=None,
@@ -130,7 +141,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("trace", nargs="?", default=None, help="trace to open (default: the shipped sample beat)")
     s.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default: %(default)s); anything but loopback is public")
-    s.add_argument("--port", type=int, default=8080, help="port (default: %(default)s)")
+    s.add_argument("--port", type=_port, default=8080, help="port (default: %(default)s; 0: any free port)")
     s.add_argument("--rods", "-N", type=int, default=None, help="starting number of rods (default: the trace's)")
     s.add_argument("--intervals", "-L", type=int, default=None,
                    help="starting number of intervals (default: 50, capped at the frames per beat)")
@@ -263,6 +274,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
+    # The one import of the app from the numerics package, here and lazily: cilia_core
+    # never imports app at module level (``python -m app`` comes back through this parser).
     from app import serve
 
     from ._kernels import warm_up

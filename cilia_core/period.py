@@ -15,6 +15,7 @@ from typing import Literal
 
 import numpy as np
 from scipy.optimize import minimize_scalar
+from scipy.signal import find_peaks
 
 from .errors import CiliaInputError
 from .trace import make_trace
@@ -111,16 +112,16 @@ def _autocorrelation(x: np.ndarray) -> np.ndarray:
 
 def _first_peak(r: np.ndarray, max_lag: int) -> int | None:
     """Lag of the first strong local maximum after the first dip (None if there is none)."""
-    lags = np.arange(1, min(max_lag, len(r) - 1))
-    peaks = [k for k in lags if r[k] >= r[k - 1] and r[k] > r[k + 1]]
-    dips = [k for k in lags if r[k] <= r[k - 1] and r[k] < r[k + 1]]
-    if not dips:
+    head = r[: max(min(max_lag, len(r) - 1), 1) + 1]  # lags 1 .. max_lag - 1 and a right neighbour
+    # a flat top or bottom counts at its last sample (right_edges), as the lag scan did
+    dips = find_peaks(-head, plateau_size=1)[1]["right_edges"]
+    if not dips.size:
         return None
-    cand = [k for k in peaks if k > dips[0] and r[k] > 0]
-    if not cand:
+    peaks = find_peaks(head, plateau_size=1)[1]["right_edges"]
+    cand = peaks[(peaks > dips[0]) & (head[peaks] > 0)]
+    if not cand.size:
         return None
-    best = max(r[k] for k in cand)
-    return next(k for k in cand if r[k] >= 0.7 * best)  # the first strong peak, not 2P
+    return int(cand[np.argmax(head[cand] >= 0.7 * head[cand].max())])  # the first strong peak, not 2P
 
 
 def _parabolic(r: np.ndarray, k0: int) -> float:

@@ -147,6 +147,29 @@ def test_serve_warns_when_not_loopback(monkeypatch):
     assert started["params"] == FitParams(n_rods=started["trace"].n_rods, n_intervals=40)  # 40 frames/beat
 
 
+def test_python_m_app_is_cilia_serve(monkeypatch, capsys):
+    """One parser: ``python -m app`` (server._main) parses with ``cilia serve``'s and hands
+    the same values to serve; the numerics package does not import the app to offer it."""
+    import subprocess
+    import sys
+
+    import cilia_core.cli as cli
+
+    got = {}
+    monkeypatch.setattr("app.serve", lambda trace, **kw: got.update(kw, trace=trace))  # what cli imports
+    monkeypatch.setattr(cli, "_check_port", lambda host, port: None)
+    monkeypatch.setattr("cilia_core._kernels.warm_up", lambda: None)
+    with pytest.raises(SystemExit) as done:
+        app_server._main([str(SAMPLE), "--port", "8123", "-N", "7", "--intervals", "9"])
+    assert done.value.code == 0
+    assert got == {"trace": str(SAMPLE), "host": "127.0.0.1", "port": 8123, "n_rods": 7, "n_intervals": 9}
+    with pytest.raises(SystemExit) as done:
+        app_server._main(["--port", "99999"])
+    assert done.value.code == 2 and "cilia serve: error: argument --port" in capsys.readouterr().err
+    code = "import sys, cilia_core, cilia_core.cli; sys.exit('app' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0
+
+
 def test_serve_starts_with_sample_fitted():
     """The default start: shipped sample, loopback, fitted before the first tab opens."""
     app = app_server.serve(port=0, block=False, verbose=False)

@@ -54,8 +54,9 @@ def test_batch_local(traces, tmp_path):
     stream = io.StringIO()
     rows = run_batch(traces, out_dir=tmp_path / "out", n_intervals=10, progress=stream)
     _check_rows(rows, read_summary(tmp_path / "out" / SUMMARY_NAME), traces)
-    bar = stream.getvalue().splitlines()
-    assert len(bar) == 4 and bar[-1].startswith("[" + "#" * 30 + "] 4/4") and "(2 failed)" in bar[-1]
+    # tqdm's bar: one refresh per finished trace, the last one complete and counting the failures
+    last = stream.getvalue().split("\r")[-1]
+    assert "100%" in last and "4/4" in last and "(2 failed)" in last
 
 
 def test_batch_same_numbers_as_fit(traces, tmp_path):

@@ -151,8 +151,16 @@ def test_cli_errors_have_no_traceback(tmp_path, capsys):
 def test_cli_help_prints_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["fit", "--help"])
-    out = capsys.readouterr().out
-    assert "5000" in out and "50" in out and "inf" in out
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines at the terminal width
+    # requirement (README, `cilia fit --help`): every option prints its default next to it
+    # (N the trace's own, 20 for polylines; L = 50 capped at the frames per beat; b = 5000;
+    # C = inf; λ by GCV); each default is read from its own option's help, not anywhere in the text
+    expected = {"--rods": "the trace's own; 20 for", "--intervals": "50, capped at",
+                "--damping": "5000)", "--stiffness-max": "inf", "--smoothing": "chosen by GCV"}
+    for option, default in expected.items():
+        start = text.index(f" {option} ", text.index("options:"))
+        own = text[start + 1:].split(" --", 1)[0]  # up to the next option
+        assert f"(default: {default}" in own, (option, own)
 
 
 def test_rod_that_never_bends_does_not_break_the_fit():
