@@ -1,8 +1,10 @@
-"""Per-stage cost of one fit (N = 20, L = 50, 300 frames) on one core, against naive baselines.
+"""Per-stage cost of one fit (N = 20, L = 50, 300 frames) on one core, against the best baselines.
 
-Run: .venv/bin/python benchmarks/bench_fit.py   (prints a markdown table; nothing is asserted)
-Baselines: SLSQP on the raw (c, d) variables of every rod; solve_ivp Radau with a
-finite-difference Jacobian for the verification.
+Run: .venv/bin/python benchmarks/bench_fit.py   (prints markdown tables; about 1-2 min)
+Baselines, each what a user would really run on the same problem: for the identification,
+scipy's trust-constr QP (exact gradient and Hessian, linear constraints) on each rod's
+(c, d) problem, with both reset candidates; for the verification, solve_ivp's BDF and
+Radau with the analytic Jacobian ``ChainDynamics.jac``, interval by interval.
 """
 
 from __future__ import annotations
@@ -15,13 +17,12 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-from scipy.integrate import solve_ivp  # noqa: E402
-from scipy.optimize import minimize  # noqa: E402
+from scipy.optimize import Bounds, LinearConstraint, minimize  # noqa: E402
 
 from cilia_core import fit, load_trace, make_trace  # noqa: E402
 from cilia_core.chain import resample_chain, to_relative  # noqa: E402
-from cilia_core.forward import ChainDynamics, Control  # noqa: E402
-from cilia_core.identify import identify_free, interval_stats, psi0_bounds  # noqa: E402
+from cilia_core.forward import Control, simulate  # noqa: E402
+from cilia_core.identify import identify_free, psi0_bounds, weak_interval_stats  # noqa: E402
 
 
 def _best(f, repeat: int = 5) -> float:
@@ -53,77 +54,88 @@ def main() -> None:
         print(f"| {k} | {min(v):.4f} |")
     print(f"\nK_mean = {res.K_mean:.3e}, {res.solver_stats['method']} steps = {res.solver_stats['n_steps']}")
 
-    # identification alone, and the SLSQP baseline on the same problem
+    # identification alone (the fit's weak-form statistics), and a QP solver on the same problem
+    st = weak_interval_stats(res.phi_smooth, res.dphi_smooth, 50, 5000.0)
     y = res.q_rel + 5000.0 * to_relative(res.dphi_smooth)
-    t_ident = _best(lambda: identify_free(res.psi_smooth, y, 50))
-    ident = identify_free(res.psi_smooth, y, 50)
-    st = interval_stats(res.psi_smooth, y, 50, 1.0 / res.t.size)
-    lo, hi = psi0_bounds(20)
-    t0 = time.perf_counter()
-    slsqp_cost = np.empty(20)
-    for i in range(20):
-        order = np.roll(np.arange(50), -ident.reset_interval[i])
-        n, mp, my = st.n[:, i], st.mean_psi[:, i], st.mean_y[:, i]
-        spp, spy, syy = st.s_pp[:, i], st.s_py[:, i], st.s_yy[:, i]
-        scale = max(ident.cost[i], 1.0)
+    t_ident = _best(lambda: identify_free(res.psi_smooth, y, 50, stats=st))
+    ident = identify_free(res.psi_smooth, y, 50, stats=st)
+    assert np.allclose(ident.c, res.c, rtol=1e-9, atol=0.0), "not the fit's problem"
+    t_qp, qp_cost, viol = qp_baseline(res.psi_smooth, st)
+    gap = np.max((qp_cost - ident.cost) / ident.cost)
+    print("\n## identification (N = 20, L = 50), the same per-rod QP\n")
+    print("| method | seconds | worst relative objective above the exact one | worst constraint violation |")
+    print("|---|---|---|---|")
+    print(f"| exact isotonic + bounded PAVA | {t_ident:.5f} | 0 | 0 |")
+    print(f"| trust-constr QP, exact gradient and Hessian, linear constraints | {t_qp:.2f} | {gap:.2e} "
+          f"| {viol:.1e} |")
+    print(f"\nspeed ratio: {t_qp / t_ident:.0f}x")
 
-        def f(x, n=n, mp=mp, my=my, spp=spp, spy=spy, syy=syy, scale=scale):
-            c, d = x[:50] * 1e5, x[50:] * 1e5
-            return np.sum(spp * c**2 + 2 * spy * c + syy + n * (my + c * mp - d) ** 2) / scale
-
-        cons = [{"type": "ineq", "fun": lambda x, k=k, o=order: x[o[k + 1]] - x[o[k]]} for k in range(49)]
-        cons += [{"type": "ineq", "fun": lambda x, l=l, lo=lo[i]: x[50 + l] - lo * x[l]} for l in range(50)]
-        cons += [{"type": "ineq", "fun": lambda x, l=l, hi=hi[i]: hi * x[l] - x[50 + l]} for l in range(50)]
-        x0 = np.concatenate([np.ones(50), np.zeros(50)])
-        r = minimize(f, x0, method="SLSQP", bounds=[(0, None)] * 50 + [(None, None)] * 50,
-                     constraints=cons, options={"maxiter": 500, "ftol": 1e-12})
-        slsqp_cost[i] = r.fun * scale
-    t_slsqp = time.perf_counter() - t0
-    gap = np.max(slsqp_cost / ident.cost - 1)
-    print("\n## identification (N = 20, L = 50)\n")
-    print("| method | seconds | worst relative objective above the exact one |\n|---|---|---|")
-    print(f"| exact isotonic + bounded PAVA | {t_ident:.5f} | 0 |")
-    print(f"| SLSQP on 2NL variables | {t_slsqp:.2f} | {gap:.2e} |")
-    print(f"\nspeed ratio: {t_slsqp / t_ident:.0f}x")
-
-    # verification: BDF3 (the default) and Rodas3, analytic Jacobian, against Radau with a
-    # finite-difference Jacobian
+    # verification: the compiled BDF3 (the default) against scipy's BDF and Radau, each with
+    # the analytic Jacobian (ChainDynamics.jac), at the fit's tolerances, interval by interval
     ctl = Control(ident.c, ident.psi0)
     phi0, dphi0 = res.smooth(np.array([0.0]), 0)[0], res.smooth(np.array([0.0]), 1)[0]
-    dyn = ChainDynamics(20, 5000.0)
 
-    def radau_fd():
-        y0 = np.concatenate([phi0, dphi0])
-        for k in range(50):
-            dyn.set_control(ctl.c[k], ctl.psi0[k])
-            y0 = solve_ivp(dyn.rhs, (k / 50, (k + 1) / 50), y0, method="Radau", rtol=1e-4, atol=1e-6).y[:, -1]
-
-    from cilia_core.forward import simulate
-
-    def ours(method):
+    def run(method):
         return simulate(ctl, damping=5000.0, phi0=phi0, dphi0=dphi0, t_eval=res.t, rtol=1e-4, atol=1e-6,
                         method=method)
 
-    t_ours = _best(lambda: ours("BDF3"), repeat=3)
-    t_rodas = _best(lambda: ours("Rodas3"), repeat=3)
-    fw_bdf, fw_rodas = ours("BDF3"), ours("Rodas3")
-    t0 = time.perf_counter()
-    radau_fd()
-    t_fd = time.perf_counter() - t0
-    y = np.concatenate([phi0, dphi0])
-    t_rhs = _best(lambda: [dyn.rhs(0.0, y) for _ in range(1000)]) / 1000
-    steps = fw_bdf.n_steps
-    print("\n## verification (forward problem, one cycle)\n")
-    print("| method | seconds | steps | RHS evals | K |\n|---|---|---|---|---|")
-    for name, t_m, fw in (("BDF3 (default), analytic Jacobian", t_ours, fw_bdf),
-                          ("Rodas3, analytic Jacobian", t_rodas, fw_rodas)):
+    print("\n## verification (forward problem, one cycle, rtol 1e-4, atol 1e-6)\n")
+    print("| method | seconds (best of 3) | steps | RHS evals | Jacobians | LUs | K |\n|---|---|---|---|---|---|---|")
+    times = {}
+    for name, method in (("BDF3 (default), compiled, analytic Jacobian", "BDF3"),
+                         ("solve_ivp BDF, analytic Jacobian", "BDF"),
+                         ("solve_ivp Radau, analytic Jacobian", "Radau")):
+        times[method] = _best(lambda m=method: run(m), repeat=3)
+        fw = run(method)
+        assert fw.success and fw.method == method
         k_m = np.mean((fw.phi - res.phi_smooth) ** 2)
-        print(f"| {name} | {t_m:.3f} | {fw.n_steps} | {fw.nfev} | {k_m:.4e} |")
-    print(f"| solve_ivp Radau, finite-difference Jacobian | {t_fd:.3f} | | | |")
-    print(f"\nspeed ratio: {t_fd / t_ours:.1f}x; one numpy right-hand side = {t_rhs * 1e6:.1f} µs; "
-          f"{steps} BDF3 steps -> {t_ours / (steps * t_rhs):.2f} numpy right-hand sides' worth per step "
-          "(benchmarks/bench_scaling.py compares with the compiled one)")
+        print(f"| {name} | {times[method]:.3f} | {fw.n_steps} | {fw.nfev} | {fw.njev} | {fw.nlu} | {k_m:.4e} |")
+    print(f"\nspeed ratio: {times['BDF'] / times['BDF3']:.1f}x against scipy BDF, "
+          f"{times['Radau'] / times['BDF3']:.1f}x against scipy Radau")
 
+
+def qp_baseline(psi: np.ndarray, st) -> tuple[float, np.ndarray, float]:
+    """Each rod's (c, d) QP by trust-constr, for both reset candidates as identify_free tries.
+
+    The objective is the exact quadratic Σ_l s_pp c² + 2 s_py c + s_yy + n (ȳ + c ψ̄ − d)²
+    (scaled to 1 at c = d = 0), with its exact gradient and constant Hessian; the monotone
+    chain from the reset, lo·c ≤ d ≤ hi·c (eq. 8) and c ≥ 0 are linear constraints.
+    Returns (seconds, best cost per rod, worst constraint violation).
+    """
+    n_int, n_rods = st.n.shape
+    lo, hi = psi0_bounds(n_rods)
+    m = psi.shape[0] // n_int
+    peak = np.argmax(psi, axis=0)
+    cs = 10.0 * 5000.0  # c = cs·u, d = cs·v: a stiffness that relaxes in a tenth of a cycle
+    eye = np.eye(n_int)
+    best = np.full(n_rods, np.inf)
+    viol = 0.0
+    t0 = time.perf_counter()
+    for i in range(n_rods):
+        n, mp, my = st.n[:, i], st.mean_psi[:, i], st.mean_y[:, i]
+        spp, spy, syy = st.s_pp[:, i], st.s_py[:, i], st.s_yy[:, i]
+        f0 = float(np.sum(syy + n * my**2))
+        hess = np.block([[np.diag(2 * (spp + n * mp**2)), np.diag(-2 * n * mp)],
+                         [np.diag(-2 * n * mp), np.diag(2 * n)]]) * cs**2 / f0
+        grad0 = np.concatenate([2 * spy + 2 * n * my * mp, -2 * n * my]) * cs / f0
+        for reset in (peak[i] // m, (peak[i] // m + 1) % n_int):
+            order = np.roll(np.arange(n_int), -reset)
+            chain = eye[order[1:]] - eye[order[:-1]]  # c[o(k+1)] − c[o(k)] ≥ 0
+            a = np.vstack([np.hstack([chain, np.zeros_like(chain)]),
+                           np.hstack([-lo[i] * eye, eye]), np.hstack([hi[i] * eye, -eye])])
+            cons = LinearConstraint(a, 0.0, np.inf)
+            x0 = np.concatenate([np.ones(n_int), np.clip(mp, lo[i], hi[i])])
+            r = minimize(lambda x, h=hess, g=grad0: 0.5 * x @ h @ x + g @ x,
+                         x0, jac=lambda x, h=hess, g=grad0: h @ x + g, hess=lambda x, h=hess: h,
+                         method="trust-constr", constraints=[cons],
+                         bounds=Bounds(np.r_[np.zeros(n_int), np.full(n_int, -np.inf)], np.inf),
+                         options={"gtol": 1e-12, "xtol": 1e-14, "maxiter": 5000})
+            c, d = r.x[:n_int] * cs, r.x[n_int:] * cs
+            cost = float(np.sum(spp * c**2 + 2 * spy * c + syy + n * (my + c * mp - d) ** 2))
+            v = float(max(0.0, -np.min(a @ r.x), -np.min(r.x[:n_int])))
+            if cost < best[i]:
+                best[i], viol = cost, max(viol, v)
+    return time.perf_counter() - t0, best, viol
 
 if __name__ == "__main__":
     main()

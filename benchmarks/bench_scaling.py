@@ -1,8 +1,8 @@
 """Scaling of each stage of a fit with rods N, intervals L and frames; peak memory; RHS cost per step.
 
 Run: .venv/bin/python benchmarks/bench_scaling.py [--repeat 3] [--quick]
-(prints markdown tables, writes benchmarks/out/scaling.svg and scaling.csv; nothing is
-asserted; one core, a few minutes)
+(prints markdown tables, writes benchmarks/out/scaling.svg, scaling.png (matplotlib: the
+``bench`` extra) and scaling.csv; nothing is asserted; one core, a few minutes)
 
 Traces: the shipped sample beat's smooth fit, resampled to N rods and to F frames spread
 over 3.1 beats (so phases do not repeat), with 0.5° noise; the period is given. Each
@@ -171,60 +171,38 @@ def verification_cost(res, method: str, repeat: int = 3) -> dict:
             "K": float(np.mean((fw.phi - res.phi_smooth) ** 2))}
 
 
-# ---------------------------------------------------------------- a hand-written log-log SVG
+# ---------------------------------------------------------------- the log-log plot (matplotlib)
 COLORS = {"smoothing": "#1f77b4", "inverse_dynamics": "#ff7f0e", "identification": "#2ca02c",
-          "verification": "#d62728", "total": "#444444", "peak_mb": "#9467bd"}
+          "verification": "#d62728", "total": "#444444"}
 
 
-def svg_plot(results: dict, path: Path) -> None:
-    w, h, pad_l, pad_b, pad_t, gap = 330, 270, 58, 42, 28, 24
+def plot_scaling(results: dict, stem: Path) -> list[Path]:
+    """One log-log panel per sweep, a line per stage; writes ``stem``.svg and .png."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
     panels = list(results)
-    width = len(panels) * (w + gap) + 20
-    height = h + 60
-    all_t = [r[k] for p in panels for r in results[p].values() for k in STAGES if r[k] > 0]
-    ymin = 10 ** np.floor(np.log10(min(all_t)))
-    ymax = 10 ** np.ceil(np.log10(max(all_t)))
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
-             f'font-family="sans-serif" font-size="11">', '<rect width="100%" height="100%" fill="white"/>']
-    for pi, p in enumerate(panels):
-        ox = 10 + pi * (w + gap)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharey=True,
+                             constrained_layout=True)
+    for ax, p in zip(np.atleast_1d(axes), panels, strict=True):
         xs = sorted(results[p])
-        xmin, xmax = min(xs) / 1.3, max(xs) * 1.3
-        x0, x1, y0, y1 = ox + pad_l, ox + w, pad_t + h - pad_b, pad_t
-
-        def fx(x, xmin=xmin, xmax=xmax, x0=x0, x1=x1):
-            return x0 + (np.log(x) - np.log(xmin)) / (np.log(xmax) - np.log(xmin)) * (x1 - x0)
-
-        def fy(y, y0=y0, y1=y1):
-            return y0 + (np.log(y) - np.log(ymin)) / (np.log(ymax) - np.log(ymin)) * (y1 - y0)
-
-        parts.append(f'<rect x="{x0}" y="{y1}" width="{x1 - x0}" height="{y0 - y1}" fill="none" stroke="#999"/>')
-        for e in range(int(np.log10(ymin)), int(np.log10(ymax)) + 1):
-            yy = fy(10.0**e)
-            parts.append(f'<line x1="{x0}" x2="{x1}" y1="{yy:.1f}" y2="{yy:.1f}" stroke="#eee"/>')
-            parts.append(f'<text x="{x0 - 4}" y="{yy + 4:.1f}" text-anchor="end">1e{e}</text>')
-        for x in xs:
-            xx = fx(x)
-            parts.append(f'<line x1="{xx:.1f}" x2="{xx:.1f}" y1="{y0}" y2="{y1}" stroke="#f3f3f3"/>')
-            parts.append(f'<text x="{xx:.1f}" y="{y0 + 14}" text-anchor="middle">{x}</text>')
-        parts.append(f'<text x="{(x0 + x1) / 2}" y="{y0 + 32}" text-anchor="middle">{LABEL[p]} '
-                     f'(others at N={BASE["N"]}, L={BASE["L"]}, F={BASE["F"]})</text>')
-        parts.append(f'<text x="{ox + 12}" y="{(y0 + y1) / 2}" text-anchor="middle" '
-                     f'transform="rotate(-90 {ox + 12} {(y0 + y1) / 2})">CPU seconds</text>')
         for k in STAGES:
-            pts = [(fx(x), fy(results[p][x][k])) for x in xs if results[p][x][k] > 0]
-            d = " ".join(f"{a:.1f},{b:.1f}" for a, b in pts)
-            dash = ' stroke-dasharray="5,3"' if k == "total" else ""
-            parts.append(f'<polyline points="{d}" fill="none" stroke="{COLORS[k]}" stroke-width="1.6"{dash}/>')
-            for a, b in pts:
-                parts.append(f'<circle cx="{a:.1f}" cy="{b:.1f}" r="2.5" fill="{COLORS[k]}"/>')
-    lx = 20
-    for k in STAGES:
-        parts.append(f'<rect x="{lx}" y="8" width="12" height="4" fill="{COLORS[k]}"/>')
-        parts.append(f'<text x="{lx + 16}" y="14">{k}</text>')
-        lx += 16 + 7 * len(k) + 18
-    parts.append("</svg>")
-    path.write_text("\n".join(parts))
+            pts = [(x, results[p][x][k]) for x in xs if results[p][x][k] > 0]
+            ax.loglog(*zip(*pts, strict=True), marker="o", ms=3.5, color=COLORS[k], label=k,
+                      ls="--" if k == "total" else "-")
+        ax.set_xticks(xs, [str(x) for x in xs], minor=False)
+        ax.minorticks_off()
+        ax.set_xlabel(f"{LABEL[p]} (others at N={BASE['N']}, L={BASE['L']}, F={BASE['F']})")
+        ax.grid(True, which="major", color="#eee")
+    np.atleast_1d(axes)[0].set_ylabel("CPU seconds")
+    np.atleast_1d(axes)[0].legend(fontsize=8, loc="upper left")
+    paths = [stem.with_suffix(".svg"), stem.with_suffix(".png")]
+    for path in paths:
+        fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return paths
 
 
 def main() -> None:
@@ -305,10 +283,11 @@ def main() -> None:
 
     print("\n## Verification against the cost of its right-hand side (L = 50, F = 300)\n")
     print("The fit's verification re-run alone (best CPU seconds of 3) with the default BDF3 and, for "
-          "comparison, Rodas3; the RHS is the compiled one, timed in a compiled loop.\n")
+          "comparison, scipy's Radau with the analytic Jacobian; the RHS is the compiled one, timed in a "
+          "compiled loop.\n")
     print("| N | BDF3 steps | RHS evals | LUs | Jacobians | BDF3 s | s per step | compiled RHS s "
-          "| step / RHS | RHS per step | rest / RHS | Rodas3 steps | Rodas3 s | Rodas3 step / RHS "
-          "| K BDF3 | K Rodas3 |")
+          "| step / RHS | RHS per step | rest / RHS | Radau steps | Radau s | Radau step / RHS "
+          "| K BDF3 | K Radau |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n, r in results["N"].items():
         try:
@@ -317,7 +296,7 @@ def main() -> None:
             print(f"| {n} | compiled RHS not measurable: {exc} |")
             continue
         bd = verification_cost(r["fit"], "BDF3")
-        ro = verification_cost(r["fit"], "Rodas3")
+        ro = verification_cost(r["fit"], "Radau")
         per_step = bd["s"] / bd["steps"]
         rhs_per_step = bd["nfev"] / bd["steps"]
         print(f"| {n} | {bd['steps']} | {bd['nfev']} | {bd['nlu']} | {bd['njev']} | {bd['s']:.4f} "
@@ -332,14 +311,15 @@ def main() -> None:
           "With the velocity half eliminated, (I − cJ)dy = r is (s²A − sD_w − D_φ)dy_φ = s[A r_w + "
           "(sA − D_w) r_φ] with s = 1/c: one N×N LU. 'rest' is everything in a step that is not a right-hand side "
           "(LUs, solves, the error estimate and order selection, the difference-array updates, the "
-          "dense output). Rodas3 needs a Jacobian, an LU, four solves and three RHS at every step, "
-          "about 7 RHS' worth, but takes fewer steps. The reference RHS is the in-place _rhs_into "
+          "dense output). scipy's Radau (order 5, a 3-stage implicit Runge-Kutta method, in Python) "
+          "takes fewer, costlier steps. The reference RHS is the in-place _rhs_into "
           "with preallocated work arrays, exactly what BDF3's Newton loop calls. The target is "
           "≤ 5 RHS' worth per step. K is the mean squared angle misfit against the smooth fit "
           "on the grid (the fit's K_mean).")
-    svg_plot({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
-             OUT / "scaling.svg")
-    print(f"\nwrote {OUT / 'scaling.svg'} and {OUT / 'scaling.csv'} ({time.perf_counter() - t_all:.0f} s)")
+    plots = plot_scaling({p: {v: {k: r[k] for k in STAGES} for v, r in rs.items()} for p, rs in results.items()},
+                         OUT / "scaling")
+    print(f"\nwrote {', '.join(str(x) for x in plots)} and {OUT / 'scaling.csv'} "
+          f"({time.perf_counter() - t_all:.0f} s)")
 
 
 if __name__ == "__main__":
