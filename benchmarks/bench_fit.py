@@ -19,18 +19,33 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import Bounds, LinearConstraint, minimize  # noqa: E402
 
+import cilia_core.pipeline as _pipeline  # noqa: E402
 from cilia_core import fit, load_trace, make_trace  # noqa: E402
 from cilia_core.chain import resample_chain, to_relative  # noqa: E402
 from cilia_core.forward import Control, simulate  # noqa: E402
 from cilia_core.identify import identify_free, psi0_bounds, weak_interval_stats  # noqa: E402
 
+clock = time.process_time  # CPU seconds of this one-threaded process: stable on a shared machine
+
+
+class _CpuClock:
+    """Stands in for ``time`` in the pipeline, so its stage timers read CPU time too."""
+
+    perf_counter = staticmethod(clock)
+
+    def __getattr__(self, name: str):
+        return getattr(time, name)
+
+
+_pipeline.time = _CpuClock()  # type: ignore[assignment]
+
 
 def _best(f, repeat: int = 5) -> float:
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = clock()
         f()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return min(times)
 
 
@@ -48,7 +63,8 @@ def main() -> None:
         r = fit(tr, n_intervals=50)
         for k, v in r.timings.items():
             stages[k].append(v)
-    print("## fit, N = 20, L = 50, 300 frames, one core (best of 5)\n")
+    print(f"## fit, N = 20, L = 50, 300 frames, CPU seconds of one thread (best of 5; load average "
+          f"{os.getloadavg()[0]:.1f})\n")
     print("| stage | seconds |\n|---|---|")
     for k, v in stages.items():
         print(f"| {k} | {min(v):.4f} |")
@@ -80,7 +96,8 @@ def main() -> None:
                         method=method)
 
     print("\n## verification (forward problem, one cycle, rtol 1e-4, atol 1e-6)\n")
-    print("| method | seconds (best of 3) | steps | RHS evals | Jacobians | LUs | K |\n|---|---|---|---|---|---|---|")
+    print("| method | CPU seconds (best of 3) | steps | RHS evals | Jacobians | LUs | K |")
+    print("|---|---|---|---|---|---|---|")
     times = {}
     for name, method in (("BDF3 (default), compiled, analytic Jacobian", "BDF3"),
                          ("solve_ivp BDF, analytic Jacobian", "BDF"),
@@ -110,7 +127,7 @@ def qp_baseline(psi: np.ndarray, st) -> tuple[float, np.ndarray, float]:
     eye = np.eye(n_int)
     best = np.full(n_rods, np.inf)
     viol = 0.0
-    t0 = time.perf_counter()
+    t0 = clock()
     for i in range(n_rods):
         n, mp, my = st.n[:, i], st.mean_psi[:, i], st.mean_y[:, i]
         spp, spy, syy = st.s_pp[:, i], st.s_py[:, i], st.s_yy[:, i]
@@ -135,7 +152,7 @@ def qp_baseline(psi: np.ndarray, st) -> tuple[float, np.ndarray, float]:
             v = float(max(0.0, -np.min(a @ r.x), -np.min(r.x[:n_int])))
             if cost < best[i]:
                 best[i], viol = cost, max(viol, v)
-    return time.perf_counter() - t0, best, viol
+    return clock() - t0, best, viol
 
 if __name__ == "__main__":
     main()
