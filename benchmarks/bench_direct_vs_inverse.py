@@ -16,8 +16,8 @@ Both run in this process on the same synthetic beat (travelling-bend control, 10
   smoothed ψ̃_i peak (not the inverse fit's). Each residual is a forward simulation
   (:func:`cilia_core.simulate`, the compiled BDF3 at rtol 1e-7) compared with the same
   smoothed angles φ̃ on the same grid, from the same initial state, so its objective ‖r‖²
-  *is* K_mean. Its Jacobian is as good as we could make it without a sensitivity solver:
-  central differences in each interval's (c, ψ⁰), each simulated only from the stored
+  *is* K_mean. Its Jacobian is as cheap as we could make it without a sensitivity solver:
+  forward differences in each interval's (c, ψ⁰), each simulated only from the stored
   state at that interval's start (the control cannot act earlier), and the exact chain
   rule through the cumulative sums. It starts from the one guess that needs no
   identification: c = 10·b on every interval and ψ⁰ = the interval mean of ψ̃. It is
@@ -121,11 +121,11 @@ def direct_resets(res) -> np.ndarray:
 def direct_fit(res, *, cap: float, wall_cap: float, rtol: float = 1e-7, atol: float = 1e-9) -> DirectRun:
     """least_squares over (u, ψ⁰), each residual a forward simulation against φ̃ (see module doc).
 
-    The Jacobian is analytic in the chain rule and central differences in the control,
-    using causality: c and ψ⁰ of interval l only change the motion from l on, so each of
-    its 2N columns costs two simulations from the stored state at l/L to the end of the
-    cycle (half a cycle on average), and dc/du (the cumulative sums of the monotone
-    chain) is applied exactly.
+    The Jacobian uses causality: c and ψ⁰ of interval l only change the motion from l on,
+    so each of its 2N columns is one forward difference simulated from the stored state at
+    l/L to the end of the cycle (half a cycle on average: a Jacobian costs about NL
+    whole-cycle simulations instead of 2NL), and dc/du (the cumulative sums of the
+    monotone chain) is applied exactly.
     """
     n, l_int = res.n_rods, res.n_intervals
     t, target = res.t, res.phi_smooth
@@ -182,7 +182,7 @@ def direct_fit(res, *, cap: float, wall_cap: float, rtol: float = 1e-7, atol: fl
             cache.clear()
         else:
             r = (fw.phi[at_t] - target).ravel() * norm
-            cache.update(x=x.copy(), states=np.hstack([fw.phi, fw.dphi])[at_edge])
+            cache.update(x=x.copy(), states=np.hstack([fw.phi, fw.dphi])[at_edge], phi=fw.phi[at_t])
         k = float(r @ r)
         if np.isnan(run.k_start):
             run.k_start = k
@@ -207,20 +207,17 @@ def direct_fit(res, *, cap: float, wall_cap: float, rtol: float = 1e-7, atol: fl
                 for which, arr, base in (("c", d_c, ctl.c), ("psi0", d_psi0, ctl.psi0)):
                     check_cap()
                     h = 1e-4 * max(abs(base[l, i]), c_scale * 1e-2) if which == "c" else 1e-4
-                    out = []
-                    for sgn in (1.0, -1.0):
-                        val = base.copy()
-                        val[l, i] += sgn * h
-                        pert = Control(c=val, psi0=ctl.psi0) if which == "c" else Control(c=ctl.c, psi0=val)
-                        fw = sim(pert, y0, a, t[sel])
-                        out.append(fw.phi if fw.success else np.full((sel.sum(), n), np.nan))
-                    arr[sel, :, l, i] = (out[0] - out[1]) / (2 * h)
-        d_c, d_psi0 = np.nan_to_num(d_c), np.nan_to_num(d_psi0)
+                    val = base.copy()
+                    val[l, i] += h
+                    pert = Control(c=val, psi0=ctl.psi0) if which == "c" else Control(c=ctl.c, psi0=val)
+                    fw = sim(pert, y0, a, t[sel])
+                    if fw.success:
+                        arr[sel, :, l, i] = (fw.phi - cache["phi"][sel]) / h
         j_u = np.einsum("tjli,ilk->tjik", d_c, dcdu).reshape(t.size * n, n * l_int)
         return np.hstack([j_u, d_psi0.reshape(t.size * n, l_int * n)]) * norm
 
     try:
-        sol = least_squares(resid, x0, jac=jac, bounds=(lb, ub), method="trf", x_scale="jac",
+        sol = least_squares(resid, x0, jac=jac, bounds=(lb, ub), method="trf", x_scale=1.0,
                             max_nfev=10**6, ftol=1e-10, xtol=1e-10, gtol=1e-10)
         run.stopped = f"converged ({sol.message.split('.')[0]})"
     except _Cap:
@@ -280,7 +277,7 @@ def main() -> None:
               f"| {d.k_best:.3g} | {d.cpu:.0f} ({d.wall:.0f}) | {d.n_sims} | {per_sim:.4f} | {when} | {r_fit} |")
     print("\nK = mean over rods of ∫₀¹(φ_i − φ̃_i)² dt against the same smoothed angles. The direct run "
           "enforces the same constraints (monotone c chain from its own resets at the ψ̃ peaks, ψ⁰ bounds) "
-          "and uses the compiled BDF3 at rtol 1e-7 (tighter than the fit's 1e-4 so that central "
+          "and uses the compiled BDF3 at rtol 1e-7 (tighter than the fit's 1e-4 so that forward "
           "differences with relative step 1e-4 are not noise); a simulation from an interval start to "
           "the end of the cycle counts as one sim. Ratios with '>' are lower bounds: the direct run had "
           "not reached the inverse K when it was stopped.")

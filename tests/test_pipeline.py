@@ -57,9 +57,11 @@ def test_sample_beat_fits_and_K_falls_with_L():
     from cilia_core._kernels import HAVE_NUMBA
 
     assert r50.solver_stats["method"] == ("BDF3" if HAVE_NUMBA else "Radau")  # what really ran (documented fallback)
-    assert r50.K_mean < 1e-3
+    assert r50.K_mean < 1e-3  # issue 2's requirement: K_mean ≤ 1e-3 rad² on a clean beat
+    # the paper's claim: more intervals fit the motion and the force better
     assert r250.K_mean < r50.K_mean
     assert r250.residual_rms_rel < r50.residual_rms_rel
+    # scripts/make_sample_beat.py made the beat with PERIOD_S = 0.040: the estimate within 2.5%
     assert 0.039 < r50.period < 0.041
     assert r50.residual_map().shape == (50, 20)
     js = r50.to_json()

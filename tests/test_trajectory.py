@@ -50,7 +50,10 @@ def test_compiled_effects_match_a_tight_python_reference(law, name):
                     method="BDF3", rtol=1e-7, atol=1e-9)
     ref = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), extras=extras,
                    method="Radau", rtol=1e-10, atol=1e-12)
-    assert fast.method == "BDF3" and fast.success and ref.success
+    # the compiled kernel ran (an interval over its step budget is handed to Radau, and says so)
+    assert fast.requested == "BDF3" and fast.method in ("BDF3", "BDF3+Radau")
+    assert (fast.fallback == "") if fast.method == "BDF3" else fast.fallback.startswith("BDF3 handed")
+    assert fast.success and ref.success
     assert np.max(np.abs(fast.phi - ref.phi)) < 2e-5
     # and the effect is really there: without it the motion differs by far more
     bare = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), method="BDF3",
