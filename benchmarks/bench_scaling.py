@@ -296,7 +296,7 @@ def main() -> None:
             print(f"| {n} | compiled RHS not measurable: {exc} |")
             continue
         bd = verification_cost(r["fit"], "BDF3")
-        ro = verification_cost(r["fit"], "Radau")
+        ro = verification_cost(r["fit"], "Radau", repeat=1)  # Python, 10-20x slower: one timing
         per_step = bd["s"] / bd["steps"]
         rhs_per_step = bd["nfev"] / bd["steps"]
         print(f"| {n} | {bd['steps']} | {bd['nfev']} | {bd['nlu']} | {bd['njev']} | {bd['s']:.4f} "
