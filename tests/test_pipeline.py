@@ -56,10 +56,12 @@ def test_sample_beat_fits_and_K_falls_with_L():
     assert r50.verified and r50.solver_stats["success"]
     from cilia_core._kernels import HAVE_NUMBA
 
-    assert r50.solver_stats["method"] == ("BDF3" if HAVE_NUMBA else "BDF")  # what really ran
-    assert r50.K_mean < 1e-3
+    assert r50.solver_stats["method"] == ("BDF3" if HAVE_NUMBA else "Radau")  # what really ran (documented fallback)
+    assert r50.K_mean < 1e-3  # issue 2's requirement: K_mean ≤ 1e-3 rad² on a clean beat
+    # the paper's claim: more intervals fit the motion and the force better
     assert r250.K_mean < r50.K_mean
     assert r250.residual_rms_rel < r50.residual_rms_rel
+    # scripts/make_sample_beat.py made the beat with PERIOD_S = 0.040: the estimate within 2.5%
     assert 0.039 < r50.period < 0.041
     assert r50.residual_map().shape == (50, 20)
     js = r50.to_json()
@@ -151,8 +153,16 @@ def test_cli_errors_have_no_traceback(tmp_path, capsys):
 def test_cli_help_prints_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["fit", "--help"])
-    out = capsys.readouterr().out
-    assert "5000" in out and "50" in out and "inf" in out
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines at the terminal width
+    # requirement (README, `cilia fit --help`): every option prints its default next to it
+    # (N the trace's own, 20 for polylines; L = 50 capped at the frames per beat; b = 5000;
+    # C = inf; λ by GCV); each default is read from its own option's help, not anywhere in the text
+    expected = {"--rods": "the trace's own; 20 for", "--intervals": "50, capped at",
+                "--damping": "5000)", "--stiffness-max": "inf", "--smoothing": "chosen by GCV"}
+    for option, default in expected.items():
+        start = text.index(f" {option} ", text.index("options:"))
+        own = text[start + 1:].split(" --", 1)[0]  # up to the next option
+        assert f"(default: {default}" in own, (option, own)
 
 
 def test_rod_that_never_bends_does_not_break_the_fit():
