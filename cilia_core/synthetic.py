@@ -12,7 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .chain import to_relative
+from .effects import make_effect
+from .errors import CiliaInputError
 from .forward import Control, ExtraForce, simulate_periodic
+from .laws import travelling_wave_control
 from .trace import Trace, make_trace
 
 
@@ -232,4 +235,42 @@ def paper_law_beat(
         ctl, damping=damping, extras=extras, frames_per_beat=frames_per_beat, n_beats=n_beats,
         noise_deg=noise_deg, seed=seed, phi_start=beat.phi_clean[0], period_s=period_s,
         phase_offset=phase_offset,
+    )
+
+
+HIDDEN_EFFECTS: dict[str, dict[str, float]] = {
+    "fluid_drag": {"xi_t": 10.0, "xi_n": 20.0},
+    "quadratic_damping": {"b2": 250.0},
+    "cubic_stiffness": {"k3": 1.5e4},
+}
+
+
+def hidden_effect_beat(
+    effect: str | None,
+    coefficients: dict[str, float] | None = None,
+    *,
+    n_rods: int = 8,
+    frames_per_beat: int = 100,
+    n_beats: int = 3,
+    noise_deg: float = 0.15,
+    seed: int = 1,
+    damping: float = 5000.0,
+    period_s: float = 0.04,
+):
+    """A periodic beat of the smooth law plus one hidden effect (``None``: no effect).
+
+    Uses :func:`synthetic.generate_beat`, which runs cycles until two successive ones
+    differ by less than 1e-5 rad. Returns the ``SyntheticBeat``.
+    """
+    extras = []
+    if effect is not None:
+        e = make_effect(effect)
+        coef = HIDDEN_EFFECTS.get(e.name) if coefficients is None else coefficients
+        if coef is None:
+            raise CiliaInputError(f"give coefficients for the hidden effect {e.name!r}")
+        extras = [e.bind(coef, n_rods=n_rods)]
+    return generate_beat(
+        travelling_wave_control(n_rods), damping=damping, extras=extras,
+        frames_per_beat=frames_per_beat, n_beats=n_beats, period_s=period_s,
+        noise_deg=noise_deg, seed=seed,
     )

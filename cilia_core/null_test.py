@@ -1,0 +1,128 @@
+"""The calibration step of a diagnosis: p-values of the screened effects (docs/model.md §5.7)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from ._workers import map_tasks
+from .calibrate import bootstrap_p_value, estimate_noise, holm_adjust, null_motion
+from .effects import Effect
+from .errors import CiliaSolverError
+from .scores import EffectScore, _f
+from .trajectory import LawSpec
+
+
+def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs: list[LawSpec], law_res,
+               phase, phi_frames, bidx, complete, included, inc_theta, *, n_obs: int, n_null: int,
+               alpha: float, seed: int, jobs: int, damping: float, smoothing, max_nfev: int,
+               common: dict, base_rss: float, rho: float, budget: float, say,
+               cancel) -> dict[str, Any]:
+    """p-values of the screened effects by a parametric bootstrap; updates ``ranking`` in place.
+
+    The null beats of an effect come from the closest law (lowest held-out error) among
+    those that explain the motion at least as well as the (law, effect) pair, when there
+    is one: then "more control, no effect" is an account of the data as good as the
+    effect, and its null beats carry what the effect's simpler law misses, as the data
+    do (measured on a 13-frame paper-law null: null beats of the effect's own smooth M=3
+    lay 1.5° from the trace and gave gains of 0–1% where the trace showed 26%; those of
+    free L=20, within the noise, gave 16–23%). When no law does as well as the pair, the
+    null beats are the effect's own law without it. A candidate stops drawing replicates
+    once its raw p can no longer fall below alpha (the Holm-adjusted p is never smaller).
+    """
+    noise = estimate_noise(phase, phi_frames, smoothing=smoothing)
+    out: dict[str, Any] = {**noise.to_json(), "calibrated": True, "alpha": alpha, "n_null": n_null}
+    screened = [i for i, sc in enumerate(ranking) if sc.kind == "effect" and sc.significant]
+    ok = [k for k in range(len(law_specs)) if law_res[k][1] == 0] or list(range(len(law_specs)))
+    law_rss = {law_specs[k].label: float(np.sum(law_res[k][0] ** 2)) for k in ok}
+    spec_of = {sp.label: sp for sp in law_specs}
+    gen_of: dict[int, str] = {}
+    for i in screened:  # the generator of each screened effect's null beats
+        rss_pair = (1.0 - ranking[i].gain) ** 2 * base_rss
+        rivals = [lab for lab, r in law_rss.items() if r <= rss_pair]
+        gen_of[i] = min(rivals, key=law_rss.get) if rivals else ranking[i].law
+    clean: dict[str, np.ndarray | None] = {}
+    out["null_law"], out["null_distance_rad"] = {}, {}
+    for lab in sorted(set(gen_of.values())):
+        try:
+            clean[lab], dist = null_motion(phase, phi_frames, spec_of[lab], damping=damping,
+                                           effects=included,
+                                           theta=inc_theta if len(inc_theta) else None,
+                                           smoothing=smoothing, **common)
+            out["null_distance_rad"][lab] = dist
+        except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
+            clean[lab] = None
+            out.setdefault("null_failed", {})[lab] = str(exc)[:200]
+    for i in screened:
+        out["null_law"][ranking[i].effect] = gen_of[i]
+    cand_of = {e.name: e for e in cand}
+    lam_obs = {i: float(-n_obs * np.log(max((1.0 - ranking[i].gain_same_law) ** 2, 1e-300)))
+               for i in screened}
+    null_lam: dict[int, list[float]] = {i: [] for i in screened}
+    active = [i for i in screened if clean[gen_of[i]] is not None]
+    payload = {"null": dict(
+        clean=clean, sigma=noise.noise_rad, phase=phase, beat=bidx, beats=complete,
+        options=dict(damping=damping, included=tuple(included), inc_theta=inc_theta,
+                     smoothing=smoothing, max_nfev=max_nfev, **common))}
+
+    def null_done(key, res):
+        null_lam[key[0]].append(res[0])
+        frac = sum(len(v) for v in null_lam.values()) / max(1, n_null * len(screened))
+        say(0.88 + 0.1 * frac, f"null beat {len(null_lam[key[0]])}/{n_null} for {ranking[key[0]].effect}")
+
+    batch = max(2 * jobs, 4)
+    t_start = time.perf_counter()
+    while active and time.perf_counter() - t_start < budget:
+        tasks = []
+        for i in active:
+            start = len(null_lam[i])
+            for b in range(start, min(n_null, start + batch)):
+                tasks.append(("null", (i, b), dict(
+                    seed=seed * 1_000_003 + 7919 * i + b, law=gen_of[i],
+                    spec=spec_of[ranking[i].law], effect=cand_of[ranking[i].effect])))
+        map_tasks(tasks, None, n_jobs=jobs, on_done=null_done, cancel=cancel, payload=payload)
+        still = []
+        for i in active:
+            x = np.asarray(null_lam[i], dtype=float)
+            n_ge = int(np.sum(~(x < lam_obs[i])))  # a failed replicate counts against
+            if (1 + n_ge) / (n_null + 1) >= alpha or len(x) >= n_null:
+                continue  # settled: cannot be significant any more, or all replicates drawn
+            still.append(i)
+        active = still
+    pvals: list[float | None] = []
+    how: dict[int, str] = {}
+    eff_idx = [i for i, sc in enumerate(ranking) if sc.kind == "effect"]
+    for i in eff_idx:
+        if i not in screened:
+            pvals.append(None)
+        elif clean[gen_of[i]] is None:
+            pvals.append(1.0)
+            how[i] = "the null model could not be simulated: not testable"
+        else:
+            x = null_lam[i]
+            pv, how[i] = bootstrap_p_value(
+                lam_obs[i], [v if np.isfinite(v) else np.inf for v in x],
+                df=cand_of[ranking[i].effect].n_coef, inflation=(1 + rho) / (1 - rho))
+            if i in active:  # the budget ran out before its replicates were all drawn
+                pv = 1.0
+                how[i] = (f"calibration incomplete: {len(x)} of {n_null} null beats within the "
+                          f"{budget:g} s budget, so not judged significant")
+            elif len(x) < n_null:
+                how[i] += f" (stopped after {len(x)} of {n_null}: cannot reach alpha)"
+            pvals.append(pv)
+    adj = holm_adjust(pvals)
+    for j, i in enumerate(eff_idx):
+        if pvals[j] is not None:
+            ranking[i] = replace(ranking[i], p_value=float(pvals[j]), p_adjusted=adj[j],
+                                 p_method=how.get(i, ""), significant=bool(adj[j] < alpha))
+    out["correction"] = f"Holm over the {len(eff_idx)} effects tried"
+    out["incomplete"] = [ranking[i].effect for i in active]
+    out["tests"] = {ranking[i].effect: {
+        "lambda": lam_obs[i], "null_law": gen_of[i], "replicates": len(null_lam[i]),
+        "null_mean": _f(np.mean(null_lam[i])) if null_lam[i] else None,
+        "null_max": _f(np.max(null_lam[i])) if null_lam[i] else None} for i in screened}
+    out["replicates_run"] = int(sum(len(v) for v in null_lam.values()))
+    return out

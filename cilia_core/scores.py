@@ -1,0 +1,272 @@
+"""The diagnosis' result types: scored candidates and laws, flags, and the error history."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from .effects import Effect
+from .problems import Problem
+from .trace import Trace
+from .trajectory import LawSpec
+
+
+@dataclass(frozen=True)
+class EffectScore:
+    """One candidate explanation (an effect, or a richer control law) scored against the base."""
+
+    effect: str
+    error_before: float
+    error_after: float
+    coefficients: dict[str, float]
+    uncertainty: dict[str, float]  # Gauss-Newton standard error (white-noise assumption)
+    significant: bool
+    kind: Literal["effect", "control"] = "effect"
+    confounded_with: tuple[str, ...] = ()
+    delta_ic: float = 0.0  # IC(candidate) − IC(base); negative favours the candidate
+    n_params: int = 0  # parameters the candidate adds to the base
+    gain: float = 0.0  # 1 − after/before
+    gain_same_law: float = 0.0  # 1 − after / (the same law without this effect)
+    law: str = ""  # the control law this candidate was scored under
+    folds_improved: int = 0
+    n_folds: int = 0
+    explanation: str = ""
+    screened: bool = False  # passed the screen (ΔIC, every fold, min_gain): all --fast asks
+    p_value: float | None = None  # bootstrap p (calibrated runs; None: not tested)
+    p_adjusted: float | None = None  # Holm-adjusted over the effects tried
+    p_method: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "effect": self.effect, "kind": self.kind, "error_before": _f(self.error_before),
+            "error_after": _f(self.error_after), "gain": _f(self.gain),
+            "coefficients": {k: _f(v) for k, v in self.coefficients.items()},
+            "uncertainty": {k: _f(v) for k, v in self.uncertainty.items()},
+            "significant": bool(self.significant), "confounded_with": list(self.confounded_with),
+            "delta_ic": _f(self.delta_ic), "n_params": int(self.n_params), "law": self.law,
+            "gain_same_law": _f(self.gain_same_law),
+            "folds_improved": int(self.folds_improved), "n_folds": int(self.n_folds),
+            "screened": bool(self.screened), "p_value": self.p_value, "p_adjusted": self.p_adjusted,
+            "p_method": self.p_method,
+            "explanation": self.explanation,
+        }
+
+
+@dataclass(frozen=True)
+class LawScore:
+    """One rung of the control-law ladder, scored with the effects already in the model."""
+
+    label: str
+    law: str
+    size: int
+    n_params: int
+    error: float
+    ic: float
+    failed_runs: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"label": self.label, "law": self.law, "size": self.size,
+                "n_params": self.n_params, "error": _f(self.error), "ic": _f(self.ic),
+                "failed_runs": self.failed_runs}
+
+
+@dataclass(frozen=True)
+class ImplausibleFlag:
+    """A parameter the control law should not need: a sign that physics is missing."""
+
+    kind: str  # "c_at_zero", "c_at_max", "psi0_at_bound", "psi0_jump"
+    rod: int  # 1-based
+    interval: int | None  # 1-based; None for a per-rod constant
+    value: float
+    law: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "rod": self.rod, "interval": self.interval,
+                "value": _f(self.value), "law": self.law}
+
+
+@dataclass(frozen=True)
+class HistoryEntry:
+    model: str
+    error: float
+    n_params: int
+
+
+@dataclass
+class ErrorHistory:
+    """Error against model as effects are added, for the app's plot."""
+
+    entries: list[HistoryEntry] = field(default_factory=list)
+
+    def add(self, model: Any, error: float | None = None, n_params: int | None = None) -> None:
+        """Append (model, error, n_params); ``model`` may be a FitResult or a Diagnosis."""
+        if error is None:
+            if hasattr(model, "ranking"):  # a Diagnosis
+                label, error, n_params = model.model_label, model.base_error, model.n_params
+            elif hasattr(model, "residual_rms_rel"):  # a FitResult
+                p = model.params
+                eff = ",".join(model.effects) or "none"
+                label = f"{p.get('control', 'free')} + {eff}"
+                error = float(model.K_mean) if np.isfinite(model.K_mean) else float(
+                    model.residual_rms_rel)
+                n_params = int(p.get("n_params", 2 * model.n_rods * model.n_intervals))
+            else:
+                raise TypeError("give a FitResult, a Diagnosis, or (model, error, n_params)")
+            model = label
+        self.entries.append(HistoryEntry(str(model), float(error), int(n_params or 0)))
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def to_json(self) -> list[dict[str, Any]]:
+        return [{"model": e.model, "error": _f(e.error), "n_params": e.n_params}
+                for e in self.entries]
+
+
+
+
+@dataclass
+class Diagnosis:
+    """The base model's failure and the candidate explanations ranked best first."""
+
+    ranking: list[EffectScore]
+    error_metric: str
+    law: str
+    control: dict[str, Any]  # the law chosen: label, law, size, n_params, reason
+    laws: list[LawScore]
+    effects: tuple[str, ...]  # already in the model
+    coefficients: dict[str, dict[str, float]]  # of the included effects
+    base_error: float  # held-out error of the model as it stands
+    base_error_deg: float
+    n_params: int
+    phase_bins: np.ndarray  # (B+1,) bin edges in phase
+    force_residual: np.ndarray  # (B, N) RMS force residual / RMS active force, by phase bin
+    angle_error: np.ndarray | None  # (B, N) RMS forward-simulation angle error (deg)
+    flags: list[ImplausibleFlag]
+    history: ErrorHistory
+    params: dict[str, Any]
+    calibration: dict[str, Any] = field(default_factory=dict)
+    problems: list[Problem] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    _trace: Trace | None = field(default=None, repr=False)
+    _options: dict[str, Any] = field(default_factory=dict, repr=False)
+    _pair_laws: dict[str, LawSpec] = field(default_factory=dict, repr=False)
+    _rerun: Callable[..., Diagnosis] | None = field(default=None, repr=False)  # diagnose itself
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    @property
+    def model_label(self) -> str:
+        return f"{self.control['label']} + {','.join(self.effects) or 'none'}"
+
+    @property
+    def best(self) -> EffectScore | None:
+        """The top-ranked effect if it is significant and no other effect explains as much."""
+        kinds = {s.effect: s.kind for s in self.ranking}
+        for s in self.ranking:
+            if s.kind == "effect":
+                rivals = [c for c in s.confounded_with if kinds.get(c) == "effect"]
+                return s if s.significant and not rivals else None
+        return None
+
+    def add(
+        self,
+        effect: str | Effect,
+        *,
+        progress: Callable[[float, str], None] | None = None,
+        cancel: threading.Event | None = None,
+    ) -> Diagnosis:
+        """Add an effect to the model, refit, re-rank the rest; the history grows by one.
+
+        The new model keeps the law the effect was scored with in this ranking.
+        ``progress`` and ``cancel`` are passed to :func:`diagnose`.
+        """
+        if self._trace is None or self._rerun is None:
+            raise ValueError("this diagnosis has no trace attached")
+        opts = dict(self._options)
+        opts["effects"] = tuple(self._options.get("effects", ())) + (effect,)
+        name = effect if isinstance(effect, str) else effect.name
+        spec = self._pair_laws.get(name)
+        if spec is not None:  # the law this effect was scored with
+            opts["control"], opts["law_size"], opts["law_offset"] = spec.law, spec.size, spec.offset
+        return self._rerun(self._trace, history=self.history, progress=progress, cancel=cancel, **opts)
+
+    def flags_by_kind(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for f in self.flags:
+            out[f.kind] = out.get(f.kind, 0) + 1
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        def arr(x):
+            return None if x is None else np.where(np.isfinite(x), x, None).tolist()
+
+        return {
+            "ok": self.ok,
+            "problems": [p.to_json() for p in self.problems],
+            "ranking": [s.to_json() for s in self.ranking],
+            "error_metric": self.error_metric,
+            "control": self.control,
+            "laws": [x.to_json() for x in self.laws],
+            "law": self.law,
+            "effects": list(self.effects),
+            "coefficients": self.coefficients,
+            "base_error": _f(self.base_error),
+            "base_error_deg": _f(self.base_error_deg),
+            "n_params": self.n_params,
+            "best": self.best.effect if self.best else None,
+            "phase_bins": self.phase_bins.tolist(),
+            "force_residual": arr(self.force_residual),
+            "angle_error_deg": arr(self.angle_error),
+            "implausible": [f.to_json() for f in self.flags],
+            "implausible_counts": self.flags_by_kind(),
+            "history": self.history.to_json(),
+            "params": self.params,
+            "timings_s": {k: float(v) for k, v in self.timings.items()},
+            "calibration": self.calibration,
+            "noise_rad": self.calibration.get("noise_rad"),
+        }
+
+    def calibration_text(self) -> str:
+        """One line: how the verdicts were reached."""
+        c = self.calibration
+        if not c.get("calibrated"):
+            return ("verdicts: UNCALIBRATED (screen only: ΔIC, every fold, gain floor; run without "
+                    "--fast for p-values)")
+        return (f"verdicts: calibrated, {c['n_null']} null beats per screened effect, "
+                f"{c['correction']}, alpha {c['alpha']:g}; noise σ̂ = {c['noise_deg']:.3g}°")
+
+    def summary(self) -> str:
+        """Plain-text table of the ranking, as the CLI prints it."""
+        lines = [f"control law: {self.control['label']} ({self.control['reason']})",
+                 f"model: {self.model_label}   held-out error {self.base_error:.4g} "
+                 f"({self.base_error_deg:.3g}°)",
+                 self.calibration_text(),
+                 f"{'candidate':26s} {'before':>8s} {'after':>8s} {'gain':>7s} {'ΔIC':>8s} "
+                 f"{'p':>8s}  sig  {'with law':16s} coefficients"]
+        for s in self.ranking:
+            co = ", ".join(f"{k}={v:.4g}±{s.uncertainty.get(k, np.nan):.2g}"
+                           for k, v in s.coefficients.items())
+            name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
+            sig = "yes" if s.significant else " no"
+            extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""
+            pv = "–" if s.p_value is None else f"{s.p_value:.2g}"
+            lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
+                         f"{s.delta_ic:8.1f} {pv:>8s}  {sig}  {s.law:16s} {co}{extra}")
+        if self.problems:
+            lines.append("problems:")
+            lines += [f"  - {p.kind}: {p.message}" for p in self.problems]
+        return "\n".join(lines)
+
+
+def _f(x: float | None) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if np.isfinite(x) else None
