@@ -88,8 +88,11 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
         for i in active:
             x = np.asarray(null_lam[i], dtype=float)
             n_ge = int(np.sum(~(x < lam_obs[i])))  # a failed replicate counts against
-            if (1 + n_ge) / (n_null + 1) >= alpha or len(x) >= n_null:
-                continue  # settled: cannot be significant any more, or all replicates drawn
+            # settled when all replicates are drawn, or when one null beat did as well and the
+            # empirical p, which more replicates can only raise, has reached alpha (with none
+            # at or above, the tail beyond the replicates decides at the end)
+            if len(x) >= n_null or (n_ge >= 1 and (1 + n_ge) / (n_null + 1) >= alpha):
+                continue
             still.append(i)
         active = still
     pvals: list[float | None] = []
