@@ -79,9 +79,9 @@ def test_calibration_removes_the_false_discovery_on_a_hand_quality_paper_null():
     The uncalibrated screen calls an effect significant here; the calibrated test must not.
     """
     tr = load_trace(SAMPLES / "hidden_8.csv")
-    fast = diagnose(tr, candidates=CHEAP, simulate_angles=False)
-    assert any(s.significant for s in fast.ranking if s.kind == "effect"), fast.summary()
     cal = diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=100)
+    # `screened` is the uncalibrated verdict (what --fast says) of the same run
+    assert any(s.screened for s in cal.ranking if s.kind == "effect"), cal.summary()
     assert cal.calibration["calibrated"]
     assert cal.calibration["incomplete"] == [], "settled by the null beats, not by the time budget"
     assert not any(s.significant for s in cal.ranking if s.kind == "effect"), cal.summary()
