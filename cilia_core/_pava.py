@@ -11,18 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # numba is a declared dependency, but the numerics never require it
-    from numba import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - exercised only where numba is absent
-    HAVE_NUMBA = False
-
-    def njit(*args, **kwargs):  # type: ignore[no-redef]
-        def wrap(f):
-            return f
-
-        return wrap if not args or not callable(args[0]) else args[0]
+from ._numba import HAVE_NUMBA, njit
 
 __all__ = ["HAVE_NUMBA", "pava_bounded", "warm_up"]
 
