@@ -31,7 +31,7 @@ from scipy import stats
 
 from .effects import Effect
 from .forward import simulate, simulate_periodic
-from .smoothing import smooth_periodic
+from .smoothing import SmoothBeat, smooth_periodic
 from .trajectory import (
     Fold,
     LawSpec,
@@ -57,13 +57,16 @@ class NoiseEstimate:
                 "per_rod_rad": self.per_rod.tolist(), "method": self.method}
 
 
-def estimate_noise(phase: np.ndarray, phi: np.ndarray, *, smoothing: float | None = None) -> NoiseEstimate:
+def estimate_noise(
+    phase: np.ndarray, phi: np.ndarray, *, smoothing: float | None = None,
+    smooth: SmoothBeat | None = None,
+) -> NoiseEstimate:
     """σ̂ from the periodic spline's residuals over its residual degrees of freedom.
 
     Where the spline cannot follow the beat (few frames, sharp switches) its bias counts
     as noise, so σ̂ errs high there; a larger σ̂ makes the test more cautious, never less.
     """
-    sb = smooth_periodic(phase, phi, lam=smoothing)
+    sb = smooth_periodic(phase, phi, lam=smoothing) if smooth is None else smooth
     n = float(np.asarray(phase).size)
     rss = sb.residual_rms**2 * n
     dof = np.clip(n - sb.edf, 1.0, None)
@@ -83,6 +86,7 @@ def null_motion(
     stiffness_max: float = np.inf,
     functional: Literal["weak", "strong"] = "weak",
     smoothing: float | None = None,
+    smooth: SmoothBeat | None = None,
 ) -> tuple[np.ndarray, float]:
     """The noise-free angles (frames, N) of the model without the tested effect, at ``phase``.
 
@@ -91,7 +95,7 @@ def null_motion(
     phases. Also returns the RMS distance (rad) of this motion from the data: the null is
     a beat like the measured one only when that is small.
     """
-    sb = smooth_periodic(phase, phi, lam=smoothing)
+    sb = smooth_periodic(phase, phi, lam=smoothing) if smooth is None else smooth
     fold = Fold(sb, phase, phi, damping)
     ctl = identify_control(fold, spec, effects=effects, theta=theta, stiffness_max=stiffness_max,
                            functional=functional)

@@ -13,6 +13,7 @@ from .calibrate import bootstrap_p_value, estimate_noise, holm_adjust, null_moti
 from .effects import Effect
 from .errors import CiliaSolverError
 from .scores import EffectScore, _f
+from .smoothing import smooth_periodic
 from .trajectory import LawSpec
 
 
@@ -33,7 +34,9 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     null beats are the effect's own law without it. A candidate stops drawing replicates
     once its raw p can no longer fall below alpha (the Holm-adjusted p is never smaller).
     """
-    noise = estimate_noise(phase, phi_frames, smoothing=smoothing)
+    # one spline of the whole recording serves the noise estimate and every null motion
+    whole = smooth_periodic(phase, phi_frames, lam=smoothing)
+    noise = estimate_noise(phase, phi_frames, smooth=whole)
     out: dict[str, Any] = {**noise.to_json(), "calibrated": True, "alpha": alpha, "n_null": n_null}
     screened = [i for i, sc in enumerate(ranking) if sc.kind == "effect" and sc.significant]
     ok = [k for k in range(len(law_specs)) if law_res[k][1] == 0] or list(range(len(law_specs)))
@@ -48,7 +51,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     out["null_law"], out["null_distance_rad"] = {}, {}
     for lab in sorted(set(gen_of.values())):
         try:
-            clean[lab], dist = null_motion(phase, phi_frames, spec_of[lab], damping=damping,
+            clean[lab], dist = null_motion(phase, phi_frames, spec_of[lab], damping=damping, smooth=whole,
                                            effects=included,
                                            theta=inc_theta if len(inc_theta) else None,
                                            smoothing=smoothing, **common)
