@@ -56,6 +56,7 @@ def run_ranking(
     history: ErrorHistory | None = None,
     add: Any = None,
     calibrate: bool = False,
+    detect: bool = False,
 ) -> Any:
     """Rank the effects for ``trace`` under ``settings`` (or add ``add`` to a diagnosis).
 
@@ -81,6 +82,7 @@ def run_ranking(
                 effects=settings.effects,
                 history=history,
                 calibrate=calibrate,
+                detect=calibrate and detect,
                 progress=progress,
                 cancel=cancel,
             )
@@ -89,6 +91,22 @@ def run_ranking(
     if cancel.is_set():
         raise RankingCancelled
     return result
+
+
+def what_it_could_show(diagnosis: Any) -> str:
+    """What the trace could and could not have shown: the detectability, in words."""
+    effects = [s for s in diagnosis.ranking if s.kind == "effect"]
+    words = [html.escape(s.detectability) for s in effects if s.detectability]
+    nothing = not any(s.significant for s in effects)
+    if words:
+        head = ("**Nothing is significant. What this trace could and could not have shown:**" if nothing
+                else "**What this trace can show:**")
+        return "\n".join([head, ""] + [f"- {w}" for w in words])
+    if nothing:
+        return ("**Nothing is significant.** That may mean the effects are absent, or that this trace "
+                "could not show them: tick *Calibrate* and *Detectability* and rank again to learn how "
+                "large each effect would have to be for this trace to show it.")
+    return ""
 
 
 class _Job:
@@ -141,6 +159,10 @@ class RankingPanel:
             "Calibrate", initial_value=False,
             hint="p-values from null beats simulated without each screened effect (minutes); "
                  "off: the screen alone decides, and the table says the verdicts are uncalibrated")
+        self.detect_box = gui.add_checkbox(
+            "Detectability", initial_value=False,
+            hint="with Calibrate: the size of each effect this trace would show with 80% power, by "
+                 "simulation (minutes more); says what a 'not significant' could and could not have seen")
         self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
         self.cancel_button = gui.add_button("Cancel ranking", icon=viser.Icon.X, color="red", visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
@@ -179,10 +201,10 @@ class RankingPanel:
             if self._history_key != base:  # a new trace or new settings start a new history
                 self._history, self._history_key = ErrorHistory(), base
             history = self._history
-        calibrate = bool(self.calibrate_box.value)
+        calibrate, detect = bool(self.calibrate_box.value), bool(self.detect_box.value)
         self._start(key, "ranking", lambda job: run_ranking(trace, params, progress=job.report,
                                                           cancel=job.cancel, history=history,
-                                                          calibrate=calibrate))
+                                                          calibrate=calibrate, detect=detect))
 
     def add(self, name: str) -> None:
         """Add an effect: the fit takes it too, and the rest is re-ranked."""
@@ -319,16 +341,20 @@ class RankingPanel:
             "",
             f"**Verdicts:** {html.escape(diagnosis.calibration_text().removeprefix('verdicts: '))}",
             "",
-            "| candidate | kind | law | before | after | gain | ΔIC | p (Holm) | significant | confounded with |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| candidate | kind | law | before | after | gain | ΔIC | p (Holm) | significant "
+            "| seen (80%) above | confounded with |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for score in diagnosis.ranking:
             pv = "–" if score.p_value is None else f"{score.p_value:.2g} ({score.p_adjusted:.2g})"
+            det = ", ".join(f"{k} {v:.3g}" for k, v in (score.detectable_above or {}).items()) or "–"
             rows.append(
                 f"| {score.effect} | {score.kind} | {score.law} | {score.error_before:.4g} | "
                 f"{score.error_after:.4g} | {score.gain:+.1%} | {score.delta_ic:+.1f} | {pv} | "
-                f"{'**yes**' if score.significant else 'no'} | {', '.join(score.confounded_with) or '–'} |"
+                f"{'**yes**' if score.significant else 'no'} | {det} | "
+                f"{', '.join(score.confounded_with) or '–'} |"
             )
+        rows += ["", what_it_could_show(diagnosis)]
         flags = diagnosis.flags_by_kind()
         if flags:
             rows += ["", "Implausible parameters: " + ", ".join(f"{k} × {v}" for k, v in flags.items())]

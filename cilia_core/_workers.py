@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .calibrate import score_replicate
+from .calibrate import alternative_scores, score_replicate
 from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .trajectory import Fold, fit_effect, heldout_residual
 
@@ -34,11 +34,15 @@ def _run_task(task: tuple) -> tuple:
         clean = nul["clean"][kw["law"]]
         phi = clean + nul["sigma"] * rng.standard_normal(clean.shape)
         try:
-            lam, gain = score_replicate(nul["phase"], phi, nul["beat"], nul["beats"], kw["spec"],
-                                        kw["effect"], **nul["options"])
+            rep = score_replicate(nul["phase"], phi, nul["beat"], nul["beats"], kw["spec"],
+                                  kw["effect"], **nul["options"])
+            lam, gain = rep.lam, rep.gain
         except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
             lam, gain = np.nan, np.nan
         return key, (lam, gain)
+    if kind == "alt":  # the model with the effect at θ: its noise-free misfit, or scored draws
+        return key, alternative_scores(_WORKER["alt"], kw["spec"], kw["effect"], kw["theta"],
+                                       seeds=kw.get("seeds", ()), misfit_only=kw.get("misfit", False))
     folds = _WORKER["folds"]
     if kind == "law":
         r, failed = heldout_residual(folds, kw.pop("spec"), **kw)

@@ -24,12 +24,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from scipy import stats
 
 from .effects import Effect
+from .errors import CiliaInputError, CiliaSolverError
 from .forward import simulate, simulate_periodic
 from .smoothing import SmoothBeat, smooth_periodic
 from .trajectory import (
@@ -41,6 +42,7 @@ from .trajectory import (
     heldout_residual,
     identify_control,
     make_folds,
+    split_folds,
 )
 
 
@@ -87,13 +89,15 @@ def null_motion(
     functional: Literal["weak", "strong"] = "weak",
     smoothing: float | None = None,
     smooth: SmoothBeat | None = None,
+    sigma: float = 0.0,
 ) -> tuple[np.ndarray, float]:
     """The noise-free angles (frames, N) of the model without the tested effect, at ``phase``.
 
     The control of ``spec`` (with ``effects`` at ``theta``) is identified on the whole
-    recording, run until two cycles differ by < 1e-5 rad, and sampled at the frames'
-    phases. Also returns the RMS distance (rad) of this motion from the data: the null is
-    a beat like the measured one only when that is small.
+    recording, run until two cycles differ by < 1e-5 rad (or, for a motion that drifts
+    by a constant step instead of settling, until that step is below 5% of the noise
+    ``sigma``), and sampled at the frames' phases. Also returns the RMS distance (rad) of
+    this motion from the data: the null is a beat like the measured one only when that is small.
     """
     sb = smooth_periodic(phase, phi, lam=smoothing) if smooth is None else smooth
     fold = Fold(sb, phase, phi, damping)
@@ -102,7 +106,8 @@ def null_motion(
     extras = bound_effects(fold, effects, theta)
     phi0, dphi0 = fold.state0(spec.shift)
     per, _ = simulate_periodic(ctl, damping=damping, phi0=phi0, dphi0=dphi0, extras=extras,
-                               method="BDF3", rtol=1e-6, atol=1e-8, tol=1e-5)
+                               method="BDF3", rtol=1e-6, atol=1e-8, tol=1e-5,
+                               accept_drift=0.05 * sigma)
     s = np.mod(np.asarray(phase) - spec.shift, 1.0)  # the law's own time
     uniq, inv = np.unique(s, return_inverse=True)
     aux0 = per.aux[0] if getattr(per, "aux", None) is not None and per.aux.size else None
@@ -117,6 +122,17 @@ def null_motion(
 def lr_statistic(rss_law: float, rss_effect: float, n: int) -> float:
     """Λ = n·log(RSS_law / RSS_law+effect): the Gaussian likelihood ratio, variance profiled."""
     return float(n * np.log(max(rss_law, 1e-300) / max(rss_effect, 1e-300)))
+
+
+@dataclass(frozen=True)
+class ReplicateScore:
+    """What the screen and the test read from one scored set of angles."""
+
+    lam: float  # Λ = n·log(RSS_law / RSS_law+effect)
+    gain: float  # 1 − RMS_law+effect / RMS_law
+    folds_improved: int  # held-out folds where the effect lowered the error
+    n_folds: int
+    n_obs: int  # held-out angles
 
 
 def score_replicate(
@@ -134,8 +150,8 @@ def score_replicate(
     functional: Literal["weak", "strong"] = "weak",
     smoothing: float | None = None,
     max_nfev: int = 12,
-) -> tuple[float, float]:
-    """Λ and the gain of ``effect`` over ``spec`` on one set of angles, scored as diagnose does."""
+) -> ReplicateScore:
+    """Λ, the gain and the folds improved by ``effect`` over ``spec``, scored as diagnose does."""
     folds, _ = make_folds(phase, phi, beat, beats, damping=damping, smoothing=smoothing)
     th = np.zeros(0) if inc_theta is None else np.asarray(inc_theta, dtype=float)
     common = dict(stiffness_max=stiffness_max, functional=functional)
@@ -147,7 +163,9 @@ def score_replicate(
                     max_nfev=max_nfev, **common)
     rss0, rss1 = float(np.sum(r0**2)), float(np.sum(ef.residual**2))
     gain = float(1.0 - np.sqrt(rss1 / rss0)) if rss0 > 0 else 0.0
-    return lr_statistic(rss0, rss1, r0.size), gain
+    own = np.array([float(np.sum(x**2)) for x in split_folds(folds, r0)])
+    improved = int(np.sum(ef.fold_rss < own * (1 - 1e-9)))
+    return ReplicateScore(lr_statistic(rss0, rss1, r0.size), gain, improved, len(folds), int(r0.size))
 
 
 def bootstrap_p_value(
@@ -194,3 +212,43 @@ def holm_adjust(p: Sequence[float | None]) -> list[float | None]:
         running = max(running, min(1.0, (m - k) * vals[i]))
         adj[i] = running
     return [None if v is None else float(a) for v, a in zip(p, adj, strict=True)]
+
+
+def alternative_scores(
+    alt: dict[str, Any], spec: LawSpec, effect: Effect, theta: np.ndarray, *,
+    seeds: Sequence[int] = (), misfit_only: bool = False,
+) -> float | list[ReplicateScore | None] | None:
+    """Scores of the fitted model *with* ``effect`` at ``theta``: the beat a trace would show.
+
+    The control is re-identified on the whole recording around the effect (so the beat
+    stays this trace's beat), run until periodic and sampled at the frames' phases. With
+    ``misfit_only`` the noise-free beat's held-out RSS under ``spec`` without the effect
+    is returned; otherwise each seed adds fresh noise of ``alt["sigma"]`` and is scored as
+    :func:`score_replicate` scores a trace (None for a replicate whose scoring failed).
+    None: the model with the effect could not be run.
+    """
+    opt = alt["options"]
+    inc, inc_th = tuple(opt["included"]), np.asarray(opt["inc_theta"], dtype=float)
+    common = dict(stiffness_max=opt["stiffness_max"], functional=opt["functional"])
+    try:
+        clean, _ = null_motion(alt["phase"], alt["phi"], spec, damping=opt["damping"],
+                               effects=(*inc, effect), theta=np.concatenate([inc_th, theta]),
+                               smoothing=opt["smoothing"], smooth=alt["whole"],
+                               sigma=alt["sigma"], **common)
+    except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError):
+        return None
+    if misfit_only:
+        folds, _ = make_folds(alt["phase"], clean, alt["beat"], alt["beats"],
+                              damping=opt["damping"], smoothing=opt["smoothing"])
+        r, failed = heldout_residual(folds, spec, effects=list(inc),
+                                     theta=inc_th if inc_th.size else None, **common)
+        return float(np.sum(r**2)) if not failed else None
+    out: list[ReplicateScore | None] = []
+    for sd in seeds:
+        phi = clean + alt["sigma"] * np.random.default_rng(sd).standard_normal(clean.shape)
+        try:
+            out.append(score_replicate(alt["phase"], phi, alt["beat"], alt["beats"], spec, effect,
+                                       **opt))
+        except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
+            out.append(None)
+    return out

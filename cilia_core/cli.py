@@ -132,6 +132,11 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--calibration-budget", type=_number, default=1800.0,
                    help="seconds the null replicates may take; an effect left incomplete is not judged "
                    "significant (default: %(default)g)")
+    d.add_argument("--detectability", action="store_true",
+                   help="also estimate, by simulation, the size of each effect this trace would find with "
+                   "80%% power: what a 'not significant' could and could not have seen (minutes more)")
+    d.add_argument("--detect-draws", type=int, default=8,
+                   help="noise draws per effect size simulated for the detectability (default: %(default)d)")
     d.add_argument("--jobs", type=int, default=None,
                    help="worker processes for the candidates (default: every core)")
     d.add_argument("--functional", choices=["weak", "strong"], default="weak",
@@ -258,6 +263,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
                       min_delta_ic=args.min_delta_ic, min_gain=args.min_gain, n_jobs=args.jobs,
                       functional=args.functional, calibrate=not args.fast, n_null=args.null_beats,
                       alpha=args.alpha, seed=args.seed, calibration_budget=args.calibration_budget,
+                      detect=args.detectability, detect_replicates=args.detect_draws,
                       progress=progress)
     finally:
         if bar is not None:

@@ -44,9 +44,12 @@ from typing import Any, Literal
 import numpy as np
 
 from ._workers import map_tasks
+from .calibrate import null_motion
 from .chain import resample_chain
+from .detect import DEFAULT_REPLICATES as DEFAULT_DETECT_REPLICATES
+from .detect import Detectability, detectability
 from .effects import EFFECTS, Effect, make_effect, make_effects
-from .errors import CiliaCancelled, CiliaInputError
+from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .failures import where_it_fails
 from .laws import LAWS
 from .null_test import calibrate_ranking
@@ -139,6 +142,8 @@ def diagnose(
     alpha: float = DEFAULT_ALPHA,
     seed: int = 0,
     calibration_budget: float = DEFAULT_CALIBRATION_BUDGET,
+    detect: bool = False,
+    detect_replicates: int = DEFAULT_DETECT_REPLICATES,
     progress: Callable[[float, str], None] | None = None,
     cancel: threading.Event | None = None,
 ) -> Diagnosis:
@@ -157,7 +162,9 @@ def diagnose(
     ``alpha``. Without it (the default here, ``--fast`` in the CLI) the screen alone
     decides, and the diagnosis says its verdicts are uncalibrated. An effect whose
     replicates do not all finish within ``calibration_budget`` seconds is not judged
-    significant, and says so.
+    significant, and says so. With ``detect`` (calibrated runs only; minutes more) every
+    candidate also gets the size this trace would find it at with 80% power
+    (:mod:`cilia_core.detect`), from ``detect_replicates`` noise draws per size simulated.
     """
     t_start = time.perf_counter()
     n_rods = trace.n_rods if n_rods is None else n_rods
@@ -179,6 +186,9 @@ def diagnose(
         raise CiliaInputError(f"calibration budget must be a number of seconds > 0, got {calibration_budget}")
     if calibrate and not (isinstance(n_null, int | np.integer) and 2 <= n_null <= 10_000):
         raise CiliaInputError(f"n_null (null replicates) must be an integer in 2…10000, got {n_null}")
+    if calibrate and detect and not (isinstance(detect_replicates, int | np.integer)
+                                     and 4 <= detect_replicates <= 1000):
+        raise CiliaInputError(f"detect_replicates must be an integer in 4…1000, got {detect_replicates}")
     effects_in = tuple(effects)
     included = make_effects(effects_in)
     names_in = {e.name for e in included}
@@ -190,7 +200,8 @@ def diagnose(
                    smoothing=smoothing, period=period, functional=functional,
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
                    n_jobs=n_jobs, max_nfev=max_nfev, calibrate=calibrate, n_null=n_null,
-                   alpha=alpha, seed=seed, calibration_budget=calibration_budget)
+                   alpha=alpha, seed=seed, calibration_budget=calibration_budget,
+                   detect=detect, detect_replicates=detect_replicates)
     jobs = os.cpu_count() or 1 if n_jobs is None else max(1, int(n_jobs))
     timings: dict[str, float] = {}
     say = progress or (lambda frac, text: None)
@@ -389,6 +400,25 @@ def diagnose(
             base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel))
         calib["seconds"] = time.perf_counter() - t0
         timings["calibration"] = calib["seconds"]
+        whole, clean_of, null_lam = calib.pop("_whole"), calib.pop("_clean"), calib.pop("_null_lam")
+        if detect:
+            t0 = time.perf_counter()
+            opts = dict(damping=damping, included=tuple(included), inc_theta=inc_theta,
+                        smoothing=smoothing, max_nfev=max_nfev, **common)
+            laws_of = {e.name: chosen[k][0] for k, e in enumerate(cand)}
+            floor = {e.name: float(np.sum(chosen[k][1].residual ** 2)) for k, e in enumerate(cand)}
+            det = _detectability(ranking, cand, laws_of, floor, folds[0], phase, phi_frames, bidx,
+                                 complete, whole, clean_of, opts, calib, n_obs=n_obs,
+                                 null_lam=null_lam, min_gain=min_gain,
+                                 min_delta_ic=min_delta_ic, alpha=float(alpha), rho=rho,
+                                 seed=int(seed), jobs=jobs, replicates=int(detect_replicates),
+                                 budget=max(0.0, float(calibration_budget) - calib["seconds"]),
+                                 say=say, cancel=cancel)
+            ranking = [replace(sc, detectable_above=det[sc.effect].detectable_above,
+                               detectability=det[sc.effect].sentence()) if sc.effect in det else sc
+                       for sc in ranking]
+            calib["detectability"] = {k: v.to_json() for k, v in det.items()}
+            timings["detectability"] = time.perf_counter() - t0
     # confounding: what explains the held-out motion about as well as a significant
     # candidate (another significant effect, or more control) is listed beside it
     fold_rss = {k.effect: None for k in ranking}
@@ -462,6 +492,34 @@ def diagnose(
     hist.add(diag)
     say(1.0, "done")
     return diag
+
+
+def _detectability(ranking, cand, laws, floor_rss, fold0, phase, phi, bidx, complete, whole, clean_of,
+                   opts, calib, **kw) -> dict[str, Detectability]:
+    """The detectability step, with each pair law's null motion (simulated here where the
+    calibration did not need it)."""
+    clean0: dict[str, np.ndarray | None] = {}
+    failed: dict[str, str] = {}
+    for sp in {sp.label: sp for sp in laws.values()}.values():
+        if clean_of.get(sp.label) is not None:
+            clean0[sp.label] = clean_of[sp.label]
+            continue
+        try:
+            clean0[sp.label], _ = null_motion(
+                phase, phi, sp, damping=opts["damping"], effects=opts["included"],
+                theta=opts["inc_theta"] if len(opts["inc_theta"]) else None, smooth=whole,
+                smoothing=opts["smoothing"], sigma=calib["noise_rad"],
+                stiffness_max=opts["stiffness_max"], functional=opts["functional"])
+        except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
+            clean0[sp.label], failed[sp.label] = None, f"the null model failed: {exc}"[:200]
+    alt = dict(phase=phase, phi=phi, beat=bidx, beats=complete, whole=whole, clean0=clean0,
+               sigma=calib["noise_rad"], options=opts)
+    out = detectability(ranking, cand, laws, fold0, alt, floor_rss=floor_rss, **kw)
+    for e in cand:
+        if e.name not in out:
+            out[e.name] = Detectability(e.name, "failed", None, {}, (), (), 0, 0, laws[e.name].label,
+                                        None, kw["alpha"], message=failed.get(laws[e.name].label, "not run"))
+    return out
 
 
 def write_json(diag: Diagnosis, path: str) -> None:

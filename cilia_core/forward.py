@@ -480,16 +480,21 @@ def simulate_periodic(
     method: Method = "Radau",
     rtol: float = 1e-7,
     atol: float = 1e-9,
+    accept_drift: float = 0.0,
 ) -> tuple[ForwardResult, int]:
     """Run whole cycles until two successive cycles differ by less than ``tol`` rad.
 
     Returns the last cycle (phases in [0, 1)) and the number of cycles run. The base
-    model's whole-chain swing is lightly damped, so this can take tens of cycles.
+    model's whole-chain swing is lightly damped, so this can take tens of cycles. Some
+    motions never settle but drift by a constant step per cycle (seen: 1.4e-4 rad with
+    quadratic damping); with ``accept_drift`` > 0 such a motion is accepted once the
+    difference has stopped shrinking (by less than 10% over 20 cycles) below that bound.
     """
     n = control.c.shape[1]
     dphi0 = np.zeros(n) if dphi0 is None else dphi0
     t_eval = np.arange(n_eval) / n_eval
     prev = None
+    diffs: list[float] = []
     phi, dphi = np.asarray(phi0, float), np.asarray(dphi0, float)
     aux = None
     for cycle in range(1, max_cycles + 1):
@@ -499,8 +504,13 @@ def simulate_periodic(
         )
         if not res.success:
             raise RuntimeError(f"forward simulation failed in cycle {cycle}: {res.message}")
-        if prev is not None and np.max(np.abs(res.phi - prev)) < tol:
-            return res, cycle
+        if prev is not None:
+            diffs.append(float(np.max(np.abs(res.phi - prev))))
+            if diffs[-1] < tol:
+                return res, cycle
+            if (accept_drift > 0 and len(diffs) > 20 and diffs[-1] < accept_drift
+                    and diffs[-1] > 0.9 * diffs[-21]):
+                return res, cycle
         prev = res.phi
         phi, dphi = res.final_state[:n], res.final_state[n : 2 * n]
         aux = res.final_state[2 * n :]

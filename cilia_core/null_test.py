@@ -52,7 +52,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     for lab in sorted(set(gen_of.values())):
         try:
             clean[lab], dist = null_motion(phase, phi_frames, spec_of[lab], damping=damping, smooth=whole,
-                                           effects=included,
+                                           effects=included, sigma=noise.noise_rad,
                                            theta=inc_theta if len(inc_theta) else None,
                                            smoothing=smoothing, **common)
             out["null_distance_rad"][lab] = dist
@@ -131,4 +131,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
         "null_mean": _f(np.mean(null_lam[i])) if null_lam[i] else None,
         "null_max": _f(np.max(null_lam[i])) if null_lam[i] else None} for i in screened}
     out["replicates_run"] = int(sum(len(v) for v in null_lam.values()))
+    # for the detectability (popped by diagnose): the spline, the null motions, the null Λ
+    out["_whole"], out["_clean"] = whole, clean
+    out["_null_lam"] = {ranking[i].effect: list(null_lam[i]) for i in screened}
     return out

@@ -39,6 +39,8 @@ class EffectScore:
     p_value: float | None = None  # bootstrap p (calibrated runs; None: not tested)
     p_adjusted: float | None = None  # Holm-adjusted over the effects tried
     p_method: str = ""
+    detectable_above: dict[str, float] | None = None  # 80%-power size (calibrated runs)
+    detectability: str = ""  # the same, in words
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -52,6 +54,7 @@ class EffectScore:
             "folds_improved": int(self.folds_improved), "n_folds": int(self.n_folds),
             "screened": bool(self.screened), "p_value": self.p_value, "p_adjusted": self.p_adjusted,
             "p_method": self.p_method,
+            "detectable_above": self.detectable_above, "detectability": self.detectability,
             "explanation": self.explanation,
         }
 
@@ -259,6 +262,14 @@ class Diagnosis:
             pv = "–" if s.p_value is None else f"{s.p_value:.2g}"
             lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
                          f"{s.delta_ic:8.1f} {pv:>8s}  {sig}  {s.law:16s} {co}{extra}")
+        words = [s.detectability for s in self.ranking if s.kind == "effect" and s.detectability]
+        sig = any(s.significant for s in self.ranking if s.kind == "effect")
+        if words:
+            lines.append("what this trace can show" + ("" if sig else " (nothing is significant)") + ":")
+            lines += [f"  - {w}" for w in words]
+        elif not sig and self.calibration.get("calibrated"):
+            lines.append("nothing is significant; run with --detectability to learn how large each effect "
+                         "would have to be for this trace to show it")
         if self.problems:
             lines.append("problems:")
             lines += [f"  - {p.kind}: {p.message}" for p in self.problems]

@@ -589,26 +589,36 @@ def test_ranking_can_be_cancelled(session, monkeypatch):
 
 
 def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypatch):
-    """The Effects tab's Calibrate box reaches diagnose(calibrate=True); off by default."""
+    """The Effects tab's Calibrate and Detectability boxes reach diagnose; off by default.
+
+    Issue 13: the ranking shows p-values and detectability, and says in words what this
+    trace could and could not have shown.
+    """
     import app.ranking as ranking
 
     seen = []
     real = ranking.diagnose
 
     def spy(*args, **kwargs):
-        seen.append(kwargs.get("calibrate"))
-        kwargs.update(candidates=("quadratic_damping",), control="smooth", law_size=2, n_null=4)
+        seen.append((kwargs.get("calibrate"), kwargs.get("detect")))
+        kwargs.update(candidates=("quadratic_damping",), control="smooth", law_size=2, n_null=4,
+                      detect_replicates=4)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(ranking, "diagnose", spy)
     panel = session.ranking
-    assert panel.calibrate_box.value is False
+    assert panel.calibrate_box.value is False and panel.detect_box.value is False
     panel.calibrate_box.value = True
+    panel.detect_box.value = True
     panel.rank()
     wait_ranking(session)
-    assert seen == [True]
+    assert seen == [(True, True)]
     text = panel.ranking_md.content
     assert "**Verdicts:** calibrated" in text and "UNCALIBRATED" not in text, text
+    assert "seen (80%) above" in text
+    words = panel.diagnosis.ranking[0].detectability
+    assert words.startswith("quadratic damping") and ("cannot be seen" in words or "seen even at" in words), words
+    assert words in text, "the detectability is said in words in the Effects tab"
 
 
 # ---------------------------------------------------------- teacher (issue 14)

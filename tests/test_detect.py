@@ -1,0 +1,94 @@
+"""Detectability (issue 13): the 80%-power size of each effect, by simulation.
+
+Truths: power curves written out by hand (for the crossing and the next sizes), the screen's
+own rule applied by hand (for ``is_found``), a misfit that grows exactly as s² (for the first
+guess), and a shipped beat whose hidden effect and noise are known (hidden_3: quadratic
+damping b2 = 250 at 0.15°, found by the diagnosis) for the whole computation.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cilia_core.calibrate import ReplicateScore
+from cilia_core.detect import first_guess, is_found, next_scales, power_crossing
+
+SAMPLES = Path(__file__).resolve().parent.parent / "sample_data"
+
+
+def test_power_crossing_interpolates_the_80_percent_point_in_log_size():
+    # 2/8 at s = 1, 8/8 at s = 4: 0.8 lies 0.55/0.75 of the way in log s
+    s80, status = power_crossing([1.0, 4.0], [2, 8], 8)
+    assert status == "estimated"
+    assert s80 == pytest.approx(np.exp(np.log(4.0) * (0.8 - 0.25) / (1.0 - 0.25)))
+    # a dip at a larger size is noise: power is made monotone (0.75, 0.625, 1 → 0.75, 0.75, 1)
+    # before the crossing is read, so it lies 0.2 of the way from 2 to 4
+    s_dip, status = power_crossing([1.0, 2.0, 4.0], [6, 5, 8], 8)
+    assert status == "estimated" and s_dip == pytest.approx(2.0 * 2.0**0.2)
+    assert power_crossing([1.0, 2.0], [8, 8], 8) == (1.0, "below_range")
+    assert power_crossing([1.0, 2.0], [0, 6], 8) == (2.0, "above_range")
+
+
+def test_next_sizes_extend_the_range_or_split_the_bracket():
+    assert next_scales([1.0, 2.0], [8, 8], 8) == [0.25, 0.5]
+    assert next_scales([1.0, 2.0], [0, 3], 8) == [4.0, 8.0]
+    assert next_scales([1.0, 4.0], [0, 8], 8) == [pytest.approx(2.0)]
+    assert next_scales([1.0, 1.2], [0, 8], 8) == [], "bracket within 1.35: resolved"
+
+
+def _rep(lam, gain=0.5, folds=3, n_obs=1000):
+    return ReplicateScore(lam=lam, gain=gain, folds_improved=folds, n_folds=3, n_obs=n_obs)
+
+
+def test_a_draw_is_found_only_when_the_screen_and_the_corrected_test_both_pass():
+    null = list(np.linspace(0.0, 40.0, 19))  # 19 null replicates, the largest Λ 40
+    kw = dict(n_coef=1, min_gain=0.25, min_delta_ic=10.0, alpha=0.01, n_tests=6, inflation=1.0)
+    assert is_found(_rep(500.0), null, **kw)
+    assert not is_found(_rep(500.0, gain=0.2), null, **kw), "below the gain floor"
+    assert not is_found(_rep(500.0, folds=2), null, **kw), "not in every fold"
+    # ΔIC = −Λ + log n: Λ = 15 gives ΔIC ≈ −8.1, above −10
+    assert not is_found(_rep(15.0), null, **kw)
+    # inside the null replicates the empirical p is ≥ 1/20, times 6 tests: never below 0.01
+    assert not is_found(_rep(39.0), null, **kw)
+    assert not is_found(None, null, **kw) and not is_found(_rep(np.nan), null, **kw)
+
+
+def test_first_guess_inverts_a_misfit_that_grows_as_s_squared():
+    r0, n, g = 2.0, 1000, 0.25
+    need = r0 * (1 / (1 - g) ** 2 - 1)
+    m0, c = 0.3, 0.05  # misfit(s) = m0 + c s²
+    misfits = {s: m0 + c * s**2 for s in (1.0, 8.0)}
+    s = first_guess(m0, misfits, base_rss=r0, n_obs=n, n_coef=1, min_gain=g, min_delta_ic=10.0)
+    assert s == pytest.approx(np.sqrt(need / c), rel=1e-9)
+    assert first_guess(None, misfits, base_rss=r0, n_obs=n, n_coef=1, min_gain=g, min_delta_ic=10) is None
+    assert first_guess(m0, {1.0: m0, 8.0: None}, base_rss=r0, n_obs=n, n_coef=1, min_gain=g,
+                       min_delta_ic=10.0) is None, "no misfit above the null's: no guess"
+
+
+@pytest.mark.slow
+def test_detectability_on_a_beat_of_known_noise_and_effect():
+    """hidden_3: quadratic damping b2 = 250 at 0.15° noise, which the diagnosis finds.
+
+    The 80%-power size must lie below the hidden 250 (the trace shows it) and be positive,
+    and the draws are simulated at the trace's noise estimate, which must match the known
+    0.15°.
+    """
+    from cilia_core.diagnose import diagnose
+    from cilia_core.formats import load_trace
+
+    tr = load_trace(SAMPLES / "hidden_3.csv")
+    d = diagnose(tr, control="smooth", law_size=2, candidates=("quadratic_damping",),
+                 simulate_angles=False, calibrate=True, n_null=19, detect=True)
+    top = d.ranking[0]
+    assert top.effect == "quadratic_damping" and top.significant, d.summary()
+    det = d.calibration["detectability"]["quadratic_damping"]
+    assert det["status"] == "estimated", det
+    b2 = top.detectable_above["b2"]
+    assert 0 < b2 < 250, det
+    assert "quadratic damping below b2" in top.detectability and "cannot be seen" in top.detectability
+    assert 0.85 * 0.15 <= np.rad2deg(d.calibration["noise_rad"]) <= 1.2 * 0.15
+    js = d.to_json()
+    assert js["ranking"][0]["detectable_above"] == pytest.approx({"b2": b2})
