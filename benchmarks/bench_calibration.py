@@ -11,8 +11,8 @@ discovery rate the calibration promises to hold at alpha), the true effect found
 and significant on effect beats, and the median seconds.
 
 Run: ``python benchmarks/bench_calibration.py [--rods 8] [--draws 2] [--null-beats 100]
-[--truths none,quadratic_damping]``; rows are appended to
-``benchmarks/out/calibration.csv`` as they are measured (``--table`` prints a CSV's table).
+[--truths none,quadratic_damping] [--first-draw 0] [--csv out/calibration.csv]``; rows are
+appended to ``benchmarks/out/calibration.csv`` (or ``--csv``) as they are measured (``--table`` prints a CSV's table).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
             target = truth if coefficients(family, truth) else None
             for fpb, noise in QUALITIES:
                 clean = beats[fpb]
-                for draw in range(args.draws):
+                for draw in range(args.first_draw, args.first_draw + args.draws):
                     rng = np.random.default_rng(5000 + draw)
                     phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
                     tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
@@ -108,6 +108,8 @@ def main() -> None:
     ap.add_argument("--null-beats", type=int, default=100)
     ap.add_argument("--families", default="paper,smooth")
     ap.add_argument("--truths", default="none,quadratic_damping")
+    ap.add_argument("--first-draw", type=int, default=0, help="noise draws start here (seed 5000 + draw)")
+    ap.add_argument("--csv", type=Path, default=OUT / "calibration.csv", help="rows are appended here")
     ap.add_argument("--table", type=Path, default=None)
     args = ap.parse_args()
     if args.table:
@@ -115,8 +117,7 @@ def main() -> None:
             print(table(list(csv.DictReader(fh))))
         return
     OUT.mkdir(exist_ok=True)
-    path = OUT / "calibration.csv"
-    rows = run(args, path)
+    rows = run(args, args.csv)
     print(table(rows))
 
 

@@ -62,6 +62,8 @@ def run(args: argparse.Namespace, path: Path) -> None:
             w.writeheader()
         for effect in args.effects.split(","):
             for fpb, noise in QUALITIES:
+                if args.fpb and fpb != args.fpb:
+                    continue
                 opts = dict(candidates=(effect,), control=args.control, simulate_angles=False,
                             calibrate=True, n_null=args.null_beats, n_jobs=args.jobs)
                 t0 = time.perf_counter()
@@ -69,13 +71,16 @@ def run(args: argparse.Namespace, path: Path) -> None:
                 d = diagnose(tr, detect=True, detect_replicates=args.detect_draws, **opts)
                 det = d.calibration["detectability"][effect]
                 above = det["detectable_above"]
+                if det["status"] == "above_range":  # not seen even at the largest size: check there
+                    above = {k: max(det["scales"]) * v for k, v in det["reference"].items()}
                 w.writerow(dict(effect=effect, family=args.family, fpb=fpb, noise_deg=noise,
                                 kind="estimate", multiple=1.0, coefficients=json.dumps(above),
                                 draw=-1, found=det["status"], p_adjusted="",
                                 seconds=f"{time.perf_counter() - t0:.1f}"))
                 fh.flush()
                 print(f"{effect} {fpb} fpb: estimate {above} ({det['status']}, "
-                      f"{time.perf_counter() - t0:.0f} s)", flush=True)
+                      f"{time.perf_counter() - t0:.0f} s; sizes {det['scales']} × {det['reference']}, "
+                      f"found {det['found']} of {det['replicates']})", flush=True)
                 if not above:
                     continue
                 for m in MULTIPLES:
@@ -109,7 +114,8 @@ def curves(path: Path) -> list[dict]:
         emp, status = (power_crossing(ms, [ki / ni * min(n) for ki, ni in zip(k, n, strict=True)],
                                       min(n)) if ms else (float("nan"), "none"))
         out.append(dict(effect=key[0], fpb=int(key[1]), noise_deg=float(key[2]),
-                        estimate=json.loads(est["coefficients"]), multiples=ms, found=k, n=n,
+                        estimate=json.loads(est["coefficients"]), estimate_status=est["found"],
+                        multiples=ms, found=k, n=n,
                         empirical_multiple=emp, empirical_status=status,
                         ratio=1.0 / emp if ms and status == "estimated" else float("nan")))
     return out
@@ -123,6 +129,8 @@ def table(cs: list[dict]) -> str:
         found = ", ".join(f"{k}/{n}" for k, n in zip(c["found"], c["n"], strict=True))
         emp = (f"×{c['empirical_multiple']:.2f}" if c["empirical_status"] == "estimated"
                else c["empirical_status"])
+        if c["estimate_status"] == "above_range":
+            est = f"not seen at {est} (the largest size simulated)"
         lines.append(f"| {c['effect']} | {c['fpb']}, {c['noise_deg']:g}° | {est} | {found} | {emp} | "
                      f"{c['ratio']:.2f} |")
     return "\n".join(lines)
@@ -163,6 +171,7 @@ def main() -> None:
     ap.add_argument("--detect-draws", type=int, default=8)
     ap.add_argument("--null-beats", type=int, default=30)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--fpb", type=int, default=0, help="only this quality (100 or 13 frames per beat)")
     ap.add_argument("--csv", type=Path, default=OUT / "power.csv")
     ap.add_argument("--plot", action="store_true", help="only draw the plot and print the table")
     args = ap.parse_args()

@@ -217,7 +217,7 @@ def holm_adjust(p: Sequence[float | None]) -> list[float | None]:
 def alternative_scores(
     alt: dict[str, Any], spec: LawSpec, effect: Effect, theta: np.ndarray, *,
     seeds: Sequence[int] = (), misfit_only: bool = False,
-) -> float | list[ReplicateScore | None] | None:
+) -> float | list[ReplicateScore | None] | str:
     """Scores of the fitted model *with* ``effect`` at ``theta``: the beat a trace would show.
 
     The control is re-identified on the whole recording around the effect (so the beat
@@ -225,7 +225,7 @@ def alternative_scores(
     ``misfit_only`` the noise-free beat's held-out RSS under ``spec`` without the effect
     is returned; otherwise each seed adds fresh noise of ``alt["sigma"]`` and is scored as
     :func:`score_replicate` scores a trace (None for a replicate whose scoring failed).
-    None: the model with the effect could not be run.
+    A string says why the model with the effect gave no beat to score.
     """
     opt = alt["options"]
     inc, inc_th = tuple(opt["included"]), np.asarray(opt["inc_theta"], dtype=float)
@@ -235,14 +235,14 @@ def alternative_scores(
                                effects=(*inc, effect), theta=np.concatenate([inc_th, theta]),
                                smoothing=opt["smoothing"], smooth=alt["whole"],
                                sigma=alt["sigma"], **common)
-    except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError):
-        return None
+    except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
+        return str(exc)[:200] or type(exc).__name__
     if misfit_only:
         folds, _ = make_folds(alt["phase"], clean, alt["beat"], alt["beats"],
                               damping=opt["damping"], smoothing=opt["smoothing"])
         r, failed = heldout_residual(folds, spec, effects=list(inc),
                                      theta=inc_th if inc_th.size else None, **common)
-        return float(np.sum(r**2)) if not failed else None
+        return float(np.sum(r**2)) if not failed else "a held-out forward run failed"
     out: list[ReplicateScore | None] = []
     for sd in seeds:
         phi = clean + alt["sigma"] * np.random.default_rng(sd).standard_normal(clean.shape)

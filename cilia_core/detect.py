@@ -214,10 +214,14 @@ def detectability(
                       for b in range(NULL_REPLICATES - len(nulls[nm]))]
     n_done = [0]
     total = [max(1, len(tasks))]
+    why: dict[str, str] = {}
 
     def done(key, res):
         n_done[0] += 1
         say(min(0.99, 0.9 + 0.09 * n_done[0] / total[0]), f"detectability: {key[1] or 'null model'}")
+        if isinstance(res, str):  # the model with the effect gave no beat: say why
+            why[key[1]] = res
+            res = None
         if key[0] == "m":
             misfit[key[1], key[2]] = res
         elif key[0] == "n":
@@ -268,7 +272,8 @@ def detectability(
         sc, k = counts.get(nm, ([], []))
         s80, status = result.get(nm, (float("nan"), "incomplete"))
         msg = {"incomplete": "the time budget ran out first",
-               "failed": "the model with this effect could not be run at any size tried"}.get(status, "")
+               "failed": "the fitted model with this effect gave no beat at any size tried"
+                         + (f" ({why[nm]})" if nm in why else "")}.get(status, "")
         above = ({c: float(s80 * v) for c, v in zip(e.coefficients, ref[nm], strict=True)}
                  if status in ("estimated", "below_range") else None)
         out[nm] = Detectability(

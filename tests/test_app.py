@@ -490,11 +490,20 @@ def wait_ranking(sess: Session) -> None:
     assert sess.ranking.worker.wait_idle(RANK_WAIT)
 
 
-def test_rank_add_and_follow_the_trace(session, tmp_path):
+def test_rank_add_and_follow_the_trace(session, tmp_path, monkeypatch):
     """hidden_3 (quadratic damping hidden): ranked first and significant; adding it keeps the
     chosen law and lowers the held-out error; the fit's law does not make the ranking stale,
-    b does; a new trace clears it. One test, so the suite runs two diagnoses, not four."""
+    b does; a new trace clears it. One test, so the suite runs two diagnoses, not four.
+
+    The panel's flow is what is tested here: the candidates are two (the hidden effect and
+    a rival), which keeps the diagnoses real and short; every effect on every shipped beat
+    is tests/test_diagnose.py's, and the browser test ranks all six."""
+    import app.ranking as ranking
     from app.teach import SAMPLE_DIR
+
+    real = ranking.diagnose
+    monkeypatch.setattr(ranking, "diagnose", lambda *a, **kw: real(
+        *a, **{**kw, "candidates": ("quadratic_damping", "cubic_stiffness")}))
 
     assert session.load_file(SAMPLE_DIR / "hidden_3.csv")
     settle(session)
@@ -606,6 +615,11 @@ def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypat
         return real(*args, **kwargs)
 
     monkeypatch.setattr(ranking, "diagnose", spy)
+    from app.teach import SAMPLE_DIR
+
+    # hidden_2: the smooth law and no effect, 0.15°; a model that reproduces its beat
+    assert session.load_file(SAMPLE_DIR / "hidden_2.csv")
+    settle(session)
     panel = session.ranking
     assert panel.calibrate_box.value is False and panel.detect_box.value is False
     panel.calibrate_box.value = True
@@ -619,6 +633,8 @@ def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypat
     words = panel.diagnosis.ranking[0].detectability
     assert words.startswith("quadratic damping") and ("cannot be seen" in words or "seen even at" in words), words
     assert words in text, "the detectability is said in words in the Effects tab"
+    if not panel.diagnosis.ranking[0].significant:
+        assert "Nothing is significant. What this trace could and could not have shown" in text
 
 
 # ---------------------------------------------------------- teacher (issue 14)

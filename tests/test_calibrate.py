@@ -92,16 +92,8 @@ def test_calibration_removes_the_false_discovery_on_a_hand_quality_paper_null():
     assert all("p_value" in r for r in js["ranking"])
 
 
-@pytest.mark.slow
-def test_calibrated_p_value_of_a_hidden_effect_is_below_alpha():
-    """hidden_3: the smooth law with quadratic damping (b2 250), 100 frames, 0.15°."""
-    tr = load_trace(SAMPLES / "hidden_3.csv")
-    cal = diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=30)
-    top = cal.ranking[0]
-    assert top.effect == "quadratic_damping" and top.significant, cal.summary()
-    assert top.p_value is not None and top.p_adjusted < 0.01
-    assert cal.calibration["tests"]["quadratic_damping"]["replicates"] == 30
-    assert "calibrated" in cal.calibration_text()
+# the p-value on an effect beat (hidden_3, p < alpha) is tested with its detectability in
+# tests/test_detect.py: one calibrated diagnosis serves both
 
 
 def test_fast_diagnosis_says_it_is_uncalibrated():

@@ -69,21 +69,24 @@ def test_first_guess_inverts_a_misfit_that_grows_as_s_squared():
 
 
 @pytest.mark.slow
-def test_detectability_on_a_beat_of_known_noise_and_effect():
-    """hidden_3: quadratic damping b2 = 250 at 0.15° noise, which the diagnosis finds.
+def test_p_value_and_detectability_on_a_beat_of_known_noise_and_effect():
+    """hidden_3: quadratic damping b2 = 250 at 0.15° noise (smooth law, 100 frames/beat).
 
-    The 80%-power size must lie below the hidden 250 (the trace shows it) and be positive,
-    and the draws are simulated at the trace's noise estimate, which must match the known
-    0.15°.
+    The calibrated p-value must be below alpha after all 30 null beats. The 80%-power size
+    must lie below the hidden 250 (the trace shows it) and be positive, and the draws are
+    simulated at the trace's noise estimate, which must match the known 0.15°.
     """
     from cilia_core.diagnose import diagnose
     from cilia_core.formats import load_trace
 
     tr = load_trace(SAMPLES / "hidden_3.csv")
     d = diagnose(tr, control="smooth", law_size=2, candidates=("quadratic_damping",),
-                 simulate_angles=False, calibrate=True, n_null=19, detect=True)
+                 simulate_angles=False, calibrate=True, n_null=30, detect=True, detect_replicates=4)
     top = d.ranking[0]
     assert top.effect == "quadratic_damping" and top.significant, d.summary()
+    assert top.p_value is not None and top.p_adjusted < 0.01
+    assert d.calibration["tests"]["quadratic_damping"]["replicates"] == 30
+    assert "calibrated" in d.calibration_text()
     det = d.calibration["detectability"]["quadratic_damping"]
     assert det["status"] == "estimated", det
     b2 = top.detectable_above["b2"]
@@ -92,3 +95,31 @@ def test_detectability_on_a_beat_of_known_noise_and_effect():
     assert 0.85 * 0.15 <= np.rad2deg(d.calibration["noise_rad"]) <= 1.2 * 0.15
     js = d.to_json()
     assert js["ranking"][0]["detectable_above"] == pytest.approx({"b2": b2})
+    assert top.detectability in d.summary(), "the CLI's table says it in words"
+
+
+def test_cli_asks_for_the_detectability_and_prints_it(monkeypatch, capsys):
+    """`cilia diagnose --detectability --detect-draws 6` reaches diagnose(detect=True, ...)."""
+    import importlib
+
+    import cilia_core.cli as cli
+
+    dg = importlib.import_module("cilia_core.diagnose")  # the module (the package exports the function)
+
+    seen = {}
+    real = dg.diagnose
+
+    def spy(trace, **kw):
+        seen.update(kw)
+        kw.update(candidates=("quadratic_damping",), control="smooth", law_size=2, calibrate=False)
+        return real(trace, **kw)
+
+    monkeypatch.setattr(dg, "diagnose", spy)
+    rc = cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--detectability", "--detect-draws", "6",
+                   "--no-progress"])
+    assert rc in (0, 1)
+    assert seen["detect"] is True and seen["detect_replicates"] == 6 and seen["calibrate"] is True
+    seen.clear()
+    cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", "--no-progress"])
+    assert seen["detect"] is False and seen["calibrate"] is False
+    capsys.readouterr()
