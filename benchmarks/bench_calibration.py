@@ -33,47 +33,48 @@ OUT = Path(__file__).resolve().parent / "out"
 
 def run(args: argparse.Namespace, path: Path) -> list[dict]:
     rows: list[dict] = []
-    for truth in args.truths.split(","):
-        for family in args.families.split(","):
-            beats = clean_beats(family, truth, args.rods)
+    made = {(t, f): clean_beats(f, t, args.rods) for t in args.truths.split(",")
+            for f in args.families.split(",")}
+    # the draw is the outer loop: a run stopped early has every cell about equally filled
+    for draw in range(args.first_draw, args.first_draw + args.draws):
+        for (truth, family), beats in made.items():
             target = truth if coefficients(family, truth) else None
             for fpb, noise in QUALITIES:
                 clean = beats[fpb]
-                for draw in range(args.first_draw, args.first_draw + args.draws):
-                    rng = np.random.default_rng(5000 + draw)
-                    phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
-                    tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
-                                    source=f"{family}-{truth}-{fpb}-{draw}")
-                    row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
-                               phase_offset=PHASE_OFFSET[family])
-                    t0 = time.perf_counter()
-                    d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False, calibrate=True,
-                                 n_null=args.null_beats, seed=draw)
-                    secs = time.perf_counter() - t0
-                    effs = [s for s in d.ranking if s.kind == "effect"]
-                    # the screen alone (what --fast decides) is each entry's `screened`
-                    # (fast mode ranks the screened effects first, by the error they leave)
-                    fast_top = min((s for s in effs if s.screened), key=lambda s: s.error_after,
-                                   default=None)
-                    for mode, flag in (("fast", "screened"), ("calibrated", "significant")):
-                        sig = [s.effect for s in effs if getattr(s, flag)]
-                        top = fast_top if mode == "fast" else (effs[0] if effs[0].significant else None)
-                        row[f"{mode}_significant"] = ";".join(sig)
-                        row[f"{mode}_false"] = bool([e for e in sig if e != target])
-                        row[f"{mode}_found"] = bool(target and top is not None and top.effect == target)
-                    row["fast_seconds"] = round(secs - d.calibration.get("seconds", 0.0), 1)
-                    row["calibrated_seconds"] = round(secs, 1)
-                    row["noise_deg_est"] = round(float(d.calibration["noise_deg"]), 4)
-                    row["p_values"] = ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
-                                              for s in effs if s.p_value is not None)
-                    row["law"] = d.control["label"]
-                    rows.append(row)
-                    with path.open("a", newline="") as fh:
-                        w = csv.DictWriter(fh, fieldnames=list(row))
-                        if fh.tell() == 0:
-                            w.writeheader()
-                        w.writerow(row)
-                    print(row, flush=True)
+                rng = np.random.default_rng(5000 + draw)
+                phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
+                tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
+                                source=f"{family}-{truth}-{fpb}-{draw}")
+                row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
+                           phase_offset=PHASE_OFFSET[family])
+                t0 = time.perf_counter()
+                d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False, calibrate=True,
+                             n_null=args.null_beats, seed=draw)
+                secs = time.perf_counter() - t0
+                effs = [s for s in d.ranking if s.kind == "effect"]
+                # the screen alone (what --fast decides) is each entry's `screened`
+                # (fast mode ranks the screened effects first, by the error they leave)
+                fast_top = min((s for s in effs if s.screened), key=lambda s: s.error_after,
+                               default=None)
+                for mode, flag in (("fast", "screened"), ("calibrated", "significant")):
+                    sig = [s.effect for s in effs if getattr(s, flag)]
+                    top = fast_top if mode == "fast" else (effs[0] if effs[0].significant else None)
+                    row[f"{mode}_significant"] = ";".join(sig)
+                    row[f"{mode}_false"] = bool([e for e in sig if e != target])
+                    row[f"{mode}_found"] = bool(target and top is not None and top.effect == target)
+                row["fast_seconds"] = round(secs - d.calibration.get("seconds", 0.0), 1)
+                row["calibrated_seconds"] = round(secs, 1)
+                row["noise_deg_est"] = round(float(d.calibration["noise_deg"]), 4)
+                row["p_values"] = ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
+                                          for s in effs if s.p_value is not None)
+                row["law"] = d.control["label"]
+                rows.append(row)
+                with path.open("a", newline="") as fh:
+                    w = csv.DictWriter(fh, fieldnames=list(row))
+                    if fh.tell() == 0:
+                        w.writeheader()
+                    w.writerow(row)
+                print(row, flush=True)
     return rows
 
 

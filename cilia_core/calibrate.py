@@ -90,14 +90,19 @@ def null_motion(
     smoothing: float | None = None,
     smooth: SmoothBeat | None = None,
     sigma: float = 0.0,
+    cycles: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """The noise-free angles (frames, N) of the model without the tested effect, at ``phase``.
 
     The control of ``spec`` (with ``effects`` at ``theta``) is identified on the whole
     recording, run until two cycles differ by < 1e-5 rad (or, for a motion that drifts
     by a constant step instead of settling, until that step is below 5% of the noise
-    ``sigma``), and sampled at the frames' phases. Also returns the RMS distance (rad) of
-    this motion from the data: the null is a beat like the measured one only when that is small.
+    ``sigma``), and sampled at the frames' phases. A model that never settles (a poor
+    model of a large effect's beat can do that) is, when the frames' times in cycles
+    ``cycles`` are given, run instead over the recording itself from the data's state at
+    the first frame and sampled at each frame's time. Also returns the RMS distance (rad)
+    of this motion from the data: the null is a beat like the measured one only when that
+    is small.
     """
     sb = smooth_periodic(phase, phi, lam=smoothing) if smooth is None else smooth
     fold = Fold(sb, phase, phi, damping)
@@ -105,14 +110,26 @@ def null_motion(
                            functional=functional)
     extras = bound_effects(fold, effects, theta)
     phi0, dphi0 = fold.state0(spec.shift)
-    per, _ = simulate_periodic(ctl, damping=damping, phi0=phi0, dphi0=dphi0, extras=extras,
-                               method="BDF3", rtol=1e-6, atol=1e-8, tol=1e-5,
-                               accept_drift=0.05 * sigma)
-    s = np.mod(np.asarray(phase) - spec.shift, 1.0)  # the law's own time
-    uniq, inv = np.unique(s, return_inverse=True)
-    aux0 = per.aux[0] if getattr(per, "aux", None) is not None and per.aux.size else None
-    fw = simulate(ctl, damping=damping, phi0=per.phi[0], dphi0=per.dphi[0], t_span=(0.0, 1.0),
-                  t_eval=uniq, extras=extras, method="BDF3", rtol=1e-7, atol=1e-9, aux0=aux0)
+    common = dict(damping=damping, extras=extras, method="BDF3")
+    try:
+        per, _ = simulate_periodic(ctl, phi0=phi0, dphi0=dphi0, rtol=1e-6, atol=1e-8, tol=1e-5,
+                                   accept_drift=0.05 * sigma,
+                                   max_cycles=400 if cycles is None else 200, **common)
+    except RuntimeError:
+        if cycles is None:
+            raise
+        c = np.asarray(cycles, dtype=float)
+        uniq, inv = np.unique(c - spec.shift, return_inverse=True)  # the law's own time
+        p0 = np.asarray(phase)[int(np.argmin(c))]
+        fw = simulate(ctl, phi0=sb(np.array([p0]), 0)[0], dphi0=sb(np.array([p0]), 1)[0],
+                      t_span=(float(uniq[0]), float(uniq[-1]) + 1e-9), t_eval=uniq, rtol=1e-7,
+                      atol=1e-9, **common)
+    else:
+        s = np.mod(np.asarray(phase) - spec.shift, 1.0)  # the law's own time
+        uniq, inv = np.unique(s, return_inverse=True)
+        aux0 = per.aux[0] if getattr(per, "aux", None) is not None and per.aux.size else None
+        fw = simulate(ctl, phi0=per.phi[0], dphi0=per.dphi[0], t_span=(0.0, 1.0), t_eval=uniq,
+                      rtol=1e-7, atol=1e-9, aux0=aux0, **common)
     if not fw.success:
         raise RuntimeError(f"the null model's forward run failed: {fw.message}")
     clean = fw.phi[inv]
@@ -234,7 +251,7 @@ def alternative_scores(
         clean, _ = null_motion(alt["phase"], alt["phi"], spec, damping=opt["damping"],
                                effects=(*inc, effect), theta=np.concatenate([inc_th, theta]),
                                smoothing=opt["smoothing"], smooth=alt["whole"],
-                               sigma=alt["sigma"], **common)
+                               sigma=alt["sigma"], cycles=alt.get("cycles"), **common)
     except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
         return str(exc)[:200] or type(exc).__name__
     if misfit_only:

@@ -393,11 +393,13 @@ def diagnose(
     calib: dict[str, Any] = {"calibrated": False, "alpha": float(alpha)}
     if calibrate:
         t0 = time.perf_counter()
+        cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
         calib.update(calibrate_ranking(
             ranking, cand, law_specs, law_res, phase, phi_frames, bidx, complete, included,
             inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
             jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev, common=common,
-            base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel))
+            base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel,
+            cycles=cycles))
         calib["seconds"] = time.perf_counter() - t0
         timings["calibration"] = calib["seconds"]
         whole, clean_of, null_lam = calib.pop("_whole"), calib.pop("_clean"), calib.pop("_null_lam")
@@ -408,7 +410,7 @@ def diagnose(
             laws_of = {e.name: chosen[k][0] for k, e in enumerate(cand)}
             floor = {e.name: float(np.sum(chosen[k][1].residual ** 2)) for k, e in enumerate(cand)}
             det = _detectability(ranking, cand, laws_of, floor, folds[0], phase, phi_frames, bidx,
-                                 complete, whole, clean_of, opts, calib, n_obs=n_obs,
+                                 complete, whole, clean_of, opts, calib, cycles, n_obs=n_obs,
                                  null_lam=null_lam, min_gain=min_gain,
                                  min_delta_ic=min_delta_ic, alpha=float(alpha), rho=rho,
                                  seed=int(seed), jobs=jobs, replicates=int(detect_replicates),
@@ -495,7 +497,7 @@ def diagnose(
 
 
 def _detectability(ranking, cand, laws, floor_rss, fold0, phase, phi, bidx, complete, whole, clean_of,
-                   opts, calib, **kw) -> dict[str, Detectability]:
+                   opts, calib, cycles, **kw) -> dict[str, Detectability]:
     """The detectability step, with each pair law's null motion (simulated here where the
     calibration did not need it)."""
     clean0: dict[str, np.ndarray | None] = {}
@@ -508,12 +510,12 @@ def _detectability(ranking, cand, laws, floor_rss, fold0, phase, phi, bidx, comp
             clean0[sp.label], _ = null_motion(
                 phase, phi, sp, damping=opts["damping"], effects=opts["included"],
                 theta=opts["inc_theta"] if len(opts["inc_theta"]) else None, smooth=whole,
-                smoothing=opts["smoothing"], sigma=calib["noise_rad"],
+                smoothing=opts["smoothing"], sigma=calib["noise_rad"], cycles=cycles,
                 stiffness_max=opts["stiffness_max"], functional=opts["functional"])
         except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
             clean0[sp.label], failed[sp.label] = None, f"the null model failed: {exc}"[:200]
     alt = dict(phase=phase, phi=phi, beat=bidx, beats=complete, whole=whole, clean0=clean0,
-               sigma=calib["noise_rad"], options=opts)
+               sigma=calib["noise_rad"], options=opts, cycles=cycles)
     out = detectability(ranking, cand, laws, fold0, alt, floor_rss=floor_rss, **kw)
     for e in cand:
         if e.name not in out:

@@ -21,7 +21,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
                phase, phi_frames, bidx, complete, included, inc_theta, *, n_obs: int, n_null: int,
                alpha: float, seed: int, jobs: int, damping: float, smoothing, max_nfev: int,
                common: dict, base_rss: float, rho: float, budget: float, say,
-               cancel) -> dict[str, Any]:
+               cancel, cycles: np.ndarray | None = None) -> dict[str, Any]:
     """p-values of the screened effects by a parametric bootstrap; updates ``ranking`` in place.
 
     The null beats of an effect come from the closest law (lowest held-out error) among
@@ -52,7 +52,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     for lab in sorted(set(gen_of.values())):
         try:
             clean[lab], dist = null_motion(phase, phi_frames, spec_of[lab], damping=damping, smooth=whole,
-                                           effects=included, sigma=noise.noise_rad,
+                                           effects=included, sigma=noise.noise_rad, cycles=cycles,
                                            theta=inc_theta if len(inc_theta) else None,
                                            smoothing=smoothing, **common)
             out["null_distance_rad"][lab] = dist
