@@ -83,17 +83,22 @@ def _ab(phi, m, adiag):
 def _rhs(y, m, adiag, c, psi0, damping, ex):
     """f(y) of the base model (allocating; the integrators' loops use ``_rhs_into``)."""
     n = c.size
-    out = np.empty(2 * n)
+    out = np.empty(y.size)
     _rhs_into(y, m, adiag, c, psi0, damping, ex, out, np.empty((n, n)), np.empty((n, n)),
               np.zeros((n, n)), np.empty(n), np.empty(n), np.empty(n))
     return out
 
 
 # Compiled extra effects: ex = [b2, k3, k_nb, xi_t, xi_n, xi_t_wall, xi_n_wall, radius,
-# h_min] (the effects of the same names in effects.py: quadratic damping, cubic stiffness,
-# neighbour coupling, fluid drag, wall drag with its radius and height clamp). Zeros leave
-# the base model. The tests check each against the Python effect.
-N_EXTRA = 9
+# h_min, k_m, tau] (the effects of the same names in effects.py: quadratic damping, cubic
+# stiffness, neighbour coupling, fluid drag, wall drag with its radius and height clamp,
+# viscoelastic memory). Zeros leave the base model. The tests check each against the
+# Python effect. Memory is the one effect with a state: its Maxwell variables z (one per
+# hinge, Q^rel −= k_m z, ż = ψ̇ − z/τ) ride at y[2N:3N], and a state of 3N values (τ > 0)
+# switches it on; with a 2N state ex[9:] is ignored.
+N_EXTRA = 11
+N_INSTANT = 9  # the slots of the effects without a state (what _extra_qrel_add reads)
+MEM_KM, MEM_TAU = 9, 10
 _G2_S = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
 _G2_W = np.array([0.5, 0.5])
 _G4_X, _G4_W = np.polynomial.legendre.leggauss(4)
@@ -165,7 +170,8 @@ def _extra_qrel_add(y, ex, qrel):
 
 @njit(cache=True)
 def _has_extra(ex):
-    for k in range(ex.size):
+    """Whether an instantaneous extra effect is on (memory is handled apart)."""
+    for k in range(N_INSTANT):
         if ex[k] != 0.0:
             return True
     return False
@@ -190,8 +196,9 @@ def _set_psi0(harm, t, p0):
 @njit(cache=True)
 def _rhs_into(y, m, adiag, c, psi0, damping, ex, out, a, b, lo, v1, v2, v3):
     """``_rhs`` without allocations (same arithmetic): out = f(y); a, b, lo (N×N) and
-    v1, v2, v3 (N) are work arrays."""
+    v1, v2, v3 (N) are work arrays. A state of 3N values carries the memory variables z."""
     n = c.size
+    mem = y.size > 2 * n
     for i in range(n):
         v1[i] = np.cos(y[i])
         v2[i] = np.sin(y[i])
@@ -206,6 +213,10 @@ def _rhs_into(y, m, adiag, c, psi0, damping, ex, out, a, b, lo, v1, v2, v3):
         v1[i] = -c[i] * (psi - psi0[i]) - damping * dpsi
     if _has_extra(ex):
         _extra_qrel_add(y, ex, v1)
+    if mem:
+        km = ex[MEM_KM]
+        for i in range(n):
+            v1[i] -= km * y[2 * n + i]
     for i in range(n):
         v2[i] = v1[i] - (v1[i + 1] if i < n - 1 else 0.0)
     for i in range(n):
@@ -218,14 +229,23 @@ def _rhs_into(y, m, adiag, c, psi0, damping, ex, out, a, b, lo, v1, v2, v3):
     for i in range(n):
         out[i] = y[n + i]
         out[n + i] = v3[i]
+    if mem:
+        inv_tau = 1.0 / ex[MEM_TAU]
+        for i in range(n):
+            dpsi = y[n + i] - (y[n + i - 1] if i > 0 else 0.0)
+            out[2 * n + i] = dpsi - inv_tau * y[2 * n + i]
 
 
 @njit(cache=True)
 def _force_jac(y, acc, m, adiag, c, psi0, damping, ex):
-    """A(φ) and D = [∂/∂φ, ∂/∂φ̇] of (Q − Bφ̇² − Aα) at fixed α = ``acc``: J = A⁻¹D."""
+    """A(φ) and D = [∂/∂φ, ∂/∂φ̇] of (Q − Bφ̇² − Aα) at fixed α = ``acc``: J = A⁻¹D.
+
+    The memory force −k_m z does not depend on (φ, φ̇): its blocks are constant and enter
+    the iteration matrix in ``_stage_matrix_into`` / ``_stage_solve_into``.
+    """
     n = c.size
     phi = y[:n]
-    w = y[n:]
+    w = y[n : 2 * n]
     a, b = _ab(phi, m, adiag)
     v = w * w
     c0 = a.copy()
@@ -275,13 +295,27 @@ def _force_jac(y, acc, m, adiag, c, psi0, damping, ex):
 
 @njit(cache=True)
 def _jac(y, m, adiag, c, psi0, damping, ex):
+    """The whole Jacobian ∂f/∂y (allocating; for the tests: the integrator uses its blocks)."""
     n = c.size
-    acc = _rhs(y, m, adiag, c, psi0, damping, ex)[n:]
+    size = y.size
+    acc = _rhs(y, m, adiag, c, psi0, damping, ex)[n : 2 * n]
     a, d = _force_jac(y, acc, m, adiag, c, psi0, damping, ex)
-    jac = np.zeros((2 * n, 2 * n))
+    jac = np.zeros((size, size))
     for i in range(n):
         jac[i, n + i] = 1.0
-    jac[n:, :] = _chol_solve(a, d)
+    jac[n : 2 * n, : 2 * n] = _chol_solve(a, d)
+    if size > 2 * n:  # memory: ∂α/∂z = A⁻¹Pᵀ(−k_m), ∂ż/∂φ̇ = P, ∂ż/∂z = −I/τ
+        dz = np.zeros((n, n))
+        for i in range(n):
+            dz[i, i] = -ex[MEM_KM]
+            if i < n - 1:
+                dz[i, i + 1] = ex[MEM_KM]
+        jac[n : 2 * n, 2 * n :] = _chol_solve(a, dz)
+        for i in range(n):
+            jac[2 * n + i, n + i] = 1.0
+            if i > 0:
+                jac[2 * n + i, n + i - 1] = -1.0
+            jac[2 * n + i, 2 * n + i] = -1.0 / ex[MEM_TAU]
     return jac
 
 
@@ -290,6 +324,8 @@ def _jac(y, m, adiag, c, psi0, damping, ex):
 # with the difference array D) capped at order 3, the paper's method. Every array a step
 # touches is preallocated; the Jacobian is the force derivatives (A, D) of _force_jac and
 # the iteration matrix (I − cJ) is factored as the N×N s²A − sD_φ̇ − D_φ with s = 1/c.
+# Memory's z eliminates the same way: its rows give ζ = μ(r_z + Pv), μ = 1/(s + 1/τ), so
+# at a given s it acts as an extra damping g·PᵀP, g = k_m μ (docs/model.md §1).
 BDF_MAX_ORDER = 3
 BDF_NEWTON_MAXITER = 4
 BDF_MIN_FACTOR = 0.2
@@ -343,22 +379,41 @@ def _lu_inplace(lu, piv):
 
 
 @njit(cache=True)
-def _stage_matrix_into(a, d, s, out):
+def _stage_matrix_into(a, d, s, out, g=0.0):
+    """s²A − sD_φ̇ − D_φ, plus s·g·PᵀP for memory at g = k_m/(s + 1/τ) (0 without)."""
     n = a.shape[0]
     for i in range(n):
         for j in range(n):
             out[i, j] = s * s * a[i, j] - s * d[i, n + j] - d[i, j]
+    if g != 0.0:
+        sg = s * g
+        for i in range(n):
+            out[i, i] += 2.0 * sg if i < n - 1 else sg
+            if i < n - 1:
+                out[i, i + 1] -= sg
+                out[i + 1, i] -= sg
 
 
 @njit(cache=True)
-def _stage_solve_into(lu, piv, a, d, s, r, out, work):
-    """out = K with (sI − J)K = r, without allocations (the velocity half eliminated)."""
+def _stage_solve_into(lu, piv, a, d, s, r, out, work, g=0.0, mu=0.0):
+    """out = K with (sI − J)K = r, without allocations (the velocity half eliminated).
+
+    With memory (r and out of 3N values) the z block is eliminated too: g = k_m μ and
+    μ = 1/(s + 1/τ), as ``_stage_matrix_into`` was given.
+    """
     n = a.shape[0]
+    mem = r.size > 2 * n
     for i in range(n):
         acc = 0.0
         for j in range(n):
             acc += a[i, j] * (r[n + j] + s * r[j]) - d[i, n + j] * r[j]
         work[i] = acc
+    if mem and g != 0.0:  # + g Pᵀ(P r_φ − r_z)
+        for i in range(n):
+            ui = r[i] - (r[i - 1] if i > 0 else 0.0) - r[2 * n + i]
+            work[i] += g * ui
+            if i > 0:
+                work[i - 1] -= g * ui
     for i in range(n):
         out[i] = work[piv[i]]
     for i in range(n):
@@ -373,6 +428,9 @@ def _stage_solve_into(lu, piv, a, d, s, r, out, work):
         out[i] = v / lu[i, i]
     for i in range(n):
         out[n + i] = s * out[i] - r[i]
+    if mem:  # ζ = μ (r_z + P v)
+        for i in range(n):
+            out[2 * n + i] = mu * (r[2 * n + i] + out[n + i] - (out[n + i - 1] if i > 0 else 0.0))
 
 
 @njit(cache=True)
@@ -419,10 +477,15 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     that right-hand side is counted in njev, as scipy counts an analytic Jacobian that
     evaluates it internally. ``ex`` holds the compiled extra effects (``N_EXTRA``
     values, zeros for none); ``harm`` (K, N), if it has rows, makes ψ⁰ the smooth law's
-    ψ⁰(t) (harmonics as in ``_set_psi0``), set at the time of every evaluation.
+    ψ⁰(t) (harmonics as in ``_set_psi0``), set at the time of every evaluation. A state
+    ``y0`` of 3N values carries viscoelastic memory's z (``ex[MEM_KM]``, ``ex[MEM_TAU]``),
+    integrated and error-controlled with (φ, φ̇) as scipy's BDF does the whole state.
     """
     n = c.size
     size = y0.size
+    mem = size > 2 * n
+    inv_tau = 1.0 / ex[MEM_TAU] if mem else 0.0
+    g_lu, mu_lu = 0.0, 0.0  # memory's terms at the s the LU was made with
     span = t1 - t0
     max_order = BDF_MAX_ORDER
     newton_maxiter = BDF_NEWTON_MAXITER
@@ -493,7 +556,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
         h1 = (0.01 / max(d1, d2)) ** 0.5
     h_abs = min(100.0 * h0, h1, span)
 
-    am, dm = _force_jac(y, f[n:], m, adiag, c, psi0, damping, ex)
+    am, dm = _force_jac(y, f[n : 2 * n], m, adiag, c, psi0, damping, ex)
     njev += 1
     for i in range(size):
         dd[0, i] = y[i]
@@ -540,7 +603,10 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
             s = 1.0 / cc
             while not converged:
                 if not lu_valid:
-                    _stage_matrix_into(am, dm, s, lu)
+                    if mem:
+                        mu_lu = 1.0 / (s + inv_tau)
+                        g_lu = ex[MEM_KM] * mu_lu
+                    _stage_matrix_into(am, dm, s, lu, g_lu)
                     _lu_inplace(lu, piv)
                     nlu += 1
                     lu_valid = True
@@ -566,7 +632,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                     # error-test rejection, so c' ≠ c there)
                     for i in range(size):
                         r[i] = lu_s * (cc * fk[i] - psi[i] - dsum[i])
-                    _stage_solve_into(lu, piv, am, dm, lu_s, r, dy, work)
+                    _stage_solve_into(lu, piv, am, dm, lu_s, r, dy, work, g_lu, mu_lu)
                     dy_norm = _rms_scaled(dy, scale, 1.0)
                     if dy_norm_old >= 0.0:
                         rate = dy_norm / dy_norm_old
@@ -587,7 +653,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                     if current_jac:
                         break
                     _rhs_into(y_predict, m, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3)
-                    am, dm = _force_jac(y_predict, fk[n:], m, adiag, c, psi0, damping, ex)
+                    am, dm = _force_jac(y_predict, fk[n : 2 * n], m, adiag, c, psi0, damping, ex)
                     njev += 1
                     lu_valid = False
                     current_jac = True
@@ -675,4 +741,6 @@ def warm_up() -> None:
               BDF_KAPPA, ex, np.zeros((0, n)))
     bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
               BDF_KAPPA, np.ones(N_EXTRA), np.zeros((3, n)))
+    bdf3_base(np.zeros(3 * n), 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n),
+              1.0, BDF_KAPPA, np.ones(N_EXTRA), np.zeros((0, n)))  # with memory's state
     _pava.warm_up()  # the identification's kernel, kept in its own module

@@ -3,7 +3,8 @@
 The right-hand side jumps at interval boundaries, so the integration restarts at each
 one. The system is stiff (b = 5000 against inertia of order N), so it uses an implicit
 method with the analytic Jacobian below: by default "BDF3", the paper's variable-order
-BDF of order ≤ 3 (a compiled port of scipy's BDF, ``_kernels.bdf3_base``); scipy's Radau
+BDF of order ≤ 3 (a compiled port of scipy's BDF, ``_kernels.bdf3_base``, which also
+carries viscoelastic memory's state); scipy's Radau
 (the fallback where the kernel cannot run, and the tests' reference), BDF and LSODA, each
 with that Jacobian, are the others.
 """
@@ -18,7 +19,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.linalg.lapack import dposv
 
-from ._kernels import BDF_KAPPA, HAVE_NUMBA, N_EXTRA, bdf3_base
+from ._kernels import BDF_KAPPA, HAVE_NUMBA, MEM_KM, MEM_TAU, N_EXTRA, bdf3_base
 from .chain import forces_from_relative, inertia_matrices, lever, relative_matrix, to_relative
 from .errors import CiliaInputError
 
@@ -236,22 +237,36 @@ class _FrozenAux:
 # effects the compiled kernels carry: name -> the ``_kernels`` ex slots of its coefficients
 COMPILED_EFFECTS: dict[str, tuple[int, ...]] = {
     "quadratic_damping": (0,), "cubic_stiffness": (1,), "neighbour_coupling": (2,),
-    "fluid_drag": (3, 4), "wall_drag": (5, 6),
+    "fluid_drag": (3, 4), "wall_drag": (5, 6), "viscoelastic_memory": (MEM_KM,),
 }
+COMPILED_MEMORY = "viscoelastic_memory"  # the one effect with a state the kernel carries
 
 
-def compiled_extras(extras: Sequence[ExtraForce]) -> np.ndarray | None:
-    """The kernels' ex vector for these extras, or None if one of them is not compiled."""
+def compiled_extras(extras: Sequence[ExtraForce], *, n_rods: int | None = None) -> np.ndarray | None:
+    """The kernels' ex vector for these extras, or None if one of them is not compiled.
+
+    Memory is compiled when it is the library's ``viscoelastic_memory``, alone among the
+    extras with a state and sized to the chain (``n_rods`` states; n_rods None: refused).
+    """
     from .effects import EFFECTS
 
     ex = np.zeros(N_EXTRA)
+    n_mem = 0
     for e in extras:
         eff = getattr(e, "effect", None)
         name = getattr(eff, "name", "")
         slots = COMPILED_EFFECTS.get(name)
         # only the library's own classes: a subclass may change the force
-        if slots is None or getattr(e, "n_aux", 0) or type(eff) is not EFFECTS.get(name):
+        if slots is None or type(eff) is not EFFECTS.get(name):
             return None
+        n_aux = getattr(e, "n_aux", 0)
+        if (name == COMPILED_MEMORY) != bool(n_aux):
+            return None
+        if n_aux:
+            n_mem += 1
+            if n_mem > 1 or n_rods is None or n_aux != n_rods or not eff.tau > 0:
+                return None
+            ex[MEM_TAU] = eff.tau
         for k, v in zip(slots, np.asarray(e.coef, dtype=float), strict=True):
             ex[k] += v
         if name == "wall_drag":
@@ -268,8 +283,9 @@ FALLBACK_METHOD = "Radau"
 
 def _kernel_gap(dyn: ChainDynamics, ex: np.ndarray | None, harm: np.ndarray, use_kernel: bool) -> str:
     """Why the BDF3 kernel cannot run this model ("" when it can)."""
-    if dyn.n_aux:
-        return "an effect with auxiliary states (memory) is not compiled"
+    if ex is None and dyn.n_aux:
+        return (f"an effect with auxiliary states (memory) other than one {COMPILED_MEMORY} sized to "
+                "the chain is not compiled")
     if ex is None:
         return "an effect outside forward.COMPILED_EFFECTS is not compiled"
     if dyn.control_fn is not None and harm.shape[0] == 0:
@@ -304,12 +320,14 @@ def simulate(
 
     "BDF3" (the default) is the compiled kernel ``_kernels.bdf3_base`` (the paper's BDF of
     order ≤ 3) for the base model, the smooth law's ψ⁰(t) and the extras of
-    ``COMPILED_EFFECTS``; ``use_kernel=False`` runs the same driver as plain Python
+    ``COMPILED_EFFECTS`` (viscoelastic memory with its state z: the kernel integrates
+    (φ, φ̇, z) together); ``use_kernel=False`` runs the same driver as plain Python
     (numba's ``py_func``). "Radau", "BDF" and "LSODA" are scipy's ``solve_ivp`` with the
     analytic Jacobian ``ChainDynamics.jac``. The method that ran is the one asked for,
     except for one documented fallback, which ``fallback="none"`` refuses:
 
-    * "BDF3" on a model the kernel does not carry (other or memory effects, a control
+    * "BDF3" on a model the kernel does not carry (other effects, a memory effect other
+      than the library's viscoelastic_memory, a control
       without ψ⁰ harmonics, or no numba) runs scipy's Radau: ``method`` is then "Radau"
       and ``fallback`` and ``message`` say why (with "none": CiliaInputError);
     * an interval where BDF3 would need more than ``_kernels.BDF_BUDGET_STEPS`` steps (a
@@ -341,7 +359,7 @@ def simulate(
     if max_rhs is not None:
         dyn.rhs = _budgeted(dyn.rhs, int(max_rhs))
     dyn.control_fn = getattr(control, "at", None)
-    ex = compiled_extras(dyn.extras) if not dyn.n_aux else None
+    ex = compiled_extras(tuple(dyn.extras) + tuple(dyn.aux_extras), n_rods=n)
     harm = np.zeros((0, n))
     if dyn.control_fn is not None and hasattr(control, "d_coef"):
         c_eff = control._c_eff()
