@@ -37,20 +37,25 @@ def test_scipy_paths_with_the_analytic_jacobian_match_a_tight_reference(method):
 
 
 def test_bdf3_on_a_model_the_kernel_lacks_runs_radau_and_says_so():
-    """No silent substitution: a memory effect is not compiled, so BDF3 falls back to Radau,
-    recorded in method, requested, fallback and message; fallback="none" refuses instead."""
-    from cilia_core.effects import make_effect
+    """No silent substitution: an effect the kernel does not carry (a subclass of a compiled
+    one may change the force) makes BDF3 fall back to Radau, recorded in method, requested,
+    fallback and message; fallback="none" refuses instead. (Memory's own case:
+    tests/test_memory_kernel.py.)"""
+    from cilia_core.effects import QuadraticDamping
     from cilia_core.errors import CiliaInputError
+
+    class OwnDamping(QuadraticDamping):
+        pass
 
     n = 4
     ctl = travelling_bend_control(n, 4, c_min=2e4)
-    extras = [make_effect("viscoelastic_memory").bind({"k_m": 1e4}, n_rods=n)]
+    extras = [OwnDamping().bind({"b2": 100.0})]
     kw = dict(damping=5000.0, phi0=np.cumsum(ctl.psi0[0]), dphi0=np.zeros(n), t_eval=np.linspace(0, 1, 21),
               extras=extras)
     res = simulate(ctl, **kw)
     ref = simulate(ctl, method="Radau", **kw)
     assert res.success and (res.method, res.requested) == ("Radau", "BDF3")
-    assert "memory" in res.fallback and res.message == res.fallback
+    assert "not compiled" in res.fallback and res.message == res.fallback
     assert np.array_equal(res.phi, ref.phi)  # exactly the Radau run, nothing else
     with pytest.raises(CiliaInputError, match="BDF3 cannot run"):
         simulate(ctl, fallback="none", **kw)

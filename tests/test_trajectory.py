@@ -29,7 +29,8 @@ from cilia_core.trajectory import (
 
 COEFS = {"fluid_drag": {"xi_t": 10.0, "xi_n": 20.0}, "wall_drag": {"xi_t": 5.0, "xi_n": 10.0},
          "quadratic_damping": {"b2": 2000.0},
-         "cubic_stiffness": {"k3": 1.5e4}, "neighbour_coupling": {"k_nb": 3000.0}}
+         "cubic_stiffness": {"k3": 1.5e4}, "neighbour_coupling": {"k_nb": 3000.0},
+         "viscoelastic_memory": {"k_m": 1e4}}
 
 
 def _folds(beat):
@@ -45,7 +46,7 @@ def test_compiled_effects_match_a_tight_python_reference(law, name):
     n = 6
     ctl = travelling_bend_control(n, 10) if law == "paper" else travelling_wave_control(n)
     phi0 = np.cumsum(ctl.psi0[0])
-    extras = [make_effect(name).bind(COEFS[name])]
+    extras = [make_effect(name).bind(COEFS[name], n_rods=n)]
     fast = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), extras=extras,
                     method="BDF3", rtol=1e-7, atol=1e-9)
     ref = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=np.zeros(n), extras=extras,
