@@ -10,7 +10,8 @@ Every forward run's ``method`` is counted, so the output says what really ran.
 The beat is the paper-law null of ``bench_diagnose.py`` (3 beats × 100 frames, 0.1° noise,
 draw 0), cached in ``benchmarks/out``.
 
-Run: ``python benchmarks/bench_memory_search.py [--rods 20] [--forward both] [--effect viscoelastic_memory]``
+Run: ``python benchmarks/bench_memory_search.py [--rods 20] [--forward both] [--effect viscoelastic_memory]``;
+``--ranking`` times one whole ``--fast`` ranking of the same beat instead.
 """
 
 from __future__ import annotations
@@ -51,20 +52,52 @@ def null_trace(n_rods: int) -> tuple[np.ndarray, np.ndarray, float]:
     return clean.trace.time, phi, float(clean.trace.period)
 
 
+def _forward_as(forward: str, real, methods: collections.Counter):
+    """``trajectory.simulate`` that, for "radau", runs models with a state (memory) by
+    scipy's Radau, as before the kernel carried it, and counts the methods that ran."""
+
+    def counted(*args, **kw):
+        if forward == "radau" and any(getattr(x, "n_aux", 0) for x in kw.get("extras", ())):
+            kw["method"] = "Radau"
+        res = real(*args, **kw)
+        methods[res.method] += 1
+        return res
+
+    return counted
+
+
+def ranking(tt, phi, period, forward: str, jobs: int) -> None:
+    """One ``--fast`` ranking of every effect (``diagnose`` defaults), with its timings.
+
+    The workers are forked, so they inherit the patched forward path (their method counts
+    stay in the workers and are not shown).
+    """
+    from cilia_core.diagnose import diagnose
+    from cilia_core.trace import make_trace
+
+    real = trajectory.simulate
+    trajectory.simulate = _forward_as(forward, real, collections.Counter())
+    try:
+        t0 = time.perf_counter()
+        d = diagnose(make_trace(tt, phi, period=period, source="paper-none-100-0"), n_jobs=jobs,
+                     simulate_angles=False)
+        secs = time.perf_counter() - t0
+    finally:
+        trajectory.simulate = real
+    effs = [s for s in d.ranking if s.kind == "effect"]
+    print(f"ranking ({forward}): {secs:.1f} s, law {d.control['label']}, top {effs[0].effect}, "
+          f"significant {[s.effect for s in effs if s.significant] or '-'}; load average {os.getloadavg()[0]:.1f}")
+    for k, v in sorted(d.timings.items(), key=lambda kv: -kv[1]):
+        print(f"  {k:55s} {v:6.1f} s")
+
+
 def search(folds, spec: LawSpec, effect_name: str, forward: str, max_nfev: int) -> dict:
     """One θ search; ``forward`` "radau" forces scipy's Radau in every forward run."""
     effect = make_effect(effect_name)
     methods: collections.Counter[str] = collections.Counter()
     real = trajectory.simulate
 
-    def counted(*args, **kw):
-        if forward == "radau":
-            kw["method"] = "Radau"
-        res = real(*args, **kw)
-        methods[res.method] += 1
-        return res
-
-    trajectory.simulate = counted
+    trajectory.simulate = _forward_as(forward, real, methods)
     try:
         start = force_space_start(folds[0], spec, effect)
         t0 = time.perf_counter()
@@ -83,6 +116,9 @@ def main() -> None:
     ap.add_argument("--law", default="free:10", help="law:size of the θ search (default: %(default)s)")
     ap.add_argument("--forward", choices=["radau", "bdf3", "both"], default="both")
     ap.add_argument("--max-nfev", type=int, default=12)
+    ap.add_argument("--ranking", action="store_true",
+                    help="instead of one θ search, one whole --fast ranking (diagnose's defaults)")
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes of --ranking")
     args = ap.parse_args()
     law, size = args.law.split(":")
     spec = LawSpec(law, int(size))
@@ -94,6 +130,10 @@ def main() -> None:
     print(f"# N = {args.rods}, {phi.shape[0]} frames, {len(folds)} folds, law {spec.label}, "
           f"effect {args.effect}, load average {os.getloadavg()[0]:.1f}", flush=True)
     runs = ["radau", "bdf3"] if args.forward == "both" else [args.forward]
+    if args.ranking:
+        for fw in runs:
+            ranking(tt, phi, period, fw, args.jobs)
+        return
     out = []
     for fw in runs:
         r = search(folds, spec, args.effect, fw, args.max_nfev)

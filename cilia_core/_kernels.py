@@ -324,8 +324,10 @@ def _jac(y, m, adiag, c, psi0, damping, ex):
 # with the difference array D) capped at order 3, the paper's method. Every array a step
 # touches is preallocated; the Jacobian is the force derivatives (A, D) of _force_jac and
 # the iteration matrix (I − cJ) is factored as the N×N s²A − sD_φ̇ − D_φ with s = 1/c.
-# Memory's z eliminates the same way: its rows give ζ = μ(r_z + Pv), μ = 1/(s + 1/τ), so
-# at a given s it acts as an extra damping g·PᵀP, g = k_m μ (docs/model.md §1).
+# Memory's z eliminates the same way. With K = (x, v, ζ), (sI − J)K = r reads
+#   s x − v = r_φ;  A(s v) − D_φ x − D_φ̇ v + k_m Pᵀζ = A r_φ̇;  (s + 1/τ) ζ − P v = r_z,
+# so ζ = μ(r_z + P v), μ = 1/(s + 1/τ): at a given s memory acts as an extra damping g·PᵀP,
+# g = k_m μ, and the right-hand side gains g·Pᵀ(P r_φ − r_z). The N×N LU is all it needs.
 BDF_MAX_ORDER = 3
 BDF_NEWTON_MAXITER = 4
 BDF_MIN_FACTOR = 0.2
