@@ -141,6 +141,7 @@ def plot(cs: list[dict], png: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
 
     fig, axes = plt.subplots(1, len(cs), figsize=(3.2 * len(cs), 3.0), squeeze=False, sharey=True)
     for ax, c in zip(axes[0], cs, strict=True):
@@ -153,6 +154,8 @@ def plot(cs: list[dict], png: Path) -> None:
         ax.axvspan(ref / 1.5, ref * 1.5, color="C3", alpha=0.12, label="×1.5 band")
         ax.axhline(80, color="0.5", lw=0.8, ls="--")
         ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(main)
         ax.set_title(f"{c['effect'].replace('_', ' ')}\n{c['fpb']} frames/beat, {c['noise_deg']:g}°", fontsize=9)
     axes[0][0].set_ylabel("found (%)")

@@ -123,3 +123,16 @@ def test_cli_asks_for_the_detectability_and_prints_it(monkeypatch, capsys):
     cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", "--no-progress"])
     assert seen["detect"] is False and seen["calibrate"] is False
     capsys.readouterr()
+
+
+def test_a_limit_at_few_frames_per_beat_says_it_is_optimistic():
+    """Measured (bench_power.py): at 13 frames per beat the estimate was too low, so it says so."""
+    from cilia_core.detect import Detectability
+
+    kw = dict(effect="fluid_drag", status="estimated", detectable_above={"xi_t": 3.0, "xi_n": 6.0},
+              reference={"xi_t": 1.0, "xi_n": 2.0}, scales=(2.0, 4.0), found=(2, 8), replicates=8,
+              null_replicates=19, law="smooth M=2", guess=3.0, alpha=0.01)
+    plain, sparse = Detectability(**kw), Detectability(**kw, optimistic=True)
+    assert plain.sentence().startswith("fluid drag below xi_t ≈ 3, xi_n ≈ 6 cannot be seen")
+    assert "lower bound" not in plain.sentence()
+    assert "lower bound" in sparse.sentence() and sparse.to_json()["optimistic"] is True
