@@ -15,7 +15,6 @@ from typing import Literal
 
 import numpy as np
 from scipy.optimize import minimize_scalar
-from scipy.signal import find_peaks
 
 from .errors import CiliaInputError
 from .trace import make_trace
@@ -110,14 +109,37 @@ def _autocorrelation(x: np.ndarray) -> np.ndarray:
     return r / r[0]
 
 
+def peak_right_edges(x: np.ndarray) -> np.ndarray:
+    """Last sample of each local maximum of ``x`` (a flat top counts once, at its right end).
+
+    The ``right_edges`` of ``scipy.signal.find_peaks(x, plateau_size=1)``, by the same scan
+    (its ``_local_maxima_1d``): importing scipy.signal also imports scipy.stats, most of the
+    import time of a cold ``cilia fit`` (issue 15). tests/test_cold_start.py compares the two.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    vals = x.tolist()  # Python floats: the scan compares them exactly as the float64 values
+    out: list[int] = []
+    i, i_max = 1, len(vals) - 1
+    while i < i_max:
+        if vals[i - 1] < vals[i]:
+            ahead = i + 1
+            while ahead < i_max and vals[ahead] == vals[i]:
+                ahead += 1
+            if vals[ahead] < vals[i]:
+                out.append(ahead - 1)
+                i = ahead
+        i += 1
+    return np.array(out, dtype=np.intp)
+
+
 def _first_peak(r: np.ndarray, max_lag: int) -> int | None:
     """Lag of the first strong local maximum after the first dip (None if there is none)."""
     head = r[: max(min(max_lag, len(r) - 1), 1) + 1]  # lags 1 .. max_lag - 1 and a right neighbour
     # a flat top or bottom counts at its last sample (right_edges), as the lag scan did
-    dips = find_peaks(-head, plateau_size=1)[1]["right_edges"]
+    dips = peak_right_edges(-head)
     if not dips.size:
         return None
-    peaks = find_peaks(head, plateau_size=1)[1]["right_edges"]
+    peaks = peak_right_edges(head)
     cand = peaks[(peaks > dips[0]) & (head[peaks] > 0)]
     if not cand.size:
         return None

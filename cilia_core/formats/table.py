@@ -20,13 +20,16 @@ import numpy as np
 from ..errors import CiliaInputError
 from ._shared import DECIMAL_COMMA, MAX_COORDINATE, is_number, shorten
 
-#: Tables up to this many cells (an ImageJ frame, a short trace) are parsed without pandas.
-SMALL_TABLE_CELLS = 4096
+#: Tables of plain decimals up to this many cells (about 10 MB of text) are parsed without
+#: pandas (:func:`_plain`); larger ones, and any other table, by pandas.
+PLAIN_TABLE_CELLS = 1_000_000
 #: Cells per chunk when a table with a bad cell is read again to find it.
 CHUNK_CELLS = 100_000
-#: Plain decimals with at most 15 digits convert exactly alike in Python and pandas.
-_PLAIN = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)")
+#: Plain decimals ([+-] digits [. digits]) with at most 15 digits convert exactly alike in
+#: numpy, Python and pandas; these are the characters of a table of them.
 _PLAIN_CHARS = b"0123456789+-. \t,"
+#: A plain decimal with more than 15 digits (at most one point among them).
+_LONG_NUMBER = re.compile(r"(?:\d\.?){16}")
 
 
 @dataclass
@@ -80,23 +83,41 @@ def _body(data: bytes, starts: array, ends: array) -> bytes:
     return bytes(buf[:-1])
 
 
-def _small(data: bytes, starts: array, ends: array, width: int, sep: str | None) -> np.ndarray | None:
-    """A small table of plain decimals parsed in Python (pandas costs a millisecond a call)."""
-    out = np.empty((len(starts), width))
-    for i, (s, e) in enumerate(zip(starts, ends, strict=True)):
-        line_b = data[s:e]
-        if line_b.translate(None, _PLAIN_CHARS):
-            return None
-        line = line_b.decode()
-        fields = line.split() if sep is None else line.rstrip(sep + " \r").split(sep)
-        if len(fields) != width:
-            return None
-        for j, f in enumerate(fields):
-            f = f.strip()
-            if not _PLAIN.fullmatch(f) or sum(c.isdigit() for c in f) > 15:
-                return None
-            out[i, j] = float(f)
-    return out
+def _row_pattern(width: int, sep: str | None) -> re.Pattern[str]:
+    """The whole body as ``width`` plain decimals a row, split as :func:`_plain` documents."""
+    num = r"[+-]?+(?:\d++(?:\.\d*+)?+|\.\d++)"  # a plain decimal (possessive: no backtracking)
+    if sep is None:
+        row = rf"[ \t]*+{num}(?:[ \t]++{num}){{{width - 1}}}[ \t]*+"
+    else:
+        s = re.escape(sep)
+        ws = "[" + "".join(c for c in " \t" if c != sep).replace("\t", r"\t") + "]*+"
+        tail = "[" + re.escape(sep + " ") + "]*+"
+        row = rf"{ws}{num}{ws}(?:{s}{ws}{num}{ws}){{{width - 1}}}{tail}"
+    return re.compile(rf"{row}(?:\n{row})*+")
+
+
+def _plain(body: bytes, n_rows: int, width: int, sep: str | None) -> np.ndarray | None:
+    """The body as floats when every row is ``width`` plain decimals of at most 15 digits.
+
+    Such cells convert to the same float64 in numpy, Python and pandas (correctly rounded),
+    so pandas, whose import is a third of a second of a cold ``cilia fit`` (issue 15), is
+    not needed. A row is what ``line.rstrip(sep + " ").split(sep)`` (``line.split()``
+    without a separator) cuts into ``width`` fields, each a plain decimal between blanks;
+    anything else (another character, an empty or extra field, a CR) returns None.
+    """
+    if sep not in (None, ",", "\t", " ") or n_rows < 1 or width < 1:
+        return None
+    if body.translate(None, _PLAIN_CHARS + b"\n") or body.count(b"\n") != n_rows - 1:
+        return None
+    text = body.decode("ascii")
+    if _row_pattern(width, sep).fullmatch(text) is None or _LONG_NUMBER.search(text):
+        return None
+    if sep is not None and sep != " ":
+        text = text.replace(sep, " ")
+    values = np.fromstring(text, sep=" ")  # text mode: each number parsed as Python's float()
+    if values.size != n_rows * width:  # the pattern admits no other count; never trust it blindly
+        return None
+    return values.reshape(n_rows, width)
 
 
 def _read_csv(body: bytes, sep: str | None, **kwargs):
@@ -154,16 +175,14 @@ def parse_body(
     """Parse the checked data rows (offsets into ``data``) once into a :class:`Table`."""
     width = len(columns)
     n_rows = len(starts)
-    values = _small(data, starts, ends, width, sep) if n_rows * width <= SMALL_TABLE_CELLS else None
+    body = _body(data, starts, ends)
+    values = _plain(body, n_rows, width, sep) if n_rows * width <= PLAIN_TABLE_CELLS else None
+    bad: dict[int, int] = {}
     if values is None:
-        body = _body(data, starts, ends)
         values = _fast(body, sep)
-        bad: dict[int, int] = {}
-        if values is None:
-            values, bad = _located(body, sep, n_rows, width, source)
-        del body
-    else:
-        bad = {}
+    if values is None:
+        values, bad = _located(body, sep, n_rows, width, source)
+    del body
     values = values[:, :width]
     columns = columns[: values.shape[1]]
     if not bad:  # nothing to quote: the text can go now
