@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
-from scipy.integrate import solve_ivp
 from scipy.linalg.lapack import dposv
 
 from ._kernels import BDF_KAPPA, HAVE_NUMBA, N_EXTRA, bdf3_base
@@ -407,6 +406,8 @@ def simulate(
                 ok, msg = False, f"interval {idx + 1}: over the BDF3 step budget (fallback='none')"
                 break
             handed_over += 1
+        from scipy.integrate import solve_ivp  # here: scipy.integrate is not needed by BDF3 (issue 15)
+
         try:
             sol = solve_ivp(
                 dyn.rhs, (a, b), y, method=FALLBACK_METHOD if method == "BDF3" else method,
