@@ -221,6 +221,107 @@ def _rhs_into(y, m, adiag, c, psi0, damping, ex, out, a, b, lo, v1, v2, v3):
 
 
 @njit(cache=True)
+def _lever_diagonal(m, g):
+    """True (and g = diag(m)) when m_ij = m[max(i, j), max(i, j)]: the chain's lever matrix."""
+    n = m.shape[0]
+    for i in range(n):
+        g[i] = m[i, i]
+    for i in range(n):
+        for j in range(n):
+            k = max(i, j)
+            if m[i, j] != m[k, k]:
+                return False
+    return True
+
+
+@njit(cache=True)
+def _rhs_chain_into(y, g, adiag, c, psi0, damping, ex, out, wk):
+    """``_rhs_into`` in O(N) for the lever matrix m_ij = g[max(i, j)] (same model, same f).
+
+    Below its diagonal A_ij = g_i (c_i c_j + s_i s_j) = u_i·v_j with u_i = g_i (c_i, s_i) and
+    v_j = (c_j, s_j): a rank-2 semiseparable matrix plus a diagonal, whose Cholesky factor is
+    L_ij = u_i·w_j (i > j) with 2-vectors w_j. So the factor and both solves take O(N), and so
+    does Bφ̇² by prefix and suffix sums, where the dense path spent N³/6 on the factor alone
+    (issue 15: the verification's forward run was most of a warm refit). The pivots are the
+    dense Cholesky's, found by the same subtraction. ``wk`` (6, N) is work space.
+    """
+    n = c.size
+    cs, sn, r, w0, w1, piv = wk[0], wk[1], wk[2], wk[3], wk[4], wk[5]
+    for i in range(n):
+        cs[i] = np.cos(y[i])
+        sn[i] = np.sin(y[i])
+    for i in range(n):
+        psi = y[i] - (y[i - 1] if i > 0 else 0.0)
+        dpsi = y[n + i] - (y[n + i - 1] if i > 0 else 0.0)
+        r[i] = -c[i] * (psi - psi0[i]) - damping * dpsi
+    if _has_extra(ex):
+        _extra_qrel_add(y, ex, r)
+    for i in range(n):  # Q = Pᵀ Q^rel, in place (r[i + 1] is read before it is overwritten)
+        r[i] = r[i] - (r[i + 1] if i < n - 1 else 0.0)
+    # (Bφ̇²)_i = s_i Σ_{j≠i} m_ij c_j w_j² − c_i Σ_{j≠i} m_ij s_j w_j², with m_ij = g_i for
+    # j < i (prefix sums, kept in w0 and w1 for now) and m_ij = g_j for j > i (suffix sums)
+    pc = 0.0
+    ps = 0.0
+    for i in range(n):
+        w0[i] = pc
+        w1[i] = ps
+        v2 = y[n + i] * y[n + i]
+        pc += cs[i] * v2
+        ps += sn[i] * v2
+    sc = 0.0
+    ss = 0.0
+    for i in range(n - 1, -1, -1):
+        r[i] -= sn[i] * (g[i] * w0[i] + sc) - cs[i] * (g[i] * w1[i] + ss)
+        v2 = y[n + i] * y[n + i]
+        sc += g[i] * cs[i] * v2
+        ss += g[i] * sn[i] * v2
+    # A = L Lᵀ: l_j² = A_jj − u_jᵀ P u_j and w_j = (v_j − P u_j) / l_j with P = Σ_{k<j} w_k w_kᵀ;
+    # the forward solve L z = r runs in the same sweep (zs = Σ_{k<j} w_k z_k), z into out[n:]
+    p00 = 0.0
+    p01 = 0.0
+    p11 = 0.0
+    zs0 = 0.0
+    zs1 = 0.0
+    for j in range(n):
+        u0 = g[j] * cs[j]
+        u1 = g[j] * sn[j]
+        q0 = p00 * u0 + p01 * u1
+        q1 = p01 * u0 + p11 * u1
+        lj = np.sqrt(adiag[j] - (u0 * q0 + u1 * q1))
+        a0 = (cs[j] - q0) / lj
+        a1 = (sn[j] - q1) / lj
+        p00 += a0 * a0
+        p01 += a0 * a1
+        p11 += a1 * a1
+        zj = (r[j] - (u0 * zs0 + u1 * zs1)) / lj
+        zs0 += a0 * zj
+        zs1 += a1 * zj
+        w0[j] = a0
+        w1[j] = a1
+        piv[j] = lj
+        out[n + j] = zj
+    # back substitution Lᵀ x = z: x_i = (z_i − w_i·Σ_{k>i} u_k x_k) / l_i
+    t0 = 0.0
+    t1 = 0.0
+    for i in range(n - 1, -1, -1):
+        x = (out[n + i] - (w0[i] * t0 + w1[i] * t1)) / piv[i]
+        out[n + i] = x
+        t0 += g[i] * cs[i] * x
+        t1 += g[i] * sn[i] * x
+    for i in range(n):
+        out[i] = y[n + i]
+
+
+@njit(cache=True)
+def _f_into(chain, y, m, g, adiag, c, psi0, damping, ex, out, wa, wb, wl, v1, v2, v3, wk):
+    """f(y) by the O(N) chain path when m is the lever matrix (``chain``), else densely."""
+    if chain:
+        _rhs_chain_into(y, g, adiag, c, psi0, damping, ex, out, wk)
+    else:
+        _rhs_into(y, m, adiag, c, psi0, damping, ex, out, wa, wb, wl, v1, v2, v3)
+
+
+@njit(cache=True)
 def _force_jac(y, acc, m, adiag, c, psi0, damping, ex):
     """A(φ) and D = [∂/∂φ, ∂/∂φ̇] of (Q − Bφ̇² − Aα) at fixed α = ``acc``: J = A⁻¹D."""
     n = c.size
@@ -462,12 +563,15 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     v1 = np.empty(n)
     v2 = np.empty(n)
     v3 = np.empty(n)
+    wk = np.empty((6, n))
+    g = np.empty(n)
+    chain = _lever_diagonal(m, g)  # the chain's own lever matrix: f in O(N) (_rhs_chain_into)
     k_out = 0
     nfev, njev, nsteps, nlu = 0, 0, 0, 0
     psi0 = psi0.copy()  # ψ⁰(t) when harm has rows
     _set_psi0(harm, t0, psi0)
 
-    _rhs_into(y, m, adiag, c, psi0, damping, ex, f, wa, wb, wl, v1, v2, v3)
+    _f_into(chain, y, m, g, adiag, c, psi0, damping, ex, f, wa, wb, wl, v1, v2, v3, wk)
     nfev += 1
     # select_initial_step (order 1)
     for i in range(size):
@@ -482,7 +586,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     for i in range(size):
         y_new[i] = y[i] + h0 * f[i]
     _set_psi0(harm, t0 + h0, psi0)
-    _rhs_into(y_new, m, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3)
+    _f_into(chain, y_new, m, g, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3, wk)
     nfev += 1
     for i in range(size):
         dy[i] = fk[i] - f[i]
@@ -552,7 +656,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                 dy_norm_old = -1.0
                 for k in range(newton_maxiter):
                     n_iter = k + 1
-                    _rhs_into(y_new, m, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3)
+                    _f_into(chain, y_new, m, g, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3, wk)
                     nfev += 1
                     finite = True
                     for i in range(size):
@@ -586,7 +690,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                 if not converged:
                     if current_jac:
                         break
-                    _rhs_into(y_predict, m, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3)
+                    _f_into(chain, y_predict, m, g, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3, wk)
                     am, dm = _force_jac(y_predict, fk[n:], m, adiag, c, psi0, damping, ex)
                     njev += 1
                     lu_valid = False
