@@ -477,6 +477,75 @@ def _stage_solve_into(lu, piv, a, d, s, r, out, work):
 
 
 @njit(cache=True)
+def _stage_solve_chain_into(lu, piv, adiag, g, jc, js, jw, damping, plain, d, s, r, out, work, x):
+    """``_stage_solve_into`` with its products in O(N) for the lever matrix, at the Jacobian's
+    state (cosines jc, sines js, rates jw of φ): A_ij = g[max(i, j)] (c_i c_j + s_i s_j) off
+    the diagonal, so the sums over j < i and j > i are running sums. When ``plain`` (no extra
+    effect), so is D_φ̇ r = −b PᵀP r − 2 B (φ̇ ∘ r), B_ij = g[max(i, j)] (s_i c_j − c_i s_j);
+    otherwise that product is dense. ``x`` (N) is work space."""
+    n = adiag.shape[0]
+    for j in range(n):
+        x[j] = r[n + j] + s * r[j]
+    pc = 0.0
+    ps = 0.0
+    qc = 0.0
+    qs = 0.0
+    for i in range(n):
+        acc = adiag[i] * x[i] + g[i] * (jc[i] * pc + js[i] * ps)
+        if plain:  # + b (PᵀP r)_i + 2 (B u)_i, u = φ̇ ∘ r; here the j < i part of B u
+            dr = r[i] - (r[i - 1] if i > 0 else 0.0)
+            if i < n - 1:
+                dr += r[i] - r[i + 1]
+            acc += damping * dr + 2.0 * g[i] * (js[i] * qc - jc[i] * qs)
+            u = jw[i] * r[i]
+            qc += jc[i] * u
+            qs += js[i] * u
+        else:
+            for j in range(n):
+                acc -= d[i, n + j] * r[j]
+        work[i] = acc
+        pc += jc[i] * x[i]
+        ps += js[i] * x[i]
+    sc = 0.0
+    ss = 0.0
+    qc = 0.0
+    qs = 0.0
+    for i in range(n - 1, -1, -1):
+        work[i] += jc[i] * sc + js[i] * ss
+        sc += g[i] * jc[i] * x[i]
+        ss += g[i] * js[i] * x[i]
+        if plain:  # the j > i part of 2 (B u)_i
+            work[i] += 2.0 * (js[i] * qc - jc[i] * qs)
+            u = jw[i] * r[i]
+            qc += g[i] * jc[i] * u
+            qs += g[i] * js[i] * u
+    for i in range(n):
+        out[i] = work[piv[i]]
+    for i in range(n):
+        v = out[i]
+        for k in range(i):
+            v -= lu[i, k] * out[k]
+        out[i] = v
+    for i in range(n - 1, -1, -1):
+        v = out[i]
+        for k in range(i + 1, n):
+            v -= lu[i, k] * out[k]
+        out[i] = v / lu[i, i]
+    for i in range(n):
+        out[n + i] = s * out[i] - r[i]
+
+
+@njit(cache=True)
+def _trig_into(y, jc, js, jw):
+    """cos φ, sin φ and φ̇ of state y (the Jacobian's, for ``_stage_solve_chain_into``)."""
+    n = jc.size
+    for i in range(n):
+        jc[i] = np.cos(y[i])
+        js[i] = np.sin(y[i])
+        jw[i] = y[n + i]
+
+
+@njit(cache=True)
 def _compute_r(order, factor, out):
     """scipy's compute_R into out[:order+1, :order+1]."""
     for j in range(order + 1):
@@ -566,6 +635,11 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     wk = np.empty((6, n))
     g = np.empty(n)
     chain = _lever_diagonal(m, g)  # the chain's own lever matrix: f in O(N) (_rhs_chain_into)
+    plain = not _has_extra(ex)  # no extra effect: D_φ̇ has the chain's structure too
+    jc = np.empty(n)
+    js = np.empty(n)
+    jw = np.empty(n)
+    xw = np.empty(n)
     k_out = 0
     nfev, njev, nsteps, nlu = 0, 0, 0, 0
     psi0 = psi0.copy()  # ψ⁰(t) when harm has rows
@@ -598,6 +672,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     h_abs = min(100.0 * h0, h1, span)
 
     am, dm = _force_jac(y, f[n:], m, adiag, c, psi0, damping, ex)
+    _trig_into(y, jc, js, jw)  # A's angles, for the O(N) products of the chain path
     njev += 1
     for i in range(size):
         dd[0, i] = y[i]
@@ -670,7 +745,11 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                     # error-test rejection, so c' ≠ c there)
                     for i in range(size):
                         r[i] = lu_s * (cc * fk[i] - psi[i] - dsum[i])
-                    _stage_solve_into(lu, piv, am, dm, lu_s, r, dy, work)
+                    if chain:
+                        _stage_solve_chain_into(lu, piv, adiag, g, jc, js, jw, damping, plain, dm, lu_s, r, dy,
+                                                work, xw)
+                    else:
+                        _stage_solve_into(lu, piv, am, dm, lu_s, r, dy, work)
                     dy_norm = _rms_scaled(dy, scale, 1.0)
                     if dy_norm_old >= 0.0:
                         rate = dy_norm / dy_norm_old
@@ -692,6 +771,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                         break
                     _f_into(chain, y_predict, m, g, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3, wk)
                     am, dm = _force_jac(y_predict, fk[n:], m, adiag, c, psi0, damping, ex)
+                    _trig_into(y_predict, jc, js, jw)
                     njev += 1
                     lu_valid = False
                     current_jac = True
