@@ -7,7 +7,11 @@ its own smooth fit plus 0.5° noise, with no period stated (so it is estimated, 
 most angle tables). Each warm refit changes one of b, C, L or the law, as a student
 dragging the app's sliders does; the cold fit runs the same settings with ``cache=None``.
 The cold CLI time is the wall time of ``cilia fit sample_data/ciliary_beat.csv`` in a
-fresh subprocess, import included. One BLAS thread, as in bench_fit.py.
+fresh subprocess, import included; a second table splits such a fresh run into the import
+of ``cilia_core.cli`` (numpy, scipy.linalg and scipy.optimize, numba: the diagnosis, pandas
+and scipy.signal/stats are no longer imported by a fit), the first numba call (loading the
+compiled kernels from numba's on-disk cache) and the rest of the fit. One BLAS thread, as
+in bench_fit.py.
 
 Both wall and CPU time are printed: on a machine shared with other jobs the wall time
 grows with the load, while the CPU time (one thread) stays what an idle core would take.
@@ -92,6 +96,33 @@ def cold_cli(runs: int) -> list[tuple[float, float]]:
     return out
 
 
+_SPLIT = r"""
+import io, sys, time
+from contextlib import redirect_stdout
+t0, c0 = time.perf_counter(), time.process_time()
+from cilia_core import cli
+from cilia_core._pava import pava_bounded
+import numpy as np
+t1, c1 = time.perf_counter(), time.process_time()
+pava_bounded(np.ones(3), np.ones(3), np.ones(3), np.zeros(3), np.ones(3), -1.0, 1.0, np.inf)
+t2, c2 = time.perf_counter(), time.process_time()
+with redirect_stdout(io.StringIO()):
+    cli.main(["fit", sys.argv[1]])
+t3, c3 = time.perf_counter(), time.process_time()
+print(t1 - t0, c1 - c0, t2 - t1, c2 - c1, t3 - t2, c3 - c2)
+"""
+
+
+def cold_split(runs: int) -> list[list[float]]:
+    """(wall, CPU) of import, first numba call and the fit, each run in a fresh process."""
+    out = []
+    for _ in range(runs):
+        r = subprocess.run([sys.executable, "-c", _SPLIT, str(SAMPLE)], cwd=ROOT, capture_output=True,
+                           text=True, check=True)
+        out.append([float(x) for x in r.stdout.split()])
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5, help="cycles through the changes")
@@ -123,6 +154,11 @@ def main() -> None:
     print("| runs | median wall s | min wall s | median CPU s |\n|---|---|---|---|")
     print(f"| {len(cli)} | {statistics.median(walls):.2f} | {min(walls):.2f} | "
           f"{statistics.median(cpus):.2f} |")
+    split = cold_split(args.cli_runs)
+    print("\n| part (median of fresh runs) | wall s | CPU s |\n|---|---|---|")
+    for k, label in enumerate(("import cilia_core.cli", "first numba call (cache load)", "load + fit + print")):
+        print(f"| {label} | {statistics.median(r[2 * k] for r in split):.2f} | "
+              f"{statistics.median(r[2 * k + 1] for r in split):.2f} |")
 
 
 if __name__ == "__main__":

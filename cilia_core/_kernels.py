@@ -5,6 +5,12 @@ steps, each a handful of 20×20 operations, where Python's per-call overhead is 
 the cost. ``bdf3_base`` (the default) is scipy's variable-order BDF capped at order 3,
 the paper's method. ``forward.simulate`` falls back to scipy's Radau when numba is
 missing or the model has effects the kernel does not carry.
+
+For the chain's own lever matrix (m_ij depends on max(i, j) only) the inertia matrix A(φ)
+is a rank-2 semiseparable matrix plus a diagonal, so the right-hand side
+(``_rhs_chain_into``) and the Newton stage solve's products (``_stage_solve_chain_into``)
+take O(N) instead of the dense O(N³) factor and O(N²) products: the same steps and the
+same f to rounding, a third less time per warm refit (issue 15). Other m take the dense path.
 """
 
 from __future__ import annotations
