@@ -14,7 +14,8 @@ compiled kernels from numba's on-disk cache) and the rest of the fit. One BLAS t
 in bench_fit.py.
 
 Both wall and CPU time are printed: on a machine shared with other jobs the wall time
-grows with the load, while the CPU time (one thread) stays what an idle core would take.
+grows with the load, and so, less, does the CPU time (shared caches and cores); the
+minimum over all refits is printed too, as the least disturbed run.
 """
 
 from __future__ import annotations
@@ -144,6 +145,9 @@ def main() -> None:
     all_w = [x for v in warm.values() for x in v]
     all_c = [x for v in cold.values() for x in v]
     print(f"| **all** | {cols(all_w)} | {cols(all_c)} |\n")
+    lo = lambda v: f"{1000 * min(v):.1f}"  # noqa: E731  (the least disturbed run, on a shared machine)
+    print(f"minimum over all changes (ms): warm wall {lo([w for w, _ in all_w])}, warm CPU "
+          f"{lo([c for _, c in all_w])}; cold wall {lo([w for w, _ in all_c])}, cold CPU {lo([c for _, c in all_c])}\n")
     print("warm refit stages (median ms): "
           + ", ".join(f"{k} {ms(v)}" for k, v in stages.items()))
     print(f"cache: {len(cache)} entries, {cache.nbytes / 2**20:.2f} MiB; hits {dict(cache.hits)}, "

@@ -107,9 +107,25 @@ def test_corpus_has_the_issues_cases(corpus):
     assert len(corpus) >= 80
 
 
-def test_corpus_no_traceback_hang_or_blowup(corpus):
+def fixed_allowance(tmp_path: Path) -> float:
+    """What any load costs (see MEMORY_FACTOR), MB: the larger peak of loading the shipped
+    sample by each parser. Its plain decimals skip pandas (formats.table._plain, issue 15),
+    so the same sample with one 17-digit cell, which only pandas reads, is loaded as well."""
+    plain = measure_load(hi.SAMPLE, timeout=SECONDS_PER_LOAD)
+    lines = hi.SAMPLE.read_bytes().split(b"\n")
+    k = next(i for i, ln in enumerate(lines) if ln[:1].isdigit())  # the first data row
+    lines[k] = lines[k] + b"0000000000001"  # its last cell gets 17 significant digits
+    path = tmp_path / "sample_read_by_pandas.csv"
+    path.write_bytes(b"\n".join(lines))
+    by_pandas = measure_load(path, timeout=SECONDS_PER_LOAD)
+    assert plain.outcome == by_pandas.outcome == "ok"
+    assert plain.peak_extra_mb is not None and by_pandas.peak_extra_mb is not None
+    return max(plain.peak_extra_mb, by_pandas.peak_extra_mb)
+
+
+def test_corpus_no_traceback_hang_or_blowup(corpus, tmp_path):
     """Every crafted case ends as a trace or a short CiliaInputError, within bounds."""
-    fixed = measure_load(hi.SAMPLE).peak_extra_mb  # what any load costs (see MEMORY_FACTOR)
+    fixed = fixed_allowance(tmp_path)  # what any load costs (see MEMORY_FACTOR)
     for case in corpus.values():
         if case.name.startswith("near_limits"):
             continue  # seconds each: the benchmark measures them
@@ -126,15 +142,15 @@ def test_corpus_no_traceback_hang_or_blowup(corpus):
 #: Issue 12's requirement: "a 10 MB adversarial file costs at most about 10x its size in
 #: memory and a few seconds". The fixed allowance is not a number picked here: it is the
 #: peak of loading the shipped sample (74 kB) in the same worker, i.e. what any load costs
-#: (library pages the child touches after the fork, the period fit) whatever the file.
+#: (library pages the child touches after the fork, the period fit) whatever the file; by
+#: the parser that costs more, pandas or the plain-decimal one (:func:`fixed_allowance`).
 MEMORY_FACTOR = 10
 SECONDS_PER_LOAD = 20.0  # "a few seconds", with room for two shared, busy cores
 
 
 def test_adversarial_files_cost_at_most_ten_times_their_size(tmp_path):
     """Files just under the caps (9 MB wide table, with a bad last cell, 4.5 MB long CSV) stay bounded."""
-    fixed = measure_load(hi.SAMPLE, timeout=SECONDS_PER_LOAD)
-    assert fixed.outcome == "ok" and fixed.peak_extra_mb is not None
+    fixed = fixed_allowance(tmp_path)
     wide = hi.near_limits_wide_text().encode()
     files = {
         "wide.csv": (wide, "ok"),
@@ -148,7 +164,7 @@ def test_adversarial_files_cost_at_most_ten_times_their_size(tmp_path):
         assert size_mb > 4
         r = measure_load(path, timeout=60.0)
         assert r.outcome == outcome, f"{name}: {r.outcome} {r.message}"
-        bound = MEMORY_FACTOR * size_mb + fixed.peak_extra_mb
+        bound = MEMORY_FACTOR * size_mb + fixed
         assert r.peak_extra_mb is not None and r.peak_extra_mb <= bound, (
             f"{name}: {r.peak_extra_mb:.0f} MB for a {size_mb:.1f} MB file (bound {bound:.0f} MB)")
         assert r.seconds < SECONDS_PER_LOAD, f"{name}: {r.seconds:.1f} s"
