@@ -217,3 +217,40 @@ def test_bdf3_hands_a_stiff_oscillation_to_radau():
     assert 0 < bdf.n_steps - radau.n_steps <= 1000  # what BDF3 spent before handing over
     strict = simulate(ctl, fallback="none", **kw)
     assert not strict.success and "step budget" in strict.message
+
+
+@pytest.mark.parametrize("n", [2, 3, 20, 200])
+@pytest.mark.parametrize("with_extras", [False, True])
+def test_chain_path_matches_dense_kernels(n, with_extras):
+    """The O(N) right-hand side and stage solve of the chain's lever matrix (issue 15) give the
+    dense kernels' values to rounding, with and without compiled extra effects."""
+    from cilia_core import _kernels as K
+
+    dyn = ChainDynamics(n, 5000.0)
+    g = np.empty(n)
+    assert K._lever_diagonal(dyn.m, g)
+    assert not K._lever_diagonal(dyn.m + np.eye(n) * 0.25, np.empty(n))  # another m: dense path
+    rng = np.random.default_rng(n + 7 * with_extras)
+    ex = np.array([1.0, 2.0, 3.0, 0.5, 1.0, 0.2, 0.4, 0.05, 1.5]) if with_extras else np.zeros(K.N_EXTRA)
+    for _ in range(5):
+        y = np.concatenate([np.cumsum(rng.uniform(-0.6, 0.6, n)) + rng.uniform(-3, 3),
+                            rng.standard_normal(n) * 10 ** rng.uniform(-2, 2)])
+        c, psi0 = rng.uniform(1.0, 1e7, n), rng.uniform(-0.5, 0.5, n)
+        dense, chain = np.empty(2 * n), np.empty(2 * n)
+        K._rhs_into(y, dyn.m, dyn._adiag, c, psi0, 5000.0, ex, dense, np.empty((n, n)), np.empty((n, n)),
+                    np.zeros((n, n)), np.empty(n), np.empty(n), np.empty(n))
+        K._rhs_chain_into(y, g, dyn._adiag, c, psi0, 5000.0, ex, chain, np.empty((6, n)))
+        assert np.abs(chain - dense).max() <= 1e-11 * np.abs(dense).max()
+        # the Newton stage solve at this state's Jacobian
+        am, dm = K._force_jac(y, dense[n:], dyn.m, dyn._adiag, c, psi0, 5000.0, ex)
+        jc, js, jw = np.empty(n), np.empty(n), np.empty(n)
+        K._trig_into(y, jc, js, jw)
+        lu, piv = np.empty((n, n)), np.empty(n, np.int64)
+        K._stage_matrix_into(am, dm, 300.0, lu)
+        K._lu_inplace(lu, piv)
+        r = rng.standard_normal(2 * n)
+        a, b = np.empty(2 * n), np.empty(2 * n)
+        K._stage_solve_into(lu, piv, am, dm, 300.0, r, a, np.empty(n))
+        K._stage_solve_chain_into(lu, piv, dyn._adiag, g, jc, js, jw, 5000.0, not with_extras, dm, 300.0, r,
+                                  b, np.empty(n), np.empty(n))
+        assert np.abs(b - a).max() <= 1e-11 * np.abs(a).max()
