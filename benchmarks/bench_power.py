@@ -141,7 +141,7 @@ def plot(cs: list[dict], png: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter, ScalarFormatter
+    from matplotlib.ticker import NullLocator
 
     fig, axes = plt.subplots(1, len(cs), figsize=(3.2 * len(cs), 3.0), squeeze=False, sharey=True)
     for ax, c in zip(axes[0], cs, strict=True):
@@ -150,14 +150,18 @@ def plot(cs: list[dict], png: Path) -> None:
         x = [m * ref for m in c["multiples"]]
         ax.plot(x, [100 * k / n for k, n in zip(c["found"], c["n"], strict=True)], "o-", color="C0",
                 label="found (simulated beats)")
-        ax.axvline(ref, color="C3", label="detectability estimate")
+        seen = c["estimate_status"] != "above_range"
+        ax.axvline(ref, color="C3", ls="-" if seen else "--",
+                   label="detectability estimate" if seen else "not seen up to (estimate)")
         ax.axvspan(ref / 1.5, ref * 1.5, color="C3", alpha=0.12, label="×1.5 band")
         ax.axhline(80, color="0.5", lw=0.8, ls="--")
         ax.set_xscale("log")
-        ax.xaxis.set_major_formatter(ScalarFormatter())
-        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.set_xticks(x, [f"{v:.3g}" for v in x], fontsize=7)
         ax.set_xlabel(main)
         ax.set_title(f"{c['effect'].replace('_', ' ')}\n{c['fpb']} frames/beat, {c['noise_deg']:g}°", fontsize=9)
+        if not seen:
+            ax.legend(fontsize=7, loc="center left")
     axes[0][0].set_ylabel("found (%)")
     axes[0][0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
