@@ -338,6 +338,12 @@ BDF_MAX_FACTOR = 10.0
 # L-stable method steps over it; forward.simulate then hands the interval to Radau.
 BDF_BUDGET_MIN_STEPS = 500
 BDF_BUDGET_STEPS = 20_000
+# Also not in scipy: stop (flag −3) once a hinge has bent through more than two full turns,
+# |ψ_i| > PSI_RUNAWAY. No cilium bends so; the motion has run away, as a softening cubic
+# stiffness (k3 < 0) does once a hinge passes its barrier: ψ̈ ~ |k3|ψ³ blows up in finite
+# time, so there is no solution to the end of the interval for Radau to find either (it
+# spent its whole right-hand-side budget on it). forward.simulate fails the run at once.
+PSI_RUNAWAY = 4.0 * np.pi
 NDF_KAPPA = np.array([0.0, -0.1850, -1.0 / 9.0, -0.0823])  # scipy's NDF coefficients, orders 0..3
 BDF_KAPPA = np.zeros(4)  # pure BDF
 
@@ -436,6 +442,18 @@ def _stage_solve_into(lu, piv, a, d, s, r, out, work, g=0.0, mu=0.0):
 
 
 @njit(cache=True)
+def _ran_away(y, n):
+    """Whether a hinge angle ψ_i = φ_i − φ_{i−1} of state y is beyond ±PSI_RUNAWAY (or not finite)."""
+    prev = 0.0
+    for i in range(n):
+        psi = y[i] - prev
+        if not abs(psi) <= PSI_RUNAWAY:
+            return True
+        prev = y[i]
+    return False
+
+
+@njit(cache=True)
 def _compute_r(order, factor, out):
     """scipy's compute_R into out[:order+1, :order+1]."""
     for j in range(order + 1):
@@ -474,7 +492,8 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
 
     ``kappa`` (orders 0..3): zeros give the BDF, ``NDF_KAPPA`` scipy's NDF. Returns
     (y_end, values at the t_eval in (t0, t1], stats [nfev, njev, nsteps, nlu, flag]);
-    flag −1 is a step-size underflow, −2 the step budget (``BDF_BUDGET_STEPS``). A
+    flag −1 is a step-size underflow, −2 the step budget (``BDF_BUDGET_STEPS``), −3 a
+    motion that ran away (a hinge past ``PSI_RUNAWAY``; y_end is that step's state). A
     Jacobian re-evaluated after a failed Newton iteration needs the acceleration there:
     that right-hand side is counted in njev, as scipy counts an analytic Jacobian that
     evaluates it internally. ``ex`` holds the compiled extra effects (``N_EXTRA``
@@ -679,6 +698,8 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                 accepted = True
         n_equal_steps += 1
         nsteps += 1
+        if _ran_away(y_new, n):
+            return y_new, out[:k_out], np.array([nfev, njev, nsteps, nlu, -3])
         if nsteps >= BDF_BUDGET_MIN_STEPS and nsteps * span > BDF_BUDGET_STEPS * (t_new - t0):
             return y, out[:k_out], np.array([nfev, njev, nsteps, nlu, -2])
         t = t_new

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.linalg.lapack import dposv
 
-from ._kernels import BDF_KAPPA, HAVE_NUMBA, MEM_KM, MEM_TAU, N_EXTRA, bdf3_base
+from ._kernels import BDF_KAPPA, HAVE_NUMBA, MEM_KM, MEM_TAU, N_EXTRA, PSI_RUNAWAY, bdf3_base
 from .chain import forces_from_relative, inertia_matrices, lever, relative_matrix, to_relative
 from .errors import CiliaInputError
 
@@ -335,6 +335,10 @@ def simulate(
       is redone by the L-stable Radau: ``method`` is then "BDF3+Radau" and ``message``
       says how many intervals (with "none": the run fails).
 
+    A motion that runs away under BDF3 (a hinge bent beyond ``_kernels.PSI_RUNAWAY``, two
+    full turns: a softening cubic stiffness past its barrier blows up in finite time) fails
+    at once, with no Radau: there is no solution to the interval's end to hand over.
+
     ``kappa`` (4 values, orders 0..3) selects the kernel's formula: None or zeros give the
     pure BDF (the paper's), ``_kernels.NDF_KAPPA`` scipy's NDF. ``max_rhs`` caps the
     right-hand-side evaluations of the scipy paths (a run over it fails with a message):
@@ -415,6 +419,12 @@ def simulate(
             nlu += int(arr[3])
             if arr[4] == -1:
                 ok, msg = False, f"interval {idx + 1}: step size underflow"
+                break
+            if arr[4] == -3:  # no solution to the interval's end: Radau would only spend its budget
+                psi = to_relative(y_end[:n])
+                i = int(np.argmax(np.where(np.isfinite(psi), np.abs(psi), np.inf)))
+                ok, msg = False, (f"interval {idx + 1}: the motion ran away (hinge {i + 1} bent to {psi[i]:.3g} rad, "
+                                  f"beyond ±{PSI_RUNAWAY / np.pi:.0f}π), no solution to hand to {FALLBACK_METHOD}")
                 break
             if arr[4] == 0:
                 out[inner] = vals
