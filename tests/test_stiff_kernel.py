@@ -48,7 +48,7 @@ def _radau_reference(ctl: Control, kw: dict):
 @needs_numba
 @pytest.mark.parametrize("k3", [3e6, 3e7])
 def test_stiffening_cubic_stays_in_bdf3_and_matches_a_tight_radau_reference(k3):
-    """k3·ψ² from 50 to 1000 times c: a stiff, partly oscillatory chain BDF3 finishes itself,
+    """k3·ψ² (hinge 1) 54 and 540 times c: a stiff, partly oscillatory chain BDF3 finishes itself,
     within 1e-4 rad of Radau at rtol 1e-10 (default tolerances; measured 0.9e-5 and 2.6e-5)."""
     ctl, kw = _case(k3)
     res = simulate(ctl, **kw)
