@@ -185,6 +185,10 @@ def score_replicate(
     return ReplicateScore(lr_statistic(rss0, rss1, r0.size), gain, improved, len(folds), int(r0.size))
 
 
+#: the smallest p reported: a tail beyond double precision is "below this", never exactly 0
+P_FLOOR = 1e-300
+
+
 def bootstrap_p_value(
     observed: float, null: Sequence[float], *, df: int = 1, inflation: float = 1.0
 ) -> tuple[float, str]:
@@ -210,11 +214,11 @@ def bootstrap_p_value(
     mean, var = float(np.mean(y)), float(np.var(y, ddof=1)) if y.size > 1 else 0.0
     if mean <= 0 or var <= 0:
         a, nu = max(float(inflation), 1.0), float(df)
-        tail = float(stats.chi2.sf(max(observed, 0.0) / a, nu))
+        tail = max(float(stats.chi2.sf(max(observed, 0.0) / a, nu)), P_FLOOR)
         return float(min(tail, emp)), (f"beyond all {b} null replicates, which show no spread: "
                                        f"χ²({df}) tail scaled by {a:.2g}")
     a, nu = var / (2 * mean), 2 * mean**2 / var
-    tail = float(stats.chi2.sf(max(observed, 0.0) / a, nu))
+    tail = max(float(stats.chi2.sf(max(observed, 0.0) / a, nu)), P_FLOOR)
     return float(min(tail, emp)), f"beyond all {b} null replicates: scaled χ² tail (ν = {nu:.2g})"
 
 

@@ -133,3 +133,10 @@ def test_cli_refuses_a_bad_alpha(capsys):
 
     rc = main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--alpha", "2", "--no-progress"])
     assert rc == 2 and "alpha" in capsys.readouterr().err
+
+
+def test_a_tail_beyond_double_precision_is_floored_not_zero():
+    rng = np.random.default_rng(5)
+    p, how = bootstrap_p_value(1e6, 2.0 * rng.chisquare(2.0, size=100))
+    assert p > 0 and p == pytest.approx(1e-300) and "scaled χ²" in how
+    assert bootstrap_p_value(1e6, np.zeros(20), df=1)[0] > 0
