@@ -494,6 +494,24 @@ def _lu_inplace(lu, piv):
 
 
 @njit(cache=True)
+def _lu_solve_into(lu, piv, b, out):
+    """out[:n] = x with A x = b, from ``_lu_inplace``'s factors and order."""
+    n = lu.shape[0]
+    for i in range(n):
+        out[i] = b[piv[i]]
+    for i in range(n):
+        v = out[i]
+        for k in range(i):
+            v -= lu[i, k] * out[k]
+        out[i] = v
+    for i in range(n - 1, -1, -1):
+        v = out[i]
+        for k in range(i + 1, n):
+            v -= lu[i, k] * out[k]
+        out[i] = v / lu[i, i]
+
+
+@njit(cache=True)
 def _stage_matrix_into(a, d, s, out, g=0.0):
     """s²A − sD_φ̇ − D_φ, plus s·g·PᵀP for memory at g = k_m/(s + 1/τ) (0 without)."""
     n = a.shape[0]
@@ -529,18 +547,7 @@ def _stage_solve_into(lu, piv, a, d, s, r, out, work, g=0.0, mu=0.0):
             work[i] += g * ui
             if i > 0:
                 work[i - 1] -= g * ui
-    for i in range(n):
-        out[i] = work[piv[i]]
-    for i in range(n):
-        v = out[i]
-        for k in range(i):
-            v -= lu[i, k] * out[k]
-        out[i] = v
-    for i in range(n - 1, -1, -1):
-        v = out[i]
-        for k in range(i + 1, n):
-            v -= lu[i, k] * out[k]
-        out[i] = v / lu[i, i]
+    _lu_solve_into(lu, piv, work, out)
     for i in range(n):
         out[n + i] = s * out[i] - r[i]
     if mem:  # ζ = μ (r_z + P v)
@@ -603,18 +610,7 @@ def _stage_solve_chain_into(lu, piv, adiag, g, jc, js, jw, damping, plain, d, s,
             u = jw[i] * r[i]
             qc += g[i] * jc[i] * u
             qs += g[i] * js[i] * u
-    for i in range(n):
-        out[i] = work[piv[i]]
-    for i in range(n):
-        v = out[i]
-        for k in range(i):
-            v -= lu[i, k] * out[k]
-        out[i] = v
-    for i in range(n - 1, -1, -1):
-        v = out[i]
-        for k in range(i + 1, n):
-            v -= lu[i, k] * out[k]
-        out[i] = v / lu[i, i]
+    _lu_solve_into(lu, piv, work, out)
     for i in range(n):
         out[n + i] = s * out[i] - r[i]
 
