@@ -251,11 +251,15 @@ def alternative_scores(
     opt = alt["options"]
     inc, inc_th = tuple(opt["included"]), np.asarray(opt["inc_theta"], dtype=float)
     common = dict(stiffness_max=opt["stiffness_max"], functional=opt["functional"])
+    known = alt.get("clean0", {}).get(spec.label)
     try:
-        clean, _ = null_motion(alt["phase"], alt["phi"], spec, damping=opt["damping"],
-                               effects=(*inc, effect), theta=np.concatenate([inc_th, theta]),
-                               smoothing=opt["smoothing"], smooth=alt["whole"],
-                               sigma=alt["sigma"], cycles=alt.get("cycles"), **common)
+        if not np.any(theta) and known is not None:  # no effect: the law's null motion, already run
+            clean = known
+        else:
+            clean, _ = null_motion(alt["phase"], alt["phi"], spec, damping=opt["damping"],
+                                   effects=(*inc, effect), theta=np.concatenate([inc_th, theta]),
+                                   smoothing=opt["smoothing"], smooth=alt["whole"],
+                                   sigma=alt["sigma"], cycles=alt.get("cycles"), **common)
     except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
         return str(exc)[:200] or type(exc).__name__
     if misfit_only:

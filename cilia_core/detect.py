@@ -206,8 +206,9 @@ def detectability(
     payload = {"alt": alt, "null": {"clean": alt["clean0"], "sigma": alt["sigma"],
                                     "phase": alt["phase"], "beat": alt["beat"],
                                     "beats": alt["beats"], "options": alt["options"]}}
-    nulls = {nm: [v for v in null_lam.get(nm, [])] for nm in names}
-    # round 0: noise-free misfits (θ = 0 once per law, then GUESS_AT per effect) and null beats
+    nulls = {nm: list(null_lam.get(nm, [])) for nm in names}
+    # round 0: noise-free misfits (θ = 0 once per law, on its null motion; then GUESS_AT per
+    # effect) and null beats
     misfit: dict[tuple[str, float], float | None] = {}
     tasks: list[tuple] = []
     for lab in sorted({laws[nm].label for nm in names}):
