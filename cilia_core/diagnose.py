@@ -394,15 +394,16 @@ def diagnose(
     if calibrate:
         t0 = time.perf_counter()
         cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
-        calib.update(calibrate_ranking(
+        record, made = calibrate_ranking(
             ranking, cand, law_specs, law_res, phase, phi_frames, bidx, complete, included,
             inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
             jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev, common=common,
             base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel,
-            cycles=cycles))
+            cycles=cycles)
+        calib.update(record)
         calib["seconds"] = time.perf_counter() - t0
         timings["calibration"] = calib["seconds"]
-        whole, clean_of, null_lam = calib.pop("_whole"), calib.pop("_clean"), calib.pop("_null_lam")
+        whole, clean_of, null_lam = made["whole"], made["clean"], made["null_lam"]
         if detect:
             t0 = time.perf_counter()
             opts = dict(damping=damping, included=tuple(included), inc_theta=inc_theta,

@@ -21,8 +21,12 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
                phase, phi_frames, bidx, complete, included, inc_theta, *, n_obs: int, n_null: int,
                alpha: float, seed: int, jobs: int, damping: float, smoothing, max_nfev: int,
                common: dict, base_rss: float, rho: float, budget: float, say,
-               cancel, cycles: np.ndarray | None = None) -> dict[str, Any]:
+               cancel, cycles: np.ndarray | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """p-values of the screened effects by a parametric bootstrap; updates ``ranking`` in place.
+
+    Returns the calibration's JSON-safe record and, for the detectability, what it made:
+    the whole recording's spline (``whole``), each generator law's null motion (``clean``)
+    and each screened effect's null Λ (``null_lam``).
 
     The null beats of an effect come from the closest law (lowest held-out error) among
     those that explain the motion at least as well as the (law, effect) pair, when there
@@ -131,7 +135,6 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
         "null_mean": _f(np.mean(null_lam[i])) if null_lam[i] else None,
         "null_max": _f(np.max(null_lam[i])) if null_lam[i] else None} for i in screened}
     out["replicates_run"] = int(sum(len(v) for v in null_lam.values()))
-    # for the detectability (popped by diagnose): the spline, the null motions, the null Λ
-    out["_whole"], out["_clean"] = whole, clean
-    out["_null_lam"] = {ranking[i].effect: list(null_lam[i]) for i in screened}
-    return out
+    made = {"whole": whole, "clean": clean,
+            "null_lam": {ranking[i].effect: list(null_lam[i]) for i in screened}}
+    return out, made
