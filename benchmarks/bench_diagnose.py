@@ -11,14 +11,19 @@ Cells: control-law family × hidden truth × quality.
 - qualities: 100 frames per beat at 0.1°, and 13 frames per beat at 1° (hand traces).
 
 Each (family, truth, quality) is simulated once until periodic; every draw adds fresh
-Gaussian angle noise; ``diagnose`` runs with its defaults (control law chosen by the
-criterion). Reported per cell: *found* (the true effect is the top effect and
+Gaussian angle noise; ``diagnose`` runs as ``cilia diagnose`` does by default: the control
+law chosen by the criterion, calibrated (``--null-beats`` null beats per screened effect,
+Holm over the effects tried, alpha 0.01). What ``--fast`` (the screen alone) would have
+said is read from the same run (each entry's ``screened``); its time is the total minus
+the calibration's. Reported per cell: *found* (the true effect is the top effect and
 significant), *false* (a significant effect other than the truth, or any on a null),
 *wrong pick* (the top effect is significant, unconfounded and not the truth), the median
 coefficient error of the true effect's own row, and the median runtime.
 
-Run: ``python benchmarks/bench_diagnose.py [--rods 20] [--draws 5] [--jobs 2]``; results
-also go to ``benchmarks/out/diagnose_matrix.csv``.
+Run: ``python benchmarks/bench_diagnose.py [--rods 20] [--draws 5] [--first-draw 0]
+[--jobs 2] [--null-beats 100] [--fast] [--csv out/diagnose_matrix.csv]``; rows are
+appended to the CSV as they are measured, the draw outermost; ``--table CSV`` prints a
+CSV's table.
 """
 
 from __future__ import annotations
@@ -76,74 +81,106 @@ def clean_beats(family: str, truth: str, n_rods: int):
             for fpb, _ in QUALITIES}
 
 
-def run(n_rods: int, draws: int, jobs: int, families, truths, path: Path) -> list[dict]:
-    """Every cell in turn; each row is appended to ``path`` as soon as it is measured."""
+def verdicts(effs, target: str | None, flag: str) -> tuple[bool, list[str], bool]:
+    """found, false discoveries, wrong pick, reading significance from ``flag``.
+
+    ``screened`` is what ``--fast`` (the screen alone) decides: its ranking puts the
+    screened effects first, by the error they leave; ``significant`` is the calibrated
+    verdict, and the ranking as it stands.
+    """
+    sig = [s for s in effs if getattr(s, flag)]
+    if flag == "screened":
+        top = min(sig, key=lambda s: s.error_after, default=effs[0])
+    else:
+        top = effs[0]
+    found = bool(target and top.effect == target and getattr(top, flag))
+    false = [s.effect for s in sig if s.effect != target]
+    wrong = bool(getattr(top, flag) and not top.confounded_with and top.effect != target)
+    return found, false, wrong
+
+
+def run(args: argparse.Namespace, path: Path) -> list[dict]:
+    """Every cell, the noise draw outermost (a run stopped early has every cell about
+    equally filled); each row is appended to ``path`` as soon as it is measured."""
     rows = []
-    for truth in truths:
-        for family in families:
+    made = {}
+    for truth in args.truths.split(","):
+        for family in args.families.split(","):
             t0 = time.perf_counter()
-            beats = clean_beats(family, truth, n_rods)
+            made[truth, family] = clean_beats(family, truth, args.rods)
             print(f"# {family}/{truth}: beats made in {time.perf_counter() - t0:.0f} s", flush=True)
+    for draw in range(args.first_draw, args.first_draw + args.draws):
+        for (truth, family), beats in made.items():
             coef = coefficients(family, truth)
+            target = truth if coef else None
             for fpb, noise in QUALITIES:
                 clean = beats[fpb]
-                for draw in range(draws):
-                    rng = np.random.default_rng(1000 + draw)
-                    phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(
-                        clean.phi_clean.shape)
-                    tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
-                                    source=f"{family}-{truth}-{fpb}-{draw}")
-                    t1 = time.perf_counter()
-                    d = diagnose(tr, n_jobs=jobs, simulate_angles=False)
-                    secs = time.perf_counter() - t1
-                    effs = [s for s in d.ranking if s.kind == "effect"]
-                    sig = [s.effect for s in effs if s.significant]
-                    top = effs[0]
-                    target = truth if coef else None
-                    found = bool(target and top.effect == target and top.significant)
-                    false = [e for e in sig if e != target]
-                    wrong = bool(top.significant and not top.confounded_with
-                                 and top.effect != target)
-                    err = err_main = np.nan
-                    if coef:
-                        own = next(s for s in effs if s.effect == target)
-                        errs = {k: abs(own.coefficients[k] / v - 1) for k, v in coef.items()}
-                        err = float(max(errs.values()))
-                        err_main = float(errs[MAIN[truth]])
-                    rows.append(dict(family=family, truth=truth, fpb=fpb, noise_deg=noise,
-                                     draw=draw, law=d.control["label"], top=top.effect,
-                                     found=found, false=";".join(false), wrong_pick=wrong,
-                                     coef_err=err, coef_err_main=err_main, seconds=secs,
-                                     base_error=d.base_error))
-                    with path.open("a", newline="") as fh:
-                        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-                        if fh.tell() == 0:
-                            w.writeheader()
-                        w.writerow(rows[-1])
-                    print(f"{family:6s} {truth:18s} {fpb:3d} {noise:3.1f}° #{draw} law {d.control['label']:16s} "
-                          f"top {top.effect:18s} sig {','.join(sig) or '-':30s} found {found!s:5s} "
-                          f"coef err {err:6.2f}  {secs:5.1f} s", flush=True)
+                rng = np.random.default_rng(1000 + draw)
+                phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
+                tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
+                                source=f"{family}-{truth}-{fpb}-{draw}")
+                t1 = time.perf_counter()
+                d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False,
+                             calibrate=not args.fast, n_null=args.null_beats, seed=draw)
+                secs = time.perf_counter() - t1
+                effs = [s for s in d.ranking if s.kind == "effect"]
+                row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
+                           law=d.control["label"], top=effs[0].effect)
+                for mode, flag in (("fast", "screened"), ("calibrated", "significant")):
+                    if mode == "calibrated" and args.fast:
+                        found, false, wrong = False, [], False
+                    else:
+                        found, false, wrong = verdicts(effs, target, flag)
+                    row |= {f"{mode}_found": found, f"{mode}_false": ";".join(false),
+                            f"{mode}_wrong_pick": wrong}
+                err = err_main = np.nan
+                if coef:
+                    own = next(s for s in effs if s.effect == target)
+                    errs = {k: abs(own.coefficients[k] / v - 1) for k, v in coef.items()}
+                    err = float(max(errs.values()))
+                    err_main = float(errs[MAIN[truth]])
+                cal = d.calibration.get("seconds", 0.0) if d.calibration else 0.0
+                row |= dict(coef_err=err, coef_err_main=err_main, fast_seconds=round(secs - cal, 1),
+                            seconds=round(secs, 1), base_error=d.base_error,
+                            p_values=";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
+                                              for s in effs if s.p_value is not None))
+                rows.append(row)
+                with path.open("a", newline="") as fh:
+                    w = csv.DictWriter(fh, fieldnames=list(row))
+                    if fh.tell() == 0:
+                        w.writeheader()
+                    w.writerow(row)
+                print(f"{family:6s} {truth:18s} {fpb:3d} {noise:3.1f}° #{draw} law {row['law']:16s} "
+                      f"top {row['top']:18s} found {row['calibrated_found']!s:5s} "
+                      f"false {row['calibrated_false'] or '-':20s} (fast: {row['fast_false'] or '-'}) "
+                      f"coef err {err:6.2f}  {secs:5.1f} s", flush=True)
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| family | truth | frames/beat, noise | found | false discoveries | wrong picks "
-           "| main coef. error (median) | all coef. (median max) | seconds (median) |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| family | truth | frames/beat, noise | beats | found | false discoveries | wrong picks "
+           "| fast: found / false | main coef. error (median) | all coef. (median max) "
+           "| seconds fast / calibrated (median) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["family"], r["truth"], r["fpb"], r["noise_deg"]) for r in rows},
                   key=lambda k: (k[0], list(TRUTHS).index(k[1]), -k[2]))
     for fam, tru, fpb, noise in keys:
         rs = [r for r in rows if (r["family"], r["truth"], r["fpb"], r["noise_deg"]) == (fam, tru, fpb, noise)]
         n = len(rs)
-        found = "–" if tru == "none" else f"{sum(r['found'] for r in rs)}/{n}"
-        false = sum(bool(r["false"]) for r in rs)
-        wrong = sum(r["wrong_pick"] for r in rs)
+
+        def cnt(k: str, rs=rs) -> int:
+            return sum(bool(r[k]) for r in rs)
+
+        found = "–" if tru == "none" else f"{cnt('calibrated_found')}/{n}"
+        found_f = "–" if tru == "none" else f"{cnt('fast_found')}/{n}"
         errs = [r["coef_err"] for r in rs if np.isfinite(r["coef_err"])]
         mains = [r["coef_err_main"] for r in rs if np.isfinite(r["coef_err_main"])]
         err = f"{100 * np.median(errs):.0f}%" if errs else "–"
         main = f"{100 * np.median(mains):.0f}%" if mains else "–"
-        out.append(f"| {fam} | {tru} | {fpb}, {noise:g}° | {found} | {false}/{n} | {wrong}/{n} | {main} "
-                   f"| {err} | {np.median([r['seconds'] for r in rs]):.1f} |")
+        out.append(f"| {fam} | {tru} | {fpb}, {noise:g}° | {n} | {found} | {cnt('calibrated_false')}/{n} "
+                   f"| {cnt('calibrated_wrong_pick')}/{n} | {found_f} / {cnt('fast_false')}/{n} | {main} "
+                   f"| {err} | {np.median([r['fast_seconds'] for r in rs]):.0f} / "
+                   f"{np.median([r['seconds'] for r in rs]):.0f} |")
     return "\n".join(out)
 
 
@@ -151,27 +188,30 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rods", type=int, default=20)
     ap.add_argument("--draws", type=int, default=5)
+    ap.add_argument("--first-draw", type=int, default=0, help="noise draws start here (seed 1000 + draw)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--null-beats", type=int, default=100)
+    ap.add_argument("--fast", action="store_true", help="the screen alone, as `cilia diagnose --fast`")
     ap.add_argument("--families", default="smooth,paper")
     ap.add_argument("--truths", default=",".join(TRUTHS))
+    ap.add_argument("--csv", type=Path, default=OUT / "diagnose_matrix.csv",
+                    help="rows are appended here")
     ap.add_argument("--table", type=Path, default=None,
                     help="only print the table of a CSV written before (e.g. a partial run)")
     args = ap.parse_args()
     if args.table:
         with args.table.open() as fh:
             rows = [dict(r, fpb=int(r["fpb"]), noise_deg=float(r["noise_deg"]),
-                         found=r["found"] == "True", wrong_pick=r["wrong_pick"] == "True",
                          coef_err=float(r["coef_err"]), coef_err_main=float(r["coef_err_main"]),
-                         seconds=float(r["seconds"])) for r in csv.DictReader(fh)]
+                         fast_seconds=float(r["fast_seconds"]), seconds=float(r["seconds"]),
+                         **{k: r[k] == "True" for k in r if k.endswith(("_found", "_wrong_pick"))})
+                    for r in csv.DictReader(fh)]
         print(table(rows))
         return
     OUT.mkdir(exist_ok=True)
-    path = OUT / "diagnose_matrix.csv"
-    path.unlink(missing_ok=True)
-    rows = run(args.rods, args.draws, args.jobs, args.families.split(","), args.truths.split(","),
-               path)
+    rows = run(args, args.csv)
     print(table(rows))
-    print(f"wrote {path}")
+    print(f"wrote {args.csv}")
 
 
 if __name__ == "__main__":

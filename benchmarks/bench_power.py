@@ -5,17 +5,33 @@ For each effect and quality (100 frames per beat at 0.1°, 13 at 1°; 3 beats):
 1. The *estimate*: one null beat of the family (no effect, one noise draw) is diagnosed
    with ``detect=True`` (candidates: the effect alone); its ``detectable_above`` is the size
    the method says this trace would find with 80% power.
-2. The *truth*: beats made by the family's own generator (its control, not the fitted one)
-   with the effect at multiples of that size, each with fresh noise, are diagnosed the same
-   way (calibrated, the same candidates, null beats and alpha); the found fraction at each
-   size is the empirical power, and its 80% point is read off as the estimate's is.
+2. The *truth*: beats with the effect at multiples of that size, each with fresh noise,
+   are diagnosed the same way (calibrated, the same candidates, null beats and alpha); the
+   found fraction at each size is the empirical power, and its 80% point is read off as
+   the estimate's is. Two kinds of truth beat (``--truth``):
+
+   - ``control``: the family's own control, unchanged, with the effect added. The beat's
+     shape changes with the effect: at 13 frames the sizes in question shrink the swing of
+     the middle hinges from about 190° to 7°.
+   - ``projected``: the question the estimate answers ("if this very beat carried the
+     effect"). The family's control is re-tuned, within its own class (M = 2 harmonics,
+     constant stiffness), so that with the effect acting the chain beats as near the
+     effect-free beat as that class allows (``synthetic.shape_kept_control``: inverse
+     dynamics on the known motion, truncated to the class; not the diagnosis's
+     identification from noisy data).
+   - ``exact``: the same in 24 harmonics, so that the beat is unchanged. No test can see
+     such an effect below the size where the motion loses that orbit: the data are the
+     null beat's.
 
 The ratio estimate / empirical 80% point should lie within 1/1.5 … 1.5 (issue 13).
 
 Run: ``python benchmarks/bench_power.py [--rods 8] [--family smooth] [--draws 5]
-[--effects fluid_drag,quadratic_damping] [--plot]``. Rows go to
-``benchmarks/out/power.csv`` as they are measured; ``--plot`` draws
-``benchmarks/out/power_curves.png`` from that CSV (matplotlib: ``pip install -e '.[bench]'``).
+[--effects fluid_drag,quadratic_damping] [--truth control|projected|exact]
+[--estimate-from CSV] [--plot]``. Rows go to ``benchmarks/out/power.csv``
+(``power_<truth>.csv`` for the other truths) as they are measured; ``--estimate-from`` takes the estimate row from
+an earlier CSV instead of measuring it again (the same null beat and seed); ``--plot``
+draws ``benchmarks/out/power_curves.png`` from the CSVs (matplotlib:
+``pip install -e '.[bench]'``).
 """
 
 from __future__ import annotations
@@ -32,7 +48,7 @@ from bench_diagnose import PHASE_OFFSET, QUALITIES, control_for
 from cilia_core.detect import power_crossing
 from cilia_core.diagnose import diagnose
 from cilia_core.effects import make_effect
-from cilia_core.synthetic import generate_beat
+from cilia_core.synthetic import generate_beat, shape_kept_control
 from cilia_core.trace import make_trace
 
 OUT = Path(__file__).resolve().parent / "out"
@@ -41,9 +57,17 @@ FIELDS = ["effect", "family", "fpb", "noise_deg", "kind", "multiple", "coefficie
           "found", "p_adjusted", "seconds"]
 
 
-def beat(family: str, effect: str | None, coef: dict[str, float] | None, n_rods: int, fpb: int):
+def beat(family: str, effect: str | None, coef: dict[str, float] | None, n_rods: int, fpb: int,
+         truth: str = "control"):
     extras = [make_effect(effect).bind(coef, n_rods=n_rods)] if effect and coef else []
-    ctl = control_for(family, n_rods, extras)
+    if truth in ("projected", "exact"):
+        if family != "smooth":
+            raise SystemExit(f"--truth {truth} needs the smooth family (constant stiffness)")
+        ctl = control_for(family, n_rods, [])
+        if extras:
+            ctl = shape_kept_control(ctl, extras, n_harmonics=24 if truth == "exact" else None)
+    else:
+        ctl = control_for(family, n_rods, extras)
     return generate_beat(ctl, extras=extras, frames_per_beat=fpb, n_beats=3, noise_deg=0.0,
                          phase_offset=PHASE_OFFSET[family])
 
@@ -67,25 +91,33 @@ def run(args: argparse.Namespace, path: Path) -> None:
                 opts = dict(candidates=(effect,), control=args.control, simulate_angles=False,
                             calibrate=True, n_null=args.null_beats, n_jobs=args.jobs)
                 t0 = time.perf_counter()
-                tr = noisy(beat(args.family, None, None, args.rods, fpb), noise, 9000, "null")
-                d = diagnose(tr, detect=True, detect_replicates=args.detect_draws, **opts)
-                det = d.calibration["detectability"][effect]
-                above = det["detectable_above"]
-                if det["status"] == "above_range":  # not seen even at the largest size: check there
-                    above = {k: max(det["scales"]) * v for k, v in det["reference"].items()}
-                w.writerow(dict(effect=effect, family=args.family, fpb=fpb, noise_deg=noise,
-                                kind="estimate", multiple=1.0, coefficients=json.dumps(above),
-                                draw=-1, found=det["status"], p_adjusted="",
-                                seconds=f"{time.perf_counter() - t0:.1f}"))
+                old = earlier_estimate(args.estimate_from, effect, args.family, fpb)
+                if old is not None:
+                    above = json.loads(old["coefficients"])
+                    w.writerow(old)
+                    print(f"{effect} {fpb} fpb: estimate {above} ({old['found']}, from "
+                          f"{args.estimate_from})", flush=True)
+                else:
+                    tr = noisy(beat(args.family, None, None, args.rods, fpb), noise, 9000, "null")
+                    d = diagnose(tr, detect=True, detect_replicates=args.detect_draws, **opts)
+                    det = d.calibration["detectability"][effect]
+                    above = det["detectable_above"]
+                    if det["status"] == "above_range":  # not seen even at the largest size: check there
+                        above = {k: max(det["scales"]) * v for k, v in det["reference"].items()}
+                    w.writerow(dict(effect=effect, family=args.family, fpb=fpb, noise_deg=noise,
+                                    kind="estimate", multiple=1.0, coefficients=json.dumps(above),
+                                    draw=-1, found=det["status"], p_adjusted="",
+                                    seconds=f"{time.perf_counter() - t0:.1f}"))
+                    print(f"{effect} {fpb} fpb: estimate {above} ({det['status']}, "
+                          f"{time.perf_counter() - t0:.0f} s; sizes {det['scales']} × "
+                          f"{det['reference']}, found {det['found']} of {det['replicates']})",
+                          flush=True)
                 fh.flush()
-                print(f"{effect} {fpb} fpb: estimate {above} ({det['status']}, "
-                      f"{time.perf_counter() - t0:.0f} s; sizes {det['scales']} × {det['reference']}, "
-                      f"found {det['found']} of {det['replicates']})", flush=True)
                 if not above:
                     continue
                 for m in MULTIPLES:
                     coef = {k: m * v for k, v in above.items()}
-                    clean = beat(args.family, effect, coef, args.rods, fpb)
+                    clean = beat(args.family, effect, coef, args.rods, fpb, args.truth)
                     for draw in range(args.draws):
                         t1 = time.perf_counter()
                         tr = noisy(clean, noise, 100 * draw + int(10 * m), f"{effect}-{m}-{draw}")
@@ -98,6 +130,14 @@ def run(args: argparse.Namespace, path: Path) -> None:
                                         seconds=f"{time.perf_counter() - t1:.1f}"))
                         fh.flush()
                     print(f"  ×{m}: done", flush=True)
+
+
+def earlier_estimate(path: Path | None, effect: str, family: str, fpb: int) -> dict | None:
+    if path is None:
+        return None
+    rows = [r for r in csv.DictReader(path.open()) if r["kind"] == "estimate"
+            and (r["effect"], r["family"], int(r["fpb"])) == (effect, family, fpb)]
+    return rows[-1] if rows else None
 
 
 def curves(path: Path) -> list[dict]:
@@ -179,10 +219,18 @@ def main() -> None:
     ap.add_argument("--null-beats", type=int, default=30)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--fpb", type=int, default=0, help="only this quality (100 or 13 frames per beat)")
-    ap.add_argument("--csv", type=Path, default=OUT / "power.csv")
+    ap.add_argument("--truth", default="control", choices=["control", "projected", "exact"],
+                    help="the truth beats: the family's control plus the effect, or that control "
+                         "re-tuned (in its class, or exactly) to keep the beat with the effect")
+    ap.add_argument("--estimate-from", type=Path, default=None,
+                    help="take the estimate row from this CSV instead of measuring it")
+    ap.add_argument("--csv", type=Path, default=None,
+                    help="default: out/power.csv (out/power_<truth>.csv for the other truths)")
     ap.add_argument("--plot", action="store_true", help="only draw the plot and print the table")
     args = ap.parse_args()
     OUT.mkdir(exist_ok=True)
+    if args.csv is None:
+        args.csv = OUT / ("power.csv" if args.truth == "control" else f"power_{args.truth}.csv")
     if not args.plot:
         run(args, args.csv)
     cs = curves(args.csv)

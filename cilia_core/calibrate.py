@@ -91,13 +91,17 @@ def null_motion(
     smooth: SmoothBeat | None = None,
     sigma: float = 0.0,
     cycles: np.ndarray | None = None,
+    added: Sequence[Effect] = (),
+    added_theta: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """The noise-free angles (frames, N) of the model without the tested effect, at ``phase``.
 
     The control of ``spec`` (with ``effects`` at ``theta``) is identified on the whole
-    recording, run until two cycles differ by < 1e-5 rad (or, for a motion that drifts
-    by a constant step instead of settling, until that step is below 5% of the noise
-    ``sigma``), and sampled at the frames' phases. A model that never settles (a poor
+    recording; ``added`` effects (at ``added_theta``) act in the forward run only, on that
+    same control (detectability's alternative beats). The motion is run until two
+    cycles differ by < 1e-5 rad (or, for a motion that drifts by a constant step instead
+    of settling, until that step is below 5% of the noise ``sigma``), and sampled at the
+    frames' phases. A model that never settles (a poor
     model of a large effect's beat can do that) is, when the frames' times in cycles
     ``cycles`` are given, run instead over the recording itself from the data's state at
     the first frame and sampled at each frame's time. Also returns the RMS distance (rad)
@@ -109,6 +113,8 @@ def null_motion(
     ctl = identify_control(fold, spec, effects=effects, theta=theta, stiffness_max=stiffness_max,
                            functional=functional)
     extras = bound_effects(fold, effects, theta)
+    if added:
+        extras = [*extras, *bound_effects(fold, added, added_theta)]
     phi0, dphi0 = fold.state0(spec.shift)
     common = dict(damping=damping, extras=extras, method="BDF3")
     try:
@@ -241,8 +247,9 @@ def alternative_scores(
 ) -> float | list[ReplicateScore | None] | str:
     """Scores of the fitted model *with* ``effect`` at ``theta``: the beat a trace would show.
 
-    The control is re-identified on the whole recording around the effect (so the beat
-    stays this trace's beat), run until periodic and sampled at the frames' phases. With
+    The trace's fitted control (the null model's, identified without the effect) drives
+    the chain with the effect acting, run until periodic and sampled at the frames'
+    phases: the cilium's motor as measured, in a medium with the effect. With
     ``misfit_only`` the noise-free beat's held-out RSS under ``spec`` without the effect
     is returned; otherwise each seed adds fresh noise of ``alt["sigma"]`` and is scored as
     :func:`score_replicate` scores a trace (None for a replicate whose scoring failed).
@@ -257,7 +264,8 @@ def alternative_scores(
             clean = known
         else:
             clean, _ = null_motion(alt["phase"], alt["phi"], spec, damping=opt["damping"],
-                                   effects=(*inc, effect), theta=np.concatenate([inc_th, theta]),
+                                   effects=inc, theta=inc_th if inc_th.size else None,
+                                   added=(effect,), added_theta=np.asarray(theta, dtype=float),
                                    smoothing=opt["smoothing"], smooth=alt["whole"],
                                    sigma=alt["sigma"], cycles=alt.get("cycles"), **common)
     except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:

@@ -7,10 +7,10 @@ show drag of a plausible size (docs/model.md, "Detectability"). For each candida
    wall drag keep ξ_n = 2ξ_t (slender-body theory); each coefficient starts at its search
    scale, the value whose force is 10% of the active force. The answer is the multiple
    s·θ_ref that the diagnosis finds with 80% power.
-2. **Alternative beats.** The fitted model *with* the effect at s·θ_ref: the control is
-   re-identified on the whole recording around the effect, so the beat stays this trace's
-   beat; run until periodic, sampled at the trace's own frame phases, plus fresh noise of
-   the trace's σ̂ (:func:`cilia_core.calibrate.alternative_scores`).
+2. **Alternative beats.** The trace's fitted control (the null model's) driving the chain
+   with the effect at s·θ_ref acting: the motor as measured, in a medium with the effect.
+   Run until periodic, sampled at the trace's own frame phases, plus fresh noise of the
+   trace's σ̂ (:func:`cilia_core.calibrate.alternative_scores`).
 3. **A first guess without noise.** The extra held-out error m(s) the law alone leaves on
    the noise-free beat, at s = 1 and 8 (a power law between them), against what the
    screen needs given the held-out error R₀ the law with the effect leaves on the trace: a gain g needs
@@ -44,10 +44,6 @@ NULL_REPLICATES = 19  # null beats per effect for the test's threshold, when the
 SPREAD = (0.6, 1.0, 1.6)  # multiples of the guess in the first round
 GUESS_AT = (1.0, 8.0)  # noise-free misfits at these multiples of θ_ref
 MAX_ROUNDS = 4
-#: at this many frames per beat or fewer the limit is flagged as optimistic: measured by
-#: benchmarks/bench_power.py at 13 frames per beat and 1°, fluid drag estimated at ξ_n ≈ 617
-#: was found in 0 of 20 beats up to twice that (at 100 frames the estimates were within 1.25×)
-SPARSE_FRAMES = 20
 #: coefficient mixes that grow together; any other coefficient grows alone, at its search scale
 DIRECTIONS: dict[str, dict[str, float]] = {"fluid_drag": {"xi_t": 1.0, "xi_n": 2.0},
                                            "wall_drag": {"xi_t": 1.0, "xi_n": 2.0}}
@@ -71,21 +67,17 @@ class Detectability:
     alpha: float
     power: float = POWER
     message: str = ""
-    optimistic: bool = False  # few frames per beat: measured to be too low there (see SPARSE_FRAMES)
 
     def sentence(self) -> str:
         """What the trace could and could not have shown, in words."""
         name = self.effect.replace("_", " ")
         size = ", ".join(f"{k} ≈ {v:.3g}" for k, v in (self.detectable_above or {}).items())
-        warn = (f"; at {SPARSE_FRAMES} or fewer frames per beat this limit was measured to be too low "
-                "(fluid drag at 13 frames and 1°: not found at twice it), so it is a lower bound"
-                if self.optimistic else "")
         if self.status == "estimated":
             return (f"{name} below {size} cannot be seen in this trace "
-                    f"({self.power:.0%} power at alpha {self.alpha:g}{warn})")
+                    f"({self.power:.0%} power at alpha {self.alpha:g})")
         if self.status == "below_range":
             return (f"{name} is seen even at {size}, the smallest size simulated: the limit lies "
-                    f"lower{warn}")
+                    "lower")
         if self.status == "above_range":
             top = max(self.scales) if self.scales else 0.0
             big = ", ".join(f"{k} ≈ {top * v:.3g}" for k, v in self.reference.items())
@@ -98,7 +90,7 @@ class Detectability:
                 "scales": list(self.scales), "found": list(self.found),
                 "replicates": self.replicates, "null_replicates": self.null_replicates,
                 "law": self.law, "guess": self.guess, "alpha": self.alpha, "power": self.power,
-                "sentence": self.sentence(), "message": self.message, "optimistic": self.optimistic}
+                "sentence": self.sentence(), "message": self.message}
 
 
 def reference_theta(fold: Fold, spec: LawSpec, effect: Effect) -> np.ndarray:
@@ -197,7 +189,6 @@ def detectability(
     """
     t_start = time.perf_counter()
     n_tests = sum(1 for sc in ranking if sc.kind == "effect")
-    frames_per_beat = np.asarray(alt["phase"]).size / max(1, len(alt["beats"]))
     inflation = (1 + rho) / (1 - rho)
     eff = {e.name: e for e in cand}
     names = [sc.effect for sc in ranking if sc.kind == "effect" and sc.effect in eff
@@ -292,5 +283,5 @@ def detectability(
             reference={c: float(v) for c, v in zip(e.coefficients, ref[nm], strict=True)},
             scales=tuple(float(s) for s in sc), found=tuple(int(x) for x in k), replicates=replicates,
             null_replicates=len(nulls[nm]), law=laws[nm].label, guess=guess[nm], alpha=alpha,
-            message=msg, optimistic=bool(frames_per_beat <= SPARSE_FRAMES))
+            message=msg)
     return out

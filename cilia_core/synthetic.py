@@ -15,7 +15,7 @@ from .chain import to_relative
 from .effects import make_effect
 from .errors import CiliaInputError
 from .forward import Control, ExtraForce, simulate_periodic
-from .laws import travelling_wave_control
+from .laws import SmoothControl, harmonic_basis, travelling_wave_control
 from .trace import Trace, make_trace
 
 
@@ -158,6 +158,39 @@ def generate_beat(
         trace=trace, control=control, damping=damping, cycles=cycles, phi_clean=clean,
         reset_interval=reset,
     )
+
+
+def shape_kept_control(
+    control: SmoothControl,
+    extras: Sequence[ExtraForce],
+    *,
+    damping: float = 5000.0,
+    n_harmonics: int | None = None,
+    n_samples: int = 400,
+) -> SmoothControl:
+    """A smooth control that, with ``extras`` acting, beats as near ``control``'s beat as it can.
+
+    For the question a detectability limit answers, "if this very beat carried the
+    effect": the motor must then have supplied the effect's force too. Along the
+    effect-free periodic motion the control's force d(t) = cψ⁰(t) becomes
+    d(t) − Q^rel_extra(φ, φ̇) (inverse dynamics on the known motion, not an identification
+    from data), kept to ``n_harmonics`` harmonics (default: the control's own, its class).
+    With many harmonics the beat is the same (a dataset no test could tell apart); within
+    the class it is the nearest that class allows. Stiffness is unchanged. Instantaneous
+    extras only.
+    """
+    if not isinstance(control, SmoothControl):
+        raise CiliaInputError("shape_kept_control needs a smooth control (constant stiffness)")
+    phi0 = np.cumsum(control.psi0_at(np.zeros(1))[0])
+    res, _ = simulate_periodic(control, damping=damping, phi0=phi0, n_eval=n_samples,
+                               method="BDF3", tol=1e-7)
+    q = np.zeros_like(res.phi)
+    for ex in extras:
+        q += np.array([ex.q_rel(p, v) for p, v in zip(res.phi, res.dphi, strict=True)])
+    d = control.d_at(res.t) - q
+    basis = harmonic_basis(res.t, control.n_harmonics if n_harmonics is None else n_harmonics)
+    coef = np.linalg.lstsq(basis, d, rcond=None)[0]
+    return SmoothControl.build(control.stiffness, coef, n_intervals=control.n_intervals)
 
 
 def _with_reset(control: Control, reset: np.ndarray) -> Control:

@@ -125,14 +125,18 @@ def test_cli_asks_for_the_detectability_and_prints_it(monkeypatch, capsys):
     capsys.readouterr()
 
 
-def test_a_limit_at_few_frames_per_beat_says_it_is_optimistic():
-    """Measured (bench_power.py): at 13 frames per beat the estimate was too low, so it says so."""
+def test_the_limit_is_said_in_words_for_each_outcome():
     from cilia_core.detect import Detectability
 
-    kw = dict(effect="fluid_drag", status="estimated", detectable_above={"xi_t": 3.0, "xi_n": 6.0},
+    kw = dict(effect="fluid_drag", detectable_above={"xi_t": 3.0, "xi_n": 6.0},
               reference={"xi_t": 1.0, "xi_n": 2.0}, scales=(2.0, 4.0), found=(2, 8), replicates=8,
               null_replicates=19, law="smooth M=2", guess=3.0, alpha=0.01)
-    plain, sparse = Detectability(**kw), Detectability(**kw, optimistic=True)
-    assert plain.sentence().startswith("fluid drag below xi_t ≈ 3, xi_n ≈ 6 cannot be seen")
-    assert "lower bound" not in plain.sentence()
-    assert "lower bound" in sparse.sentence() and sparse.to_json()["optimistic"] is True
+    est = Detectability(status="estimated", **kw)
+    assert est.sentence() == ("fluid drag below xi_t ≈ 3, xi_n ≈ 6 cannot be seen in this trace "
+                              "(80% power at alpha 0.01)")
+    assert est.to_json()["sentence"] == est.sentence()
+    low = Detectability(status="below_range", **kw)
+    assert low.sentence().startswith("fluid drag is seen even at xi_t ≈ 3, xi_n ≈ 6")
+    high = Detectability(status="above_range", **{**kw, "detectable_above": None})
+    assert high.sentence() == ("fluid drag cannot be seen in this trace even at xi_t ≈ 4, xi_n ≈ 8, "
+                               "the largest size simulated")

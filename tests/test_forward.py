@@ -259,3 +259,22 @@ def test_chain_path_matches_dense_kernels(n, with_extras):
         K._stage_solve_chain_into(lu, piv, dyn._adiag, g, jc, js, jw, 5000.0, not with_extras, dm, 300.0, r,
                                   b, np.empty(n), np.empty(n))
         assert np.abs(b - a).max() <= 1e-11 * np.abs(a).max()
+
+
+def test_shape_kept_control_beats_as_before_with_the_effect_acting():
+    """bench_power's shape-kept truth: the same beat with drag, the motor paying for it."""
+    from cilia_core.effects import make_effect
+    from cilia_core.laws import travelling_wave_control
+    from cilia_core.synthetic import generate_beat, shape_kept_control
+
+    ctl = travelling_wave_control(3)
+    drag = [make_effect("fluid_drag").bind({"xi_t": 50.0, "xi_n": 100.0}, n_rods=3)]
+    before = generate_beat(ctl, frames_per_beat=20).phi_clean
+    kept = generate_beat(shape_kept_control(ctl, drag, n_harmonics=24), extras=drag,
+                         frames_per_beat=20).phi_clean
+    near = generate_beat(shape_kept_control(ctl, drag), extras=drag, frames_per_beat=20).phi_clean
+    changed = generate_beat(ctl, extras=drag, frames_per_beat=20).phi_clean
+    assert np.max(np.abs(kept - before)) < 1e-4
+    miss, moved = np.max(np.abs(near - before)), np.max(np.abs(changed - before))
+    assert moved > 0.05  # the drag alone does change the beat
+    assert 1e-4 < miss < 0.5 * moved  # within the class (M = 2): nearer, not the same
