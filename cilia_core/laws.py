@@ -163,6 +163,13 @@ def identify_smooth(
     h = harmonic_basis(t, n_harmonics)  # (G, K)
     k = h.shape[1]
     nv = n * (k + 1) + p
+    if p == 0:  # no θ: the rods' problems are independent (the trajectory search's inner solve)
+        if weak_intervals is not None and (phi is None or dphi is None or damping is None):
+            raise ValueError("the weak smooth law needs phi, dphi and damping")
+        x, a3 = _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping,
+                               force)
+        return _smooth_result(x, np.einsum("giv,iv->gi", a3, x), psi, target, n_harmonics,
+                              n_intervals, weak_intervals, labels, 1, _BY_ROD, np.zeros(0))
     a = np.zeros((g, n, nv))
     for i in range(n):
         a[:, i, i * (k + 1)] = -psi[:, i]
@@ -193,10 +200,19 @@ def identify_smooth(
     if sol.status < 0:
         raise CiliaSolverError(f"smooth law: bounded least squares failed: {sol.message}")
     x = sol.x / scale
-    blocks = x[: n * (k + 1)].reshape(n, k + 1)
+    return _smooth_result(x[: n * (k + 1)].reshape(n, k + 1), (a @ x).reshape(g, n), psi, target,
+                          n_harmonics, n_intervals, weak_intervals, labels, int(sol.status),
+                          str(sol.message), x[n * (k + 1) :])
+
+
+_BY_ROD = "exact: one rod at a time (no θ), the stiffness clipped to its bounds"
+
+
+def _smooth_result(blocks, model, psi, target, n_harmonics, n_intervals, weak_intervals, labels,
+                   status, message, theta) -> Identification:
+    g, n = psi.shape
+    p = theta.size
     stiff, d_coef = blocks[:, 0], blocks[:, 1:].T
-    theta = x[n * (k + 1) :]
-    model = (a @ x).reshape(g, n)
     resid = model - np.asarray(target, dtype=float)
     ctl = SmoothControl.build(stiff, d_coef, n_intervals=n_intervals)
     plo, phi_ = psi0_bounds(n)
@@ -205,11 +221,51 @@ def identify_smooth(
         c=ctl.c, psi0=ctl.psi0, d=ctl.c * ctl.psi0,
         reset_interval=np.argmax(psi, axis=0) * n_intervals // g,
         cost=np.sum(resid**2, axis=0) / g, bound_active=bound_active, law="smooth",
-        status=int(sol.status), message=str(sol.message), n_params=int(nv), control=ctl,
+        status=status, message=message, n_params=int(blocks.size + p), control=ctl,
         theta=theta, labels=list(labels or [("", "")] * p)[:p], model=model, residual=resid,
-        info={"status": int(sol.status), "message": str(sol.message), "n_harmonics": n_harmonics,
+        info={"status": status, "message": message, "n_harmonics": n_harmonics,
               "functional": "strong" if weak_intervals is None else "weak"},
     )
+
+
+def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping, force):
+    """The smooth law without θ: N independent problems of K + 1 unknowns (c_i, d_i harmonics).
+
+    Each rod's columns meet only its own rows, so the joint problem is block diagonal; only
+    c_i is bounded, and the partial minimum over d_i is a convex function of c_i, so the
+    bounded minimiser is the free one with c_i clipped to [0, c_max] and d_i re-solved.
+    The same scaled, floored Gram matrix as :func:`_normal_factor` is used, so the result is
+    the joint bounded least squares' own (tests/test_laws.py checks it against BVLS).
+    Returns x (N, K + 1) and the design (G, N, K + 1).
+    """
+    g, n = psi.shape
+    k = h.shape[1]
+    a3 = np.empty((g, n, k + 1))
+    a3[:, :, 0] = -psi
+    a3[:, :, 1:] = h[:, None, :]
+    if weak_intervals is None:
+        a_fit, y_fit = a3, np.asarray(target, dtype=float)
+    else:
+        w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force)
+        mw = g // weak_intervals
+        aw = np.einsum("km,lmiv->lkiv", w, a3.reshape(weak_intervals, mw, n, k + 1))
+        a_fit = aw.reshape(-1, n, k + 1) * np.sqrt(wscale)
+        y_fit = rhs.reshape(-1, n) * np.sqrt(wscale)
+    scale = np.sqrt(np.einsum("riv,riv->iv", a_fit, a_fit))  # (N, K + 1) column norms
+    scale = np.where(scale > 0, scale, 1.0)
+    gram = np.einsum("riv,riu->ivu", a_fit, a_fit) / (scale[:, :, None] * scale[:, None, :])
+    b = np.einsum("riv,ri->iv", a_fit, y_fit) / scale
+    ev, vec = np.linalg.eigh(gram)
+    ev = np.maximum(ev, 1e-13 * max(float(ev.max(initial=0.0)), 1e-300))  # as _normal_factor
+    gram = np.einsum("ivk,ik,iuk->ivu", vec, ev, vec)
+    x = np.linalg.solve(gram, b[:, :, None])[:, :, 0]
+    lo, hi = 0.0, stiffness_max * scale[:, 0]
+    out = (x[:, 0] < lo) | (x[:, 0] > hi)
+    for i in np.flatnonzero(out):  # c_i on its bound: re-solve d_i
+        c = min(max(x[i, 0], lo), hi[i])
+        x[i, 0] = c
+        x[i, 1:] = np.linalg.solve(gram[i, 1:, 1:], b[i, 1:] - gram[i, 1:, 0] * c)
+    return x / scale, a3
 
 
 def _normal_factor(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

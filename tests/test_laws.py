@@ -133,3 +133,43 @@ def test_fit_routes_the_smooth_law_and_effects():
     assert with_eff.params["n_params"] == base.params["n_params"] + 1
     assert with_eff.K_mean < 0.5 * base.K_mean
     assert with_eff.to_json()["effects"]["quadratic_damping"]["b2"] > 0
+
+
+@pytest.mark.parametrize("weak", [None, 20])
+def test_smooth_law_without_effects_matches_a_general_bounded_solver(weak):
+    """Without θ the smooth law is solved one rod at a time (the trajectory search's inner
+    solve); it must be the joint bounded least squares' minimiser, bounds active included."""
+    from scipy.optimize import lsq_linear
+
+    from cilia_core.identify import weak_parts
+
+    t, phi, dphi = _motion(n=5, g=200, seed=4)
+    n, g = 5, 200
+    psi = to_relative(phi)
+    rng = np.random.default_rng(5)
+    y = 4e4 * rng.uniform(-1, 1, n) * psi + 2e3 * rng.standard_normal((g, n))  # some c < 0
+    smax = 3e4 if weak is None else 2e3  # (the weak form's target comes from the motion)
+    fit = identify_smooth(t, psi, y, n_harmonics=2, stiffness_max=smax, weak_intervals=weak,
+                          phi=phi, dphi=dphi, damping=5000.0)
+    h = harmonic_basis(t, 2)
+    k = h.shape[1]
+    a = np.zeros((g, n, n * (k + 1)))
+    for i in range(n):
+        a[:, i, i * (k + 1)] = -psi[:, i]
+        a[:, i, i * (k + 1) + 1 : (i + 1) * (k + 1)] = h
+    if weak is None:
+        a_fit, y_fit = a.reshape(g * n, -1), y.reshape(-1)
+    else:
+        w, _, rhs, _ = weak_parts(phi, dphi, weak, 5000.0)
+        a_fit = np.einsum("km,lmiv->lkiv", w, a.reshape(weak, g // weak, n, -1)).reshape(-1, a.shape[2])
+        y_fit = rhs.reshape(-1)
+    lo, hi = np.full(a.shape[2], -np.inf), np.full(a.shape[2], np.inf)
+    lo[:: k + 1], hi[:: k + 1] = 0.0, smax
+    sc = np.linalg.norm(a_fit, axis=0)
+    ref = lsq_linear(a_fit / sc, y_fit, bounds=(lo * sc, hi * sc), method="bvls", tol=1e-14).x / sc
+    ref = ref.reshape(n, k + 1)
+    stiff = fit.control.stiffness
+    assert np.any(stiff == 0.0) and np.any(stiff == smax), "both bounds are exercised"
+    np.testing.assert_allclose(stiff, ref[:, 0], rtol=1e-8, atol=1e-6 * smax)
+    np.testing.assert_allclose(fit.control.d_coef, ref[:, 1:].T, rtol=1e-7,
+                               atol=1e-9 * np.abs(ref[:, 1:]).max())
