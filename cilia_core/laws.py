@@ -265,6 +265,8 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
         c = min(max(x[i, 0], lo), hi[i])
         x[i, 0] = c
         x[i, 1:] = np.linalg.solve(gram[i, 1:, 1:], b[i, 1:] - gram[i, 1:, 0] * c)
+    if not np.all(np.isfinite(x)):
+        raise CiliaSolverError("smooth law: the per-rod solve gave non-finite values")
     return x / scale, a3
 
 

@@ -254,7 +254,11 @@ def test_app_refit_reuses_the_core_cache(trace):
 
 
 def test_a_smooth_law_solver_that_stops_short_is_flagged(trace, monkeypatch):
-    """lsq_linear's status 0 (iteration limit) reaches the fit's problems as optimiser_failed."""
+    """lsq_linear's status 0 (iteration limit) reaches the fit's problems as optimiser_failed.
+
+    With an effect on, θ is fitted jointly, by lsq_linear's BVLS (without one, the smooth
+    law is solved in closed form, one rod at a time, and has no iteration to stop short).
+    """
     import scipy.optimize
 
     from cilia_core import laws
@@ -267,8 +271,10 @@ def test_a_smooth_law_solver_that_stops_short_is_flagged(trace, monkeypatch):
         return sol
 
     monkeypatch.setattr(laws, "lsq_linear", stops_short)
-    res = fit(trace, control="smooth", n_intervals=10, verify=False, cache=None)
+    opts = dict(control="smooth", n_intervals=10, verify=False, cache=None,
+                effects=("quadratic_damping",))
+    res = fit(trace, **opts)
     assert "optimiser_failed" in [p.kind for p in res.problems] and not res.ok
     monkeypatch.setattr(laws, "lsq_linear", real)
-    res = fit(trace, control="smooth", n_intervals=10, verify=False, cache=None)
+    res = fit(trace, **opts)
     assert "optimiser_failed" not in [p.kind for p in res.problems]
