@@ -166,10 +166,12 @@ def test_a_solver_failure_reaches_the_caller(monkeypatch):
     def broken(*args, **kwargs):
         return OptimizeResult(x=np.zeros(args[0].shape[1]), status=-1, message="broken on purpose")
 
+    # BVLS runs where θ is fitted jointly with the law (an effect's start); the law alone is
+    # solved in closed form, rod by rod
     monkeypatch.setattr(laws, "lsq_linear", broken)
     with pytest.raises(CiliaSolverError, match="broken on purpose"):
         diagnose(load_trace(SAMPLES / "hidden_2.csv"), control="smooth", law_size=2,
-                 candidates=(), n_jobs=1)
+                 candidates=("quadratic_damping",), n_jobs=1)
 
 
 def test_bad_options():
