@@ -23,7 +23,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_diagnose import PHASE_OFFSET, QUALITIES, clean_beats, coefficients
+from bench_diagnose import (
+    PHASE_OFFSET,
+    QUALITIES,
+    append_row,
+    clean_beats,
+    coefficients,
+    p_values,
+)
 
 from cilia_core.diagnose import diagnose
 from cilia_core.trace import make_trace
@@ -65,15 +72,10 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                 row["fast_seconds"] = round(secs - d.calibration.get("seconds", 0.0), 1)
                 row["calibrated_seconds"] = round(secs, 1)
                 row["noise_deg_est"] = round(float(d.calibration["noise_deg"]), 4)
-                row["p_values"] = ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
-                                          for s in effs if s.p_value is not None)
+                row["p_values"] = p_values(effs)
                 row["law"] = d.control["label"]
                 rows.append(row)
-                with path.open("a", newline="") as fh:
-                    w = csv.DictWriter(fh, fieldnames=list(row))
-                    if fh.tell() == 0:
-                        w.writeheader()
-                    w.writerow(row)
+                append_row(path, row)
                 print(row, flush=True)
     return rows
 

@@ -81,6 +81,21 @@ def clean_beats(family: str, truth: str, n_rods: int):
             for fpb, _ in QUALITIES}
 
 
+def p_values(effs) -> str:
+    """"effect=p/p_adjusted;…" of the effects tested."""
+    return ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}" for s in effs
+                    if s.p_value is not None)
+
+
+def append_row(path: Path, row: dict) -> None:
+    """One CSV row, with the header when the file is new: a stopped run keeps what it measured."""
+    with path.open("a", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(row))
+        if fh.tell() == 0:
+            w.writeheader()
+        w.writerow(row)
+
+
 def verdicts(effs, target: str | None, flag: str) -> tuple[bool, list[str], bool]:
     """found, false discoveries, wrong pick, reading significance from ``flag``.
 
@@ -141,15 +156,9 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                     err_main = float(errs[MAIN[truth]])
                 cal = d.calibration.get("seconds", 0.0) if d.calibration else 0.0
                 row |= dict(coef_err=err, coef_err_main=err_main, fast_seconds=round(secs - cal, 1),
-                            seconds=round(secs, 1), base_error=d.base_error,
-                            p_values=";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}"
-                                              for s in effs if s.p_value is not None))
+                            seconds=round(secs, 1), base_error=d.base_error, p_values=p_values(effs))
                 rows.append(row)
-                with path.open("a", newline="") as fh:
-                    w = csv.DictWriter(fh, fieldnames=list(row))
-                    if fh.tell() == 0:
-                        w.writeheader()
-                    w.writerow(row)
+                append_row(path, row)
                 print(f"{family:6s} {truth:18s} {fpb:3d} {noise:3.1f}° #{draw} law {row['law']:16s} "
                       f"top {row['top']:18s} found {row['calibrated_found']!s:5s} "
                       f"false {row['calibrated_false'] or '-':20s} (fast: {row['fast_false'] or '-'}) "
