@@ -163,9 +163,9 @@ def identify_smooth(
     h = harmonic_basis(t, n_harmonics)  # (G, K)
     k = h.shape[1]
     nv = n * (k + 1) + p
+    if weak_intervals is not None and (phi is None or dphi is None or damping is None):
+        raise ValueError("the weak smooth law needs phi, dphi and damping")
     if p == 0:  # no θ: the rods' problems are independent (the trajectory search's inner solve)
-        if weak_intervals is not None and (phi is None or dphi is None or damping is None):
-            raise ValueError("the weak smooth law needs phi, dphi and damping")
         x, a3 = _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping,
                                force)
         return _smooth_result(x, np.einsum("giv,iv->gi", a3, x), psi, target, n_harmonics,
@@ -179,8 +179,6 @@ def identify_smooth(
     if weak_intervals is None:
         a_fit, y_fit = a_rows, np.asarray(target, dtype=float).reshape(g * n)
     else:
-        if phi is None or dphi is None or damping is None:
-            raise ValueError("the weak smooth law needs phi, dphi and damping")
         w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force)
         mw = g // weak_intervals
         aw = np.einsum("km,lmiv->lkiv", w, a.reshape(weak_intervals, mw, n, nv))
@@ -234,8 +232,9 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     Each rod's columns meet only its own rows, so the joint problem is block diagonal; only
     c_i is bounded, and the partial minimum over d_i is a convex function of c_i, so the
     bounded minimiser is the free one with c_i clipped to [0, c_max] and d_i re-solved.
-    The same scaled, floored Gram matrix as :func:`_normal_factor` is used, so the result is
-    the joint bounded least squares' own (tests/test_laws.py checks it against BVLS).
+    The same scaled Gram matrix, floored by :func:`_floor_eigenvalues` as in
+    :func:`_normal_factor`, is used, so the result is the joint bounded least squares' own
+    (tests/test_laws.py checks it against BVLS).
     Returns x (N, K + 1) and the design (G, N, K + 1).
     """
     g, n = psi.shape
@@ -256,7 +255,7 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     gram = np.einsum("riv,riu->ivu", a_fit, a_fit) / (scale[:, :, None] * scale[:, None, :])
     b = np.einsum("riv,ri->iv", a_fit, y_fit) / scale
     ev, vec = np.linalg.eigh(gram)
-    ev = np.maximum(ev, 1e-13 * max(float(ev.max(initial=0.0)), 1e-300))  # as _normal_factor
+    ev = _floor_eigenvalues(ev)  # over all rods: the joint Gram matrix's own spectrum
     gram = np.einsum("ivk,ik,iuk->ivu", vec, ev, vec)
     x = np.linalg.solve(gram, b[:, :, None])[:, :, 0]
     lo, hi = 0.0, stiffness_max * scale[:, 0]
@@ -270,6 +269,11 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     return x / scale, a3
 
 
+def _floor_eigenvalues(w: np.ndarray) -> np.ndarray:
+    """A Gram matrix's eigenvalues raised to 1e-13 of the largest: rank deficiency stays solvable."""
+    return np.maximum(w, 1e-13 * max(float(w.max(initial=0.0)), 1e-300))
+
+
 def _normal_factor(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R, z) with ‖Ax − y‖² = ‖Rx − z‖² + const, from the small Gram matrix.
 
@@ -279,7 +283,7 @@ def _normal_factor(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray
     g = a.T @ a
     b = a.T @ y
     w, v = np.linalg.eigh(g)
-    w = np.maximum(w, 1e-13 * max(float(w.max(initial=0.0)), 1e-300))
+    w = _floor_eigenvalues(w)
     r = (v * np.sqrt(w)).T  # RᵀR = G
     return r, (v.T @ b) / np.sqrt(w)
 
