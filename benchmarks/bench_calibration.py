@@ -29,11 +29,12 @@ from bench_diagnose import (
     append_row,
     clean_beats,
     coefficients,
+    noisy,
     p_values,
+    verdicts,
 )
 
 from cilia_core.diagnose import diagnose
-from cilia_core.trace import make_trace
 
 OUT = Path(__file__).resolve().parent / "out"
 
@@ -47,11 +48,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
         for (truth, family), beats in made.items():
             target = truth if coefficients(family, truth) else None
             for fpb, noise in QUALITIES:
-                clean = beats[fpb]
-                rng = np.random.default_rng(5000 + draw)
-                phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
-                tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
-                                source=f"{family}-{truth}-{fpb}-{draw}")
+                tr = noisy(beats[fpb], noise, 5000 + draw, f"{family}-{truth}-{fpb}-{draw}")
                 row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
                            phase_offset=PHASE_OFFSET[family])
                 t0 = time.perf_counter()
@@ -60,15 +57,11 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                 secs = time.perf_counter() - t0
                 effs = [s for s in d.ranking if s.kind == "effect"]
                 # the screen alone (what --fast decides) is each entry's `screened`
-                # (fast mode ranks the screened effects first, by the error they leave)
-                fast_top = min((s for s in effs if s.screened), key=lambda s: s.error_after,
-                               default=None)
                 for mode, flag in (("fast", "screened"), ("calibrated", "significant")):
-                    sig = [s.effect for s in effs if getattr(s, flag)]
-                    top = fast_top if mode == "fast" else (effs[0] if effs[0].significant else None)
-                    row[f"{mode}_significant"] = ";".join(sig)
-                    row[f"{mode}_false"] = bool([e for e in sig if e != target])
-                    row[f"{mode}_found"] = bool(target and top is not None and top.effect == target)
+                    found, false, _ = verdicts(effs, target, flag)
+                    row[f"{mode}_significant"] = ";".join(s.effect for s in effs if getattr(s, flag))
+                    row[f"{mode}_false"] = bool(false)
+                    row[f"{mode}_found"] = found
                 row["fast_seconds"] = round(secs - d.calibration.get("seconds", 0.0), 1)
                 row["calibrated_seconds"] = round(secs, 1)
                 row["noise_deg_est"] = round(float(d.calibration["noise_deg"]), 4)

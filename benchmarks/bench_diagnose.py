@@ -81,6 +81,13 @@ def clean_beats(family: str, truth: str, n_rods: int):
             for fpb, _ in QUALITIES}
 
 
+def noisy(clean, noise_deg: float, seed: int, source: str):
+    """A synthetic beat's clean angles plus Gaussian noise of ``noise_deg``, as a trace."""
+    rng = np.random.default_rng(seed)
+    phi = clean.phi_clean + np.deg2rad(noise_deg) * rng.standard_normal(clean.phi_clean.shape)
+    return make_trace(clean.trace.time, phi, period=clean.trace.period, source=source)
+
+
 def p_values(effs) -> str:
     """"effect=p/p_adjusted;…" of the effects tested."""
     return ";".join(f"{s.effect}={s.p_value:.3g}/{s.p_adjusted:.3g}" for s in effs
@@ -129,11 +136,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
             coef = coefficients(family, truth)
             target = truth if coef else None
             for fpb, noise in QUALITIES:
-                clean = beats[fpb]
-                rng = np.random.default_rng(1000 + draw)
-                phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
-                tr = make_trace(clean.trace.time, phi, period=clean.trace.period,
-                                source=f"{family}-{truth}-{fpb}-{draw}")
+                tr = noisy(beats[fpb], noise, 1000 + draw, f"{family}-{truth}-{fpb}-{draw}")
                 t1 = time.perf_counter()
                 d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False,
                              calibrate=not args.fast, n_null=args.null_beats, seed=draw)

@@ -42,14 +42,12 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-from bench_diagnose import PHASE_OFFSET, QUALITIES, control_for
+from bench_diagnose import PHASE_OFFSET, QUALITIES, control_for, noisy
 
 from cilia_core.detect import power_crossing
 from cilia_core.diagnose import diagnose
 from cilia_core.effects import make_effect
 from cilia_core.synthetic import generate_beat, shape_kept_control
-from cilia_core.trace import make_trace
 
 OUT = Path(__file__).resolve().parent / "out"
 MULTIPLES = (0.5, 0.8, 1.25, 2.0)
@@ -70,12 +68,6 @@ def beat(family: str, effect: str | None, coef: dict[str, float] | None, n_rods:
         ctl = control_for(family, n_rods, extras)
     return generate_beat(ctl, extras=extras, frames_per_beat=fpb, n_beats=3, noise_deg=0.0,
                          phase_offset=PHASE_OFFSET[family])
-
-
-def noisy(clean, noise: float, seed: int, source: str):
-    rng = np.random.default_rng(seed)
-    phi = clean.phi_clean + np.deg2rad(noise) * rng.standard_normal(clean.phi_clean.shape)
-    return make_trace(clean.trace.time, phi, period=clean.trace.period, source=source)
 
 
 def run(args: argparse.Namespace, path: Path) -> None:
