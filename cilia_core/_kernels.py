@@ -673,6 +673,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     ψ⁰(t) (harmonics as in ``_set_psi0``), set at the time of every evaluation. A state
     ``y0`` of 3N values carries viscoelastic memory's z (``ex[MEM_KM]``, ``ex[MEM_TAU]``),
     integrated and error-controlled with (φ, φ̇) as scipy's BDF does the whole state.
+    ``atol`` has one absolute tolerance per state value (scipy's vector ``atol``).
     """
     n = c.size
     size = y0.size
@@ -737,7 +738,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     nfev += 1
     # select_initial_step (order 1)
     for i in range(size):
-        scale[i] = atol + abs(y[i]) * rtol
+        scale[i] = atol[i] + abs(y[i]) * rtol
     d0 = _rms_scaled(y, scale, 1.0)
     d1 = _rms_scaled(f, scale, 1.0)
     if d0 < 1e-5 or d1 < 1e-5:
@@ -797,7 +798,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                 for k in range(order + 1):
                     acc += dd[k, i]
                 y_predict[i] = acc
-                scale[i] = atol + rtol * abs(acc)
+                scale[i] = atol[i] + rtol * abs(acc)
                 acc = 0.0
                 for k in range(1, order + 1):
                     acc += dd[k, i] * gamma[k]
@@ -874,7 +875,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                 continue
             safety = 0.9 * (2 * newton_maxiter + 1) / (2 * newton_maxiter + n_iter)
             for i in range(size):
-                scale[i] = atol + rtol * abs(y_new[i])
+                scale[i] = atol[i] + rtol * abs(y_new[i])
             error_norm = _rms_scaled(dsum, scale, error_const[order])
             if error_norm > 1.0:
                 factor = max(BDF_MIN_FACTOR, safety * error_norm ** (-1.0 / (order + 1)))
@@ -948,10 +949,12 @@ def warm_up() -> None:
     adiag = np.array([4.0 / 3.0, 1.0 / 3.0])
     y = np.zeros(2 * n)
     ex = np.zeros(N_EXTRA)
-    bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
+    tol = np.full(2 * n, 1e-6)
+    bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, tol, m, adiag, np.ones(n), np.zeros(n), 1.0,
               BDF_KAPPA, ex, np.zeros((0, n)))
-    bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n), 1.0,
+    bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, tol, m, adiag, np.ones(n), np.zeros(n), 1.0,
               BDF_KAPPA, np.ones(N_EXTRA), np.zeros((3, n)))
-    bdf3_base(np.zeros(3 * n), 0.0, 0.01, np.array([0.005]), 1e-4, 1e-6, m, adiag, np.ones(n), np.zeros(n),
+    bdf3_base(np.zeros(3 * n), 0.0, 0.01, np.array([0.005]), 1e-4, np.full(3 * n, 1e-6), m, adiag,
+              np.ones(n), np.zeros(n),
               1.0, BDF_KAPPA, np.ones(N_EXTRA), np.zeros((0, n)))  # with memory's state
     _pava.warm_up()  # the identification's kernel, kept in its own module

@@ -13,7 +13,7 @@ import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
 
-__all__ = ["HAVE_NUMBA", "pava_bounded", "warm_up"]
+__all__ = ["HAVE_NUMBA", "free_chains", "pava_bounded", "warm_up"]
 
 
 @njit(cache=True)
@@ -110,7 +110,98 @@ def pava_bounded(spp, spy, n, mp, my, lo, hi, c_max):
     return out
 
 
+@njit(cache=True)
+def _pava_into(y, w, out):
+    """Weighted isotonic (non-decreasing) regression of y, as scipy.optimize.isotonic_regression."""
+    L = y.size
+    val = np.empty(L)
+    wt = np.empty(L)
+    cnt = np.empty(L, np.int64)
+    nb = 0
+    for l in range(L):
+        val[nb], wt[nb], cnt[nb] = y[l], w[l], 1
+        while nb > 0 and val[nb - 1] > val[nb]:
+            tot = wt[nb - 1] + wt[nb]
+            val[nb - 1] = (wt[nb - 1] * val[nb - 1] + wt[nb] * val[nb]) / tot
+            wt[nb - 1] = tot
+            cnt[nb - 1] += cnt[nb]
+            nb -= 1
+        nb += 1
+    k = 0
+    for j in range(nb):
+        for _ in range(cnt[j]):
+            out[k] = val[j]
+            k += 1
+
+
+@njit(cache=True)
+def free_chains(slope, wts, n, mp, my, spp, spy, syy, cand, lo, hi, c_max):
+    """Every rod's exact stiffness chain (``identify.identify_free``'s loop over rods, compiled).
+
+    Per rod and candidate reset interval: the isotonic regression of the slopes along the
+    chain, clipped to [0, c_max]; where that leaves c = 0 or ψ⁰ outside its bounds, the
+    bounded PAVA instead. The candidate with the lower cost wins (a tie: the first).
+    Returns c (L, N) and the reset interval of each rod.
+    """
+    L, N = slope.shape
+    c = np.empty((L, N))
+    reset = np.empty(N, np.int64)
+    order = np.empty(L, np.int64)
+    ys = np.empty(L)
+    ws = np.empty(L)
+    c_ord = np.empty(L)
+    ci = np.empty(L)
+    for i in range(N):
+        best = np.inf
+        have = False
+        for k in range(cand.shape[0]):
+            r = cand[k, i]
+            for j in range(L):
+                order[j] = (r + j) % L
+                ys[j] = slope[order[j], i]
+                ws[j] = wts[order[j], i]
+            _pava_into(ys, ws, c_ord)
+            bounded = False
+            for j in range(L):
+                v = min(max(c_ord[j], 0.0), c_max)
+                ci[order[j]] = v
+                if v <= 0.0:
+                    bounded = True
+                else:
+                    p0 = (my[order[j], i] + v * mp[order[j], i]) / v
+                    if p0 < lo[i] or p0 > hi[i]:
+                        bounded = True
+            if bounded:
+                sp = np.empty(L)
+                sy = np.empty(L)
+                nn = np.empty(L)
+                mps = np.empty(L)
+                mys = np.empty(L)
+                for j in range(L):
+                    o = order[j]
+                    sp[j], sy[j], nn[j], mps[j], mys[j] = spp[o, i], spy[o, i], n[o, i], mp[o, i], my[o, i]
+                cb = pava_bounded(sp, sy, nn, mps, mys, lo[i], hi[i], c_max)
+                for j in range(L):
+                    ci[order[j]] = cb[j]
+            cost = 0.0
+            for l in range(L):
+                v = ci[l]
+                u = my[l, i] + v * mp[l, i]
+                d = min(max(u, v * lo[i]), v * hi[i])
+                e = u - d
+                cost += spp[l, i] * v * v + 2.0 * spy[l, i] * v + syy[l, i] + n[l, i] * e * e
+            if not have or cost < best - 1e-12 * abs(best):
+                best = cost
+                have = True
+                reset[i] = r
+                for l in range(L):
+                    c[l, i] = ci[l]
+    return c, reset
+
+
 def warm_up() -> None:
-    """Compile the kernel now (or load it from numba's on-disk cache)."""
+    """Compile the kernels now (or load them from numba's on-disk cache)."""
     if HAVE_NUMBA:
         pava_bounded(np.ones(3), np.ones(3), np.ones(3), np.zeros(3), np.ones(3), -1.0, 1.0, np.inf)
+        a = np.ones((3, 2))
+        free_chains(a, a, a, a, a, a, a, a, np.zeros((2, 2), np.int64), -np.ones(2), np.ones(2), np.inf)

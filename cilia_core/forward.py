@@ -307,6 +307,7 @@ def simulate(
     fallback: Literal["Radau", "none"] = "Radau",
     rtol: float = 1e-5,
     atol: float = 1e-7,
+    atol_rate: float | None = None,
     aux0: np.ndarray | None = None,
     use_kernel: bool = True,
     kappa: np.ndarray | None = None,
@@ -342,6 +343,10 @@ def simulate(
     pure BDF (the paper's), ``_kernels.NDF_KAPPA`` scipy's NDF. ``max_rhs`` caps the
     right-hand-side evaluations of the scipy paths (a run over it fails with a message):
     a search over coefficients may try some that make the chain extremely stiff.
+
+    ``atol_rate`` (default ``atol``) is the absolute tolerance of the rates φ̇ alone. A
+    stiff chain starts each interval with a thin layer where φ̇ relaxes to the slow motion;
+    resolving φ̇ there to ``atol`` costs most of the steps and hardly moves φ.
     """
     n = control.c.shape[1]
     phi0 = np.asarray(phi0, dtype=float)
@@ -389,6 +394,11 @@ def simulate(
     if aux0.shape != (dyn.n_aux,):
         raise CiliaInputError(f"auxiliary initial state must have {dyn.n_aux} values")
     y = np.concatenate([phi0, dphi0, aux0])
+    tol = np.full(y.size, float(atol))
+    if atol_rate is not None:
+        if not atol_rate > 0:
+            raise CiliaInputError(f"atol_rate must be > 0, got {atol_rate}")
+        tol[n : 2 * n] = float(atol_rate)
     out = np.full((t_eval.size, 2 * n + dyn.n_aux), np.nan)
     ex_k = np.zeros(N_EXTRA) if ex is None else ex
     nfev = njev = nlu = steps = handed_over = 0
@@ -409,7 +419,7 @@ def simulate(
             out[at_start] = y
             inner = sel & ~at_start
             y_end, vals, arr = bdf3(
-                y, a, b, t_eval[inner], rtol, atol, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
+                y, a, b, t_eval[inner], rtol, tol, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
                 kappa, ex_k, harm,
             )
             nfev += int(arr[0])
@@ -439,7 +449,7 @@ def simulate(
         try:
             sol = solve_ivp(
                 dyn.rhs, (a, b), y, method=FALLBACK_METHOD if method == "BDF3" else method,
-                jac=dyn.jac, rtol=rtol, atol=atol, dense_output=bool(sel.any()),
+                jac=dyn.jac, rtol=rtol, atol=tol, dense_output=bool(sel.any()),
             )
         except _OverBudget as exc:
             ok, msg = False, f"interval {idx + 1}: {exc}"

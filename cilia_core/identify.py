@@ -18,7 +18,7 @@ import numpy as np
 from numpy.polynomial import legendre
 from scipy.optimize import isotonic_regression
 
-from ._pava import HAVE_NUMBA, pava_bounded
+from ._pava import HAVE_NUMBA, free_chains, pava_bounded
 from .chain import forces_to_relative, inertia_products, to_relative
 from .forward import Control
 
@@ -88,15 +88,24 @@ def weak_parts(
     n_test: int = 6,
     power: int = 1,
     force: np.ndarray | None = None,
+    base: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Windows and the weak form's right-hand side, per (interval, window, rod).
 
     Returns ``w`` (K, m) (windows times the quadrature weight dt), ``psi_w`` (L, K, N) =
     ∫wψ, ``rhs`` (L, K, N) = ∫w(Q^rel + bψ̇ − force) integrated by parts, and the scale that
     keeps the cost near the strong form's units. ``force`` (L·m, N) is a known positional
-    force (effects at fixed coefficients) moved to the right-hand side.
+    force (effects at fixed coefficients) moved to the right-hand side. ``base``, this
+    function's own result without ``force`` for the same arguments, skips the inertia
+    products: a search over θ changes only the force.
     """
     g, n_rods = phi.shape
+    if base is not None:
+        w, psi_w, rhs, scale = base
+        if force is not None:
+            m = g // n_intervals
+            rhs = rhs - np.einsum("km,lmi->lki", w, np.asarray(force).reshape(n_intervals, m, n_rods))
+        return w, psi_w, rhs, scale
     m = g // n_intervals
     h = 1.0 / n_intervals
     s = (np.arange(m) + 0.5) / m
@@ -133,6 +142,7 @@ def weak_interval_stats(
     n_test: int = 6,
     power: int = 1,
     force: np.ndarray | None = None,
+    base: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
 ) -> IntervalStats:
     """Per-interval least squares of the equations of motion in weak form.
 
@@ -146,10 +156,11 @@ def weak_interval_stats(
     (0.3°) power 1 with 6 windows halves the error of c against power 3 with 4 windows,
     and lowers K on the sample beat at L = 50.
     ``phi`` and ``dphi`` are (L·m, N) on a uniform midpoint grid, interval by interval;
-    ``force`` (same shape) is a known positional force of effects at fixed coefficients.
+    ``force`` (same shape) is a known positional force of effects at fixed coefficients;
+    ``base`` as in :func:`weak_parts`.
     """
     w, psi_w, rhs, scale = weak_parts(phi, dphi, n_intervals, damping, n_test=n_test,
-                                      power=power, force=force)
+                                      power=power, force=force, base=base)
     coef_c = -psi_w
     coef_d = w.sum(axis=1)
     alpha = np.einsum("lki,lki->li", coef_c, coef_c) * scale
@@ -330,6 +341,23 @@ def _cost_rod(st: IntervalStats, i: int, c: np.ndarray, lo: float, hi: float) ->
                         + st.n[:, i] * e**2))
 
 
+def _free_chains_py(slope, wts, n, mp, my, spp, spy, syy, cand, lo, hi, c_max):
+    """``_pava.free_chains`` in plain Python, on scipy's isotonic regression (its reference)."""
+    st = IntervalStats(n=n, mean_psi=mp, mean_y=my, s_pp=spp, s_py=spy, s_yy=syy)
+    n_intervals, n_rods = slope.shape
+    c = np.empty((n_intervals, n_rods))
+    reset = np.empty(n_rods, dtype=int)
+    for i in range(n_rods):
+        best = None
+        for r in cand[:, i]:
+            ci = _rod_chain(st, i, int(r), slope[:, i], wts[:, i], lo[i], hi[i], c_max)
+            cost_i = _cost_rod(st, i, ci, lo[i], hi[i])
+            if best is None or cost_i < best[0] - 1e-12 * abs(best[0]):
+                best = (cost_i, r, ci)
+        c[:, i], reset[i] = best[2], best[1]
+    return c, reset
+
+
 def identify_free(
     psi: np.ndarray,
     target: np.ndarray,
@@ -362,16 +390,11 @@ def identify_free(
     flat = st.s_pp <= 1e-12 * (np.abs(st.s_pp).max(axis=0, keepdims=True) + _TINY)
     slope = np.where(flat, 0.0, -st.s_py / np.where(flat, 1.0, st.s_pp))
     wts = np.maximum(st.s_pp, 1e-15 * (st.s_pp.max() + _TINY))
-    c = np.empty((n_intervals, n_rods))
-    reset = np.empty(n_rods, dtype=int)
-    for i in range(n_rods):
-        best = None
-        for r in (cand[0, i], cand[1, i]) if n_intervals > 1 else (cand[0, i],):
-            ci = _rod_chain(st, i, int(r), slope[:, i], wts[:, i], lo[i], hi[i], stiffness_max)
-            cost_i = _cost_rod(st, i, ci, lo[i], hi[i])
-            if best is None or cost_i < best[0] - 1e-12 * abs(best[0]):
-                best = (cost_i, r, ci)
-        c[:, i], reset[i] = best[2], best[1]
+    cand = cand if n_intervals > 1 else cand[:1]
+    chains = free_chains if HAVE_NUMBA else _free_chains_py
+    c, reset = chains(slope, wts, st.n, st.mean_psi, st.mean_y, st.s_pp, st.s_py, st.s_yy,
+                      np.ascontiguousarray(cand, dtype=np.int64), np.asarray(lo, dtype=float),
+                      np.asarray(hi, dtype=float), float(stiffness_max))
     d = np.clip(st.mean_y + c * st.mean_psi, c * lo[None, :], c * hi[None, :])
     with np.errstate(divide="ignore", invalid="ignore"):
         psi0 = np.where(c > 0, d / c, np.clip(st.mean_psi, lo[None, :], hi[None, :]))

@@ -148,6 +148,7 @@ def identify_smooth(
     dphi: np.ndarray | None = None,
     damping: float | None = None,
     force: np.ndarray | None = None,
+    weak_base: tuple | None = None,
 ) -> Identification:
     """Exact bounded least squares for the smooth law, jointly with θ.
 
@@ -155,7 +156,8 @@ def identify_smooth(
     same (a uniform phase grid is a quadrature of ∫dt; stacked beats simply add up).
     ``weak_intervals`` = W fits the weak form instead (the windows of
     :func:`identify.weak_parts` on W equal intervals, one uniform cycle ``t``): it needs
-    ``phi``, ``dphi`` and ``damping`` (the target then comes from them, minus ``force``).
+    ``phi``, ``dphi`` and ``damping`` (the target then comes from them, minus ``force``);
+    ``weak_base`` is :func:`identify.weak_parts`' result for them without ``force``.
     """
     g, n = psi.shape
     feats = np.zeros((g, n, 0)) if features is None else np.asarray(features, dtype=float)
@@ -167,7 +169,7 @@ def identify_smooth(
         raise ValueError("the weak smooth law needs phi, dphi and damping")
     if p == 0:  # no θ: the rods' problems are independent (the trajectory search's inner solve)
         x, a3 = _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping,
-                               force)
+                               force, weak_base)
         return _smooth_result(x, np.einsum("giv,iv->gi", a3, x), psi, target, n_harmonics,
                               n_intervals, weak_intervals, labels, 1, _BY_ROD, np.zeros(0))
     a = np.zeros((g, n, nv))
@@ -179,7 +181,7 @@ def identify_smooth(
     if weak_intervals is None:
         a_fit, y_fit = a_rows, np.asarray(target, dtype=float).reshape(g * n)
     else:
-        w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force)
+        w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force, base=weak_base)
         mw = g // weak_intervals
         aw = np.einsum("km,lmiv->lkiv", w, a.reshape(weak_intervals, mw, n, nv))
         a_fit = aw.reshape(-1, nv) * np.sqrt(wscale)
@@ -226,7 +228,7 @@ def _smooth_result(blocks, model, psi, target, n_harmonics, n_intervals, weak_in
     )
 
 
-def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping, force):
+def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping, force, weak_base=None):
     """The smooth law without θ: N independent problems of K + 1 unknowns (c_i, d_i harmonics).
 
     Each rod's columns meet only its own rows, so the joint problem is block diagonal; only
@@ -245,7 +247,7 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     if weak_intervals is None:
         a_fit, y_fit = a3, np.asarray(target, dtype=float)
     else:
-        w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force)
+        w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force, base=weak_base)
         mw = g // weak_intervals
         aw = np.einsum("km,lmiv->lkiv", w, a3.reshape(weak_intervals, mw, n, k + 1))
         a_fit = aw.reshape(-1, n, k + 1) * np.sqrt(wscale)

@@ -30,7 +30,7 @@ from .chain import to_relative
 from .effects import Effect
 from .errors import CiliaSolverError
 from .forward import Control, simulate
-from .identify import identify_free, weak_interval_stats
+from .identify import identify_free, weak_interval_stats, weak_parts
 from .inverse import inverse_dynamics
 from .laws import identify_smooth, positional_target
 from .smoothing import SmoothBeat, smooth_periodic
@@ -38,10 +38,17 @@ from .smoothing import SmoothBeat, smooth_periodic
 LawName = Literal["free", "smooth"]
 SAMPLES_PER_CYCLE = 800  # phase grid of the identification: divisible by every ladder L
 RTOL, ATOL = 1e-4, 1e-6  # forward tolerances (as fit's verification)
+# the rates' absolute tolerance: only φ is scored, and resolving the thin layer where φ̇
+# relaxes after each switch to 1e-6 took a third of the steps. Measured on a paper-law
+# N = 20 beat's folds against rtol 1e-8: φ off by 2e-5 to 8e-5 rad RMS (free L=10, smooth
+# M=3, with and without drag; 4e-6 to 1.4e-5 at 1e-6), at most 4.5% of a 0.1° noise; the
+# forward runs 1.2-1.4× faster
+ATOL_RATE = 1e-3
 FAILED_RESIDUAL = 1.0  # rad: a forward run that fails scores as if every angle were 1 rad off
 SEGMENTS = 4  # multiple shooting: each quarter cycle starts from the training spline's state
 MAX_RHS = 20_000  # per segment on the Python paths: a θ that stiffens the chain that much fails
 SCAN_SIZES = (0.1, 0.5, 2.0, 8.0)  # θ scan, in units of coefficient_scale (10% of the force)
+SCAN_FOLDS = 1  # the scan only picks the search's start: the first fold suffices
 
 
 @dataclass(frozen=True)
@@ -89,6 +96,7 @@ class Fold:
     _grids: dict[tuple[int, float], dict[str, np.ndarray]] = field(default_factory=dict,
                                                                    repr=False)
     _feats: dict[tuple[str, int, float], np.ndarray] = field(default_factory=dict, repr=False)
+    _weak: dict[tuple[int, float, int], tuple] = field(default_factory=dict, repr=False)
 
     def on_grid(self, g: int, shift: float = 0.0) -> dict[str, np.ndarray]:
         """φ, φ̇, ψ, the positional target y = Q^rel + bψ̇ on a midpoint grid of g samples.
@@ -111,6 +119,14 @@ class Fold:
             s = self.on_grid(g, shift)
             self._feats[key] = effect.features(s["t"], s["phi"], s["dphi"])
         return self._feats[key]
+
+    def weak(self, g: int, shift: float, n_intervals: int) -> tuple:
+        """``identify.weak_parts`` of the grid without any force: what a θ search reuses."""
+        key = (g, shift, n_intervals)
+        if key not in self._weak:
+            s = self.on_grid(g, shift)
+            self._weak[key] = weak_parts(s["phi"], s["dphi"], n_intervals, self.damping)
+        return self._weak[key]
 
     def state0(self, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         z = np.array([np.mod(shift, 1.0)])
@@ -183,12 +199,13 @@ def identify_control(
         stats = None
         if functional == "weak":
             stats = weak_interval_stats(s["phi"], s["dphi"], spec.size, fold.damping,
-                                        force=force)
+                                        force=force, base=fold.weak(g, spec.shift, spec.size))
         ident = identify_free(s["psi"], y, spec.size, stiffness_max=stiffness_max, stats=stats)
         return Control(ident.c, ident.psi0)
     lf = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size, stiffness_max=stiffness_max,
                          weak_intervals=20 if functional == "weak" else None,
-                         phi=s["phi"], dphi=s["dphi"], damping=fold.damping, force=force)
+                         phi=s["phi"], dphi=s["dphi"], damping=fold.damping, force=force,
+                         weak_base=fold.weak(g, spec.shift, 20) if functional == "weak" else None)
     return lf.control  # (identify_smooth raises CiliaSolverError if its solver fails)
 
 
@@ -233,7 +250,7 @@ def fold_residual(
                                    for x in extras if x.n_aux])
         try:
             fw = simulate(ctl, damping=fold.damping, phi0=phi0, dphi0=dphi0, t_span=(a, b),
-                          t_eval=uniq, extras=extras, method="BDF3", rtol=RTOL, atol=ATOL,
+                          t_eval=uniq, extras=extras, method="BDF3", rtol=RTOL, atol=ATOL, atol_rate=ATOL_RATE,
                           aux0=aux0, max_rhs=MAX_RHS)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError, RuntimeError):
             return np.full(fold.test_phi.shape, FAILED_RESIDUAL), False
@@ -335,11 +352,11 @@ def fit_effect(
     th_fixed = np.zeros(0) if fixed_theta is None else np.asarray(fixed_theta, dtype=float)
     nfe = [0]
 
-    def fun(u: np.ndarray) -> np.ndarray:
+    def fun(u: np.ndarray, on: Sequence[Fold] = folds) -> np.ndarray:
         if cancel is not None:
             cancel()
         nfe[0] += 1
-        r, _ = heldout_residual(folds, spec, effects=effs,
+        r, _ = heldout_residual(on, spec, effects=effs,
                                 theta=np.concatenate([th_fixed, u * scale]),
                                 stiffness_max=stiffness_max, functional=functional)
         return r
@@ -361,7 +378,7 @@ def fit_effect(
     best_u, best_cost = None, np.inf
     for p in points:
         u = np.clip(p, inner_lo, inner_hi)
-        cost = float(np.sum(fun(u) ** 2))
+        cost = float(np.sum(fun(u, folds[:SCAN_FOLDS]) ** 2))
         if cost < best_cost:
             best_u, best_cost = u, cost
     res = least_squares(fun, best_u, bounds=(u_lo, u_hi), method="trf", x_scale=1.0,

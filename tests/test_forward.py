@@ -82,6 +82,21 @@ def test_bad_initial_state():
         simulate(ctl, damping=1.0, phi0=np.zeros(2), dphi0=np.zeros(3))
 
 
+def test_rate_tolerance_is_checked_and_keeps_the_angles(bend_problem):
+    """A looser tolerance on φ̇ alone (the diagnosis scores only φ) keeps φ near the tight
+    reference, and a tolerance that is not > 0 is refused by name."""
+    from cilia_core.errors import CiliaInputError
+
+    ctl, kw, ref = bend_problem
+    base = simulate(ctl, **{**kw, "rtol": 1e-4, "atol": 1e-6})
+    loose = simulate(ctl, **{**kw, "rtol": 1e-4, "atol": 1e-6, "atol_rate": 1e-3})
+    assert base.success and loose.success
+    assert loose.n_steps < base.n_steps
+    assert np.abs(loose.phi - ref.phi).max() < 5e-4
+    with pytest.raises(CiliaInputError, match="atol_rate"):
+        simulate(ctl, **{**kw, "atol_rate": 0.0})
+
+
 def test_compiled_kernel_matches_python_path():
     """The compiled bdf3_base against the same driver in plain Python (its py_func)."""
     from cilia_core._kernels import HAVE_NUMBA
@@ -118,8 +133,10 @@ def bend_problem():
     return ctl, kw, ref
 
 
-def test_bdf3_kernel_matches_scipy_bdf_step_for_step(monkeypatch):
-    """The kernel with scipy's NDF coefficients is scipy's BDF capped at order 3."""
+@pytest.mark.parametrize("atol_rate", [1e-6, 1e-3])
+def test_bdf3_kernel_matches_scipy_bdf_step_for_step(monkeypatch, atol_rate):
+    """The kernel with scipy's NDF coefficients is scipy's BDF capped at order 3, with a
+    separate absolute tolerance on the rates too (scipy's vector atol)."""
     from scipy.integrate import solve_ivp
     from scipy.integrate._ivp import bdf
 
@@ -146,9 +163,10 @@ def test_bdf3_kernel_matches_scipy_bdf_step_for_step(monkeypatch):
         dyn.set_control(ctl.c[k], ctl.psi0[k])
         a, b = k / n_int, (k + 1) / n_int
         te = np.linspace(a, b, 9)[1:]
-        sol = solve_ivp(dyn.rhs, (a, b), y, method=BDFOrder3, jac=dyn.jac, rtol=1e-4, atol=1e-6,
+        tol = np.r_[np.full(n, 1e-6), np.full(n, atol_rate)]
+        sol = solve_ivp(dyn.rhs, (a, b), y, method=BDFOrder3, jac=dyn.jac, rtol=1e-4, atol=tol,
                         dense_output=True)
-        y_end, vals, st = bdf3_base(y, a, b, te, 1e-4, 1e-6, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
+        y_end, vals, st = bdf3_base(y, a, b, te, 1e-4, tol, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
                                     NDF_KAPPA, np.zeros(N_EXTRA), np.zeros((0, n)))
         assert sol.success and st[4] == 0
         assert st[2] == sol.t.size - 1  # steps

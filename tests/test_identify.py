@@ -113,3 +113,56 @@ def test_compiled_pava_matches_python():
                 a = _rod_bounded(st, 0, order, -0.5, 0.5, c_max)
                 b = _rod_bounded_py(st, 0, order, -0.5, 0.5, c_max)
                 assert np.allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_compiled_rod_chains_match_python():
+    """``_pava.free_chains`` (every rod and reset candidate in one compiled loop) against the
+    per-rod Python loop on scipy's isotonic regression, bounds and stiffness cap active."""
+    from cilia_core._kernels import HAVE_NUMBA
+    from cilia_core._pava import free_chains
+    from cilia_core.identify import _free_chains_py
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba not installed: only the Python path exists")
+    rng = np.random.default_rng(11)
+    hit_bound = False
+    for n_int, n_rods in ((1, 3), (5, 4), (10, 6), (20, 5)):
+        m = 8
+        g = n_int * m
+        psi = rng.normal(size=(g, n_rods)) * 0.6
+        y = -rng.uniform(-2, 6, size=(g, n_rods)) * psi + rng.normal(size=(g, n_rods)) + 1.5
+        st = interval_stats(psi, y, n_int, 1.0 / g)
+        flat = st.s_pp <= 0
+        slope = np.where(flat, 0.0, -st.s_py / np.where(flat, 1.0, st.s_pp))
+        wts = np.maximum(st.s_pp, 1e-15)
+        cand = rng.integers(0, n_int, size=(1 if n_int == 1 else 2, n_rods))
+        lo, hi = psi0_bounds(n_rods)
+        for c_max in (np.inf, 3.0):
+            args = (slope, wts, st.n, st.mean_psi, st.mean_y, st.s_pp, st.s_py, st.s_yy, cand,
+                    lo, hi, c_max)
+            c1, r1 = free_chains(*args)
+            c2, r2 = _free_chains_py(*args)
+            assert np.array_equal(r1, r2)
+            assert np.allclose(c1, c2, rtol=1e-12, atol=1e-14)
+            hit_bound |= bool(np.any(c1 == 0) or np.any(c1 == c_max))
+    assert hit_bound  # the bounded pass ran
+
+
+def test_weak_parts_reuse_their_force_free_base():
+    """A θ search passes ``base``: the same windows, and the force moved to the right-hand
+    side exactly as when everything is computed afresh."""
+    from cilia_core.identify import weak_interval_stats, weak_parts
+
+    rng = np.random.default_rng(3)
+    g, n, L = 160, 5, 10
+    phi = np.cumsum(rng.normal(size=(g, n)) * 0.01, axis=0)
+    dphi = rng.normal(size=(g, n))
+    force = rng.normal(size=(g, n))
+    base = weak_parts(phi, dphi, L, 5000.0)
+    fresh = weak_parts(phi, dphi, L, 5000.0, force=force)
+    reused = weak_parts(phi, dphi, L, 5000.0, force=force, base=base)
+    for a, b in zip(fresh, reused, strict=True):
+        assert np.array_equal(a, b)
+    s1 = weak_interval_stats(phi, dphi, L, 5000.0, force=force)
+    s2 = weak_interval_stats(phi, dphi, L, 5000.0, force=force, base=base)
+    assert np.array_equal(s1.s_py, s2.s_py) and np.array_equal(s1.s_yy, s2.s_yy)

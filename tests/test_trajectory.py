@@ -18,6 +18,9 @@ from cilia_core.laws import identify_smooth, travelling_wave_control
 from cilia_core.smoothing import fold_phase
 from cilia_core.synthetic import generate_beat, paper_law_beat, travelling_bend_control
 from cilia_core.trajectory import (
+    ATOL,
+    ATOL_RATE,
+    RTOL,
     LawSpec,
     fit_effect,
     fold_residual,
@@ -140,7 +143,7 @@ def test_multiple_shooting_restarts_each_segment_from_the_training_state(damped_
     phi0, dphi0 = f.state0(0.5)
     tp = np.sort(np.unique(f.test_phase[sel]))
     fw = simulate(ctl, damping=5000.0, phi0=phi0, dphi0=dphi0, t_span=(0.5, 0.75), t_eval=tp,
-                  rtol=1e-4, atol=1e-6)
+                  rtol=RTOL, atol=ATOL, atol_rate=ATOL_RATE)
     by_hand = fw.phi[np.searchsorted(tp, f.test_phase[sel])] - f.test_phi[sel]
     assert np.allclose(r4[sel], by_hand, atol=1e-9)
 
