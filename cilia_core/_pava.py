@@ -151,6 +151,11 @@ def free_chains(slope, wts, n, mp, my, spp, spy, syy, cand, lo, hi, c_max):
     ws = np.empty(L)
     c_ord = np.empty(L)
     ci = np.empty(L)
+    sp = np.empty(L)  # one rod's stats in chain order, for the bounded pass
+    sy = np.empty(L)
+    nn = np.empty(L)
+    mps = np.empty(L)
+    mys = np.empty(L)
     for i in range(N):
         best = np.inf
         have = False
@@ -172,11 +177,6 @@ def free_chains(slope, wts, n, mp, my, spp, spy, syy, cand, lo, hi, c_max):
                     if p0 < lo[i] or p0 > hi[i]:
                         bounded = True
             if bounded:
-                sp = np.empty(L)
-                sy = np.empty(L)
-                nn = np.empty(L)
-                mps = np.empty(L)
-                mys = np.empty(L)
                 for j in range(L):
                     o = order[j]
                     sp[j], sy[j], nn[j], mps[j], mys[j] = spp[o, i], spy[o, i], n[o, i], mp[o, i], my[o, i]

@@ -100,23 +100,28 @@ def weak_parts(
     products: a search over θ changes only the force.
     """
     g, n_rods = phi.shape
-    if base is not None:
-        w, psi_w, rhs, scale = base
-        if force is not None:
-            m = g // n_intervals
-            rhs = rhs - np.einsum("km,lmi->lki", w, np.asarray(force).reshape(n_intervals, m, n_rods))
-        return w, psi_w, rhs, scale
+    w, psi_w, rhs, scale = (_weak_base(phi, dphi, n_intervals, damping, n_test, power)
+                            if base is None else base)
+    if force is not None:  # − ∫w·force
+        m = g // n_intervals
+        rhs = rhs - np.einsum("km,lmi->lki", w, np.asarray(force).reshape(n_intervals, m, n_rods))
+    return w, psi_w, rhs, scale
+
+
+def _weak_base(phi, dphi, n_intervals, damping, n_test, power):
+    """:func:`weak_parts` without a force: the windows and the inertia and damping terms."""
+    g, n_rods = phi.shape
     m = g // n_intervals
     h = 1.0 / n_intervals
     s = (np.arange(m) + 0.5) / m
     x = 2 * s - 1
-    base = np.sin(np.pi * s) ** power
-    dbase = power * np.sin(np.pi * s) ** (power - 1) * np.cos(np.pi * s) * np.pi
+    bump = np.sin(np.pi * s) ** power
+    dbump = power * np.sin(np.pi * s) ** (power - 1) * np.cos(np.pi * s) * np.pi
     eye = np.eye(n_test)
     pk = np.stack([legendre.legval(x, eye[k]) for k in range(n_test)])
     dpk = np.stack([2 * legendre.legval(x, legendre.legder(eye[k])) for k in range(n_test)])
-    w = base * pk * (h / m)  # test functions times the quadrature weight dt
-    dw = (dbase * pk + base * dpk) / h * (h / m)
+    w = bump * pk * (h / m)  # test functions times the quadrature weight dt
+    dw = (dbump * pk + bump * dpk) / h * (h / m)
     a_w, b_w = inertia_products(phi, dphi, dphi)
     momentum = forces_to_relative(a_w)
     extra = forces_to_relative(dphi * b_w)
@@ -127,8 +132,6 @@ def weak_parts(
     psi_w = np.einsum("km,lmi->lki", w, psi)
     rhs = (-np.einsum("km,lmi->lki", dw, mom) + np.einsum("km,lmi->lki", w, ext)
            - damping * np.einsum("km,lmi->lki", dw, psi))
-    if force is not None:
-        rhs = rhs - np.einsum("km,lmi->lki", w, np.asarray(force).reshape(n_intervals, m, n_rods))
     scale = 1.0 / (h * float(np.sum(w.sum(axis=1) ** 2)))
     return w, psi_w, rhs, scale
 

@@ -202,10 +202,10 @@ def identify_control(
                                         force=force, base=fold.weak(g, spec.shift, spec.size))
         ident = identify_free(s["psi"], y, spec.size, stiffness_max=stiffness_max, stats=stats)
         return Control(ident.c, ident.psi0)
+    windows = 20 if functional == "weak" else None  # the smooth law's weak-form intervals
     lf = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size, stiffness_max=stiffness_max,
-                         weak_intervals=20 if functional == "weak" else None,
-                         phi=s["phi"], dphi=s["dphi"], damping=fold.damping, force=force,
-                         weak_base=fold.weak(g, spec.shift, 20) if functional == "weak" else None)
+                         weak_intervals=windows, phi=s["phi"], dphi=s["dphi"], damping=fold.damping,
+                         force=force, weak_base=fold.weak(g, spec.shift, windows) if windows else None)
     return lf.control  # (identify_smooth raises CiliaSolverError if its solver fails)
 
 
