@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import queue
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -54,19 +55,37 @@ def map_tasks(tasks: list[tuple], folds: list[Fold] | None, *, n_jobs: int,
                on_done: Callable[[Any, Any], None], cancel: threading.Event | None,
                payload: dict[str, Any] | None = None) -> None:
     """Run tasks (in worker processes when n_jobs > 1); call on_done(key, result) as each ends."""
+    it = iter(tasks)
+    stream_tasks(lambda: next(it, None), folds, n_jobs=min(n_jobs, max(1, len(tasks))),
+                 on_done=on_done, cancel=cancel, payload=payload)
+
+
+def stream_tasks(next_task: Callable[[], tuple | None], folds: list[Fold] | None, *, n_jobs: int,
+                 on_done: Callable[[Any, Any], None], cancel: threading.Event | None,
+                 payload: dict[str, Any] | None = None) -> None:
+    """Feed one pool of workers from ``next_task`` until it returns None with nothing running.
+
+    One pool serves the whole step and a task is asked for whenever a worker frees, so
+    nothing waits for the slowest task of a round (the calibration's null beats, which stop
+    per effect as soon as its p-value is settled, are drawn this way). ``next_task`` and
+    ``on_done`` run in the calling thread, one at a time.
+    """
     def check() -> None:
         if cancel is not None and cancel.is_set():
             raise CiliaCancelled("diagnosis cancelled")
 
     data = {"folds": folds, **(payload or {})}
-    if n_jobs <= 1 or len(tasks) <= 1:
+    if n_jobs <= 1:
         _WORKER.clear()
         _WORKER.update(data)
         with threadpool_limits(limits=1):
-            for t in tasks:
+            while (task := next_task()) is not None:
                 check()
-                key, res = _run_task(t)
+                key, res = _run_task(task)
                 on_done(key, res)
+        return
+    first = next_task()
+    if first is None:
         return
     # fork is cheapest and works from unguarded scripts; with other threads alive (the
     # app) a fork could copy a held lock, so a fork server (preloaded with us) is used
@@ -75,19 +94,41 @@ def map_tasks(tasks: list[tuple], folds: list[Fold] | None, *, n_jobs: int,
     else:
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["cilia_core.diagnose"])
-    pool = ctx.Pool(min(n_jobs, len(tasks)), initializer=_init_worker,
-                    initargs=(data,))
+    done: queue.SimpleQueue = queue.SimpleQueue()
+    pool = ctx.Pool(n_jobs, initializer=_init_worker, initargs=(data,))
     try:
-        pending = pool.imap_unordered(_run_task, tasks)
-        for _ in range(len(tasks)):
+        running = 0
+
+        def submit(task: tuple) -> None:
+            nonlocal running
+            pool.apply_async(_run_task, (task,), callback=lambda r: done.put((True, r)),
+                             error_callback=lambda e: done.put((False, e)))
+            running += 1
+
+        submit(first)
+        exhausted = False
+        while True:
+            # one task queued beyond the busy workers, so a freed worker never waits for us
+            while not exhausted and running < n_jobs + 1:
+                task = next_task()
+                if task is None:
+                    exhausted = True
+                else:
+                    submit(task)
+            if running == 0:
+                break
             while True:
                 check()
                 try:
-                    key, res = pending.next(timeout=0.2)
+                    ok, res = done.get(timeout=0.2)
                     break
-                except mp.TimeoutError:
+                except queue.Empty:
                     continue
-            on_done(key, res)
+            running -= 1
+            if not ok:
+                raise res
+            on_done(*res)
+            exhausted = False  # on_done may have made more work (a settled p frees nothing)
         pool.close()
     except BaseException:
         pool.terminate()

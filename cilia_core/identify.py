@@ -16,7 +16,6 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.polynomial import legendre
-from scipy.optimize import isotonic_regression
 
 from ._pava import HAVE_NUMBA, free_chains, pava_bounded
 from .chain import forces_to_relative, inertia_products, to_relative
@@ -324,6 +323,8 @@ def _rod_chain(
     lo: float, hi: float, c_max: float,
 ) -> np.ndarray:
     """Exact c for one rod whose monotone chain starts at interval ``reset``."""
+    from scipy.optimize import isotonic_regression  # here: with numba a fit never calls it (issue 15)
+
     n_intervals = slope.shape[0]
     order = np.roll(np.arange(n_intervals), -reset)
     c = np.empty(n_intervals)

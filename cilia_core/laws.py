@@ -23,7 +23,6 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from scipy.optimize import lsq_linear, minimize
 
 from .chain import to_relative
 from .effects import extras_for, feature_stack, make_effects
@@ -196,6 +195,8 @@ def identify_smooth(
     scale = np.sqrt(np.sum(a_fit**2, axis=0))
     scale = np.where(scale > 0, scale, 1.0)
     r, z = _normal_factor(a_fit / scale, y_fit)
+    from scipy.optimize import lsq_linear  # here: the free law's fit never needs scipy.optimize (issue 15)
+
     sol = lsq_linear(r, z, bounds=(lo * scale, hi * scale), method="bvls")
     if sol.status < 0:
         raise CiliaSolverError(f"smooth law: bounded least squares failed: {sol.message}")
@@ -324,6 +325,8 @@ def identify_free_effects(
     the effects' force moved to its right-hand side; its gradient is then taken by
     differences (θ has only a few entries).
     """
+    from scipy.optimize import minimize  # here: a fit without effects never needs it (issue 15)
+
     g, n = psi.shape
     feats = np.zeros((g, n, 0)) if features is None else np.asarray(features, dtype=float)
     p = feats.shape[2]

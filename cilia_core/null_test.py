@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ._workers import map_tasks
+from ._workers import stream_tasks
 from .calibrate import bootstrap_p_value, estimate_noise, holm_adjust, null_motion
 from .effects import Effect
 from .errors import CiliaSolverError
@@ -75,33 +75,57 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
         options=dict(damping=damping, included=tuple(included), inc_theta=inc_theta,
                      smoothing=smoothing, max_nfev=max_nfev, **common))}
 
-    def null_done(key, res):
-        null_lam[key[0]].append(res[0])
-        frac = sum(len(v) for v in null_lam.values()) / max(1, n_null * len(screened))
-        say(0.88 + 0.1 * frac, f"null beat {len(null_lam[key[0]])}/{n_null} for {ranking[key[0]].effect}")
-
-    batch = max(2 * jobs, 4)
+    # Null beats are drawn one at a time over all open effects, on one pool. An effect is
+    # settled at the first replicate count k (counted in seed order, so the verdict does
+    # not depend on which worker finished first) where all n_null are in, or where a null
+    # beat did as well and the empirical p, which more replicates can only raise, has
+    # reached alpha (with none at or above, the tail beyond the replicates decides).
+    got: dict[int, dict[int, float]] = {i: {} for i in active}
+    sent = dict.fromkeys(active, 0)
+    settled: dict[int, int] = {}
+    order = list(active)
+    turn = [0]
     t_start = time.perf_counter()
-    while active and time.perf_counter() - t_start < budget:
-        tasks = []
-        for i in active:
-            start = len(null_lam[i])
-            for b in range(start, min(n_null, start + batch)):
-                tasks.append(("null", (i, b), dict(
+
+    def prefix(i: int) -> list[float]:
+        out_i = []
+        while len(out_i) in got[i]:
+            out_i.append(got[i][len(out_i)])
+        return out_i
+
+    def next_task():
+        if time.perf_counter() - t_start >= budget:
+            return None
+        for _ in range(len(order)):
+            i = order[turn[0] % len(order)]
+            turn[0] += 1
+            if i not in settled and sent[i] < n_null:
+                b = sent[i]
+                sent[i] += 1
+                return ("null", (i, b), dict(
                     seed=seed * 1_000_003 + 7919 * i + b, law=gen_of[i],
-                    spec=spec_of[ranking[i].law], effect=cand_of[ranking[i].effect])))
-        map_tasks(tasks, None, n_jobs=jobs, on_done=null_done, cancel=cancel, payload=payload)
-        still = []
-        for i in active:
-            x = np.asarray(null_lam[i], dtype=float)
-            n_ge = int(np.sum(~(x < lam_obs[i])))  # a failed replicate counts against
-            # settled when all replicates are drawn, or when one null beat did as well and the
-            # empirical p, which more replicates can only raise, has reached alpha (with none
-            # at or above, the tail beyond the replicates decides at the end)
-            if len(x) >= n_null or (n_ge >= 1 and (1 + n_ge) / (n_null + 1) >= alpha):
-                continue
-            still.append(i)
-        active = still
+                    spec=spec_of[ranking[i].law], effect=cand_of[ranking[i].effect]))
+        return None
+
+    def null_done(key, res):
+        i, b = key
+        if i in settled:
+            return
+        got[i][b] = res[0]
+        x = prefix(i)
+        n_ge = 0
+        for k, v in enumerate(x, start=1):  # a failed replicate (nan) counts against
+            n_ge += not (v < lam_obs[i])
+            if k >= n_null or (n_ge >= 1 and (1 + n_ge) / (n_null + 1) >= alpha):
+                settled[i] = k
+                break
+        frac = sum(settled.get(j, len(got[j])) for j in got) / max(1, n_null * len(screened))
+        say(0.88 + 0.1 * frac, f"null beat {len(got[i])}/{n_null} for {ranking[i].effect}")
+
+    stream_tasks(next_task, None, n_jobs=jobs, on_done=null_done, cancel=cancel, payload=payload)
+    for i in got:
+        null_lam[i] = prefix(i)[: settled.get(i, n_null)]
+    active = [i for i in active if i not in settled]
     pvals: list[float | None] = []
     how: dict[int, str] = {}
     eff_idx = [i for i, sc in enumerate(ranking) if sc.kind == "effect"]

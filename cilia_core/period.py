@@ -10,11 +10,12 @@ and least when all beats line up.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from .errors import CiliaInputError
 from .trace import make_trace
@@ -98,6 +99,78 @@ def _fold_residual(t: np.ndarray, x: np.ndarray, period: float, m: int) -> float
     d = _design(t, period, m)
     coef, *_ = np.linalg.lstsq(d, x, rcond=None)
     return float(np.sum((x - d @ coef) ** 2))
+
+
+def bounded_minimum(func: Callable[[float], float], lo: float, hi: float, *,
+                    xatol: float = 1e-5, maxiter: int = 500) -> tuple[float, float]:
+    """(x, f(x)) at a minimum of ``func`` on [lo, hi]: Brent's bounded method.
+
+    ``scipy.optimize.minimize_scalar(method="bounded")`` (its ``_minimize_scalar_bounded``),
+    step by step: importing scipy.optimize is half of a cold ``cilia fit``'s import time
+    (issue 15), and the period's refinement is its only use there.
+    tests/test_cold_start.py compares the two.
+    """
+    sqrt_eps = math.sqrt(2.2e-16)
+    golden_mean = 0.5 * (3.0 - math.sqrt(5.0))
+    a, b = lo, hi
+    fulc = a + golden_mean * (b - a)
+    nfc = xf = fulc
+    rat = e = 0.0
+    fx = func(xf)
+    num = 1
+    ffulc = fnfc = fx
+    xm = 0.5 * (a + b)
+    tol1 = sqrt_eps * abs(xf) + xatol / 3.0
+    tol2 = 2.0 * tol1
+    while abs(xf - xm) > tol2 - 0.5 * (b - a):
+        golden = True
+        if abs(e) > tol1:  # try a parabola through the three best points
+            golden = False
+            r = (xf - nfc) * (fx - ffulc)
+            q = (xf - fulc) * (fx - fnfc)
+            p = (xf - fulc) * q - (xf - nfc) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            r, e = e, rat
+            if abs(p) < abs(0.5 * q * r) and q * (a - xf) < p < q * (b - xf):
+                rat = (p + 0.0) / q
+                x = xf + rat
+                if x - a < tol2 or b - x < tol2:
+                    rat = tol1 * (np.sign(xm - xf) + (xm - xf == 0))
+            else:
+                golden = True
+        if golden:
+            e = a - xf if xf >= xm else b - xf
+            rat = golden_mean * e
+        x = xf + (np.sign(rat) + (rat == 0)) * max(abs(rat), tol1)
+        fu = func(x)
+        num += 1
+        if fu <= fx:
+            if x >= xf:
+                a = xf
+            else:
+                b = xf
+            fulc, ffulc = nfc, fnfc
+            nfc, fnfc = xf, fx
+            xf, fx = x, fu
+        else:
+            if x < xf:
+                a = x
+            else:
+                b = x
+            if fu <= fnfc or nfc == xf:
+                fulc, ffulc = nfc, fnfc
+                nfc, fnfc = x, fu
+            elif fu <= ffulc or fulc == xf or fulc == nfc:
+                fulc, ffulc = x, fu
+        xm = 0.5 * (a + b)
+        tol1 = sqrt_eps * abs(xf) + xatol / 3.0
+        tol2 = 2.0 * tol1
+        if num >= maxiter:
+            break
+    return float(xf), float(fx)
 
 
 def _autocorrelation(x: np.ndarray) -> np.ndarray:
@@ -258,18 +331,13 @@ def estimate_period(
     i = int(np.argmin(res))
     step = grid[1] - grid[0]
     lo, hi = max(grid[0], grid[i] - step), min(grid[-1], grid[i] + step)
-    opt = minimize_scalar(
-        lambda p: _fold_residual(t, x, p, m),
-        bounds=(lo, hi),
-        method="bounded",
-        options={"xatol": 1e-9 * p0},
-    )
-    p = float(opt.x) if opt.fun <= res[i] else float(grid[i])
+    p_opt, f_opt = bounded_minimum(lambda p: _fold_residual(t, x, p, m), lo, hi, xatol=1e-9 * p0)
+    p = p_opt if f_opt <= res[i] else float(grid[i])
     if p / dt < 3:
         raise CiliaInputError(
             f"the beat lasts only {p / dt:.1f} frames; a beat needs at least 3 frames"
         )
-    explained = float(np.clip(1.0 - min(opt.fun, res[i]) / np.sum(x**2), 0.0, 1.0))
+    explained = float(np.clip(1.0 - min(f_opt, res[i]) / np.sum(x**2), 0.0, 1.0))
     nb = total / p
     confidence = peak * explained * min(1.0, nb - 1.0)
     return PeriodEstimate(

@@ -72,14 +72,20 @@ def test_holm_adjustment_by_its_definition():
 CHEAP = ("fluid_drag", "quadratic_damping", "cubic_stiffness")
 
 
+@pytest.fixture(scope="module")
+def hand_null_calibrated():
+    """hidden_8 (the paper's law, no effect, 13 frames per beat and 1°), calibrated on 2 workers."""
+    tr = load_trace(SAMPLES / "hidden_8.csv")
+    return diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=100, n_jobs=2)
+
+
 @pytest.mark.slow
-def test_calibration_removes_the_false_discovery_on_a_hand_quality_paper_null():
+def test_calibration_removes_the_false_discovery_on_a_hand_quality_paper_null(hand_null_calibrated):
     """hidden_8: the paper's law, no effect, 13 frames per beat and 1°.
 
     The uncalibrated screen calls an effect significant here; the calibrated test must not.
     """
-    tr = load_trace(SAMPLES / "hidden_8.csv")
-    cal = diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=100)
+    cal = hand_null_calibrated
     # `screened` is the uncalibrated verdict (what --fast says) of the same run
     assert any(s.screened for s in cal.ranking if s.kind == "effect"), cal.summary()
     assert cal.calibration["calibrated"]
@@ -90,6 +96,19 @@ def test_calibration_removes_the_false_discovery_on_a_hand_quality_paper_null():
     js = cal.to_json()
     assert js["noise_rad"] == pytest.approx(cal.calibration["noise_rad"])
     assert all("p_value" in r for r in js["ranking"])
+
+
+@pytest.mark.slow
+def test_null_beats_do_not_depend_on_which_worker_finishes_first(hand_null_calibrated):
+    """The null beats are drawn on one pool as workers free, and each effect is settled at a
+    replicate count read in seed order: in one process, the same replicates, Λ's and p's."""
+    two = hand_null_calibrated
+    one = diagnose(load_trace(SAMPLES / "hidden_8.csv"), candidates=CHEAP, simulate_angles=False,
+                   calibrate=True, n_null=100, n_jobs=1)
+    assert one.calibration["replicates_run"] == two.calibration["replicates_run"] > 0
+    assert one.calibration["tests"] == two.calibration["tests"]
+    assert ([(s.effect, s.p_value, s.p_adjusted, s.p_method) for s in one.ranking]
+            == [(s.effect, s.p_value, s.p_adjusted, s.p_method) for s in two.ranking])
 
 
 # the p-value on an effect beat (hidden_3, p < alpha) is tested with its detectability in

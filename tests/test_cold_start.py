@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from cilia_core.period import peak_right_edges
+from cilia_core.period import bounded_minimum, peak_right_edges
 
 
 def _scipy_right_edges(x: np.ndarray) -> np.ndarray:
@@ -39,15 +39,49 @@ def test_peak_right_edges_autocorrelation_of_a_beat():
     np.testing.assert_array_equal(peak_right_edges(-r), _scipy_right_edges(-r))
 
 
+def _scipy_bounded(func, lo, hi, xatol):
+    from scipy.optimize import minimize_scalar
+
+    res = minimize_scalar(func, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
+    return float(res.x), float(res.fun), int(res.nfev)
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_bounded_minimum_matches_scipy(seed):
+    """The period's Brent search is scipy's bounded method step by step: the same x, f(x) and
+    number of evaluations, on smooth, kinked, flat, multimodal and edge-minimum functions."""
+    rng = np.random.default_rng(seed)
+    c, w = rng.uniform(-2, 2), rng.uniform(0.1, 5)
+    funcs = [
+        lambda x: (x - c) ** 2,
+        lambda x: abs(x - c) + 0.1 * np.sin(w * x),
+        lambda x: np.cos(w * x) + 0.01 * x,
+        lambda x: max(0.0, x - c),  # flat to the left: ties
+        lambda x: float(np.exp(x)),  # the minimum at the lower bound
+    ]
+    lo, hi = sorted(rng.uniform(-3, 3, 2))
+    xatol = float(10.0 ** rng.uniform(-12, -3))
+    for f in funcs:
+        calls: list[float] = []
+
+        def counted(x, f=f, calls=calls):
+            calls.append(x)
+            return f(x)
+
+        x, fx = bounded_minimum(counted, lo, hi, xatol=xatol)
+        assert (x, fx, len(calls)) == _scipy_bounded(f, lo, hi, xatol)
+
+
 def test_fit_path_skips_unused_heavy_modules():
     """A ``cilia fit`` of the sample imports neither the diagnosis nor scipy.stats, scipy.signal,
-    pandas, the app or plotting (they cost most of the cold start, issue 15)."""
+    scipy.optimize, pandas, the app or plotting (they cost most of the cold start, issue 15)."""
     code = (
         "import sys, io, contextlib\n"
         "from cilia_core import cli\n"
         "with contextlib.redirect_stdout(io.StringIO()):\n"
         "    rc = cli.main(['fit', 'sample_data/ciliary_beat.csv'])\n"
         "heavy = ['cilia_core.diagnose', 'cilia_core.calibrate', 'scipy.stats', 'scipy.signal',\n"
+        "         'scipy.optimize',\n"
         "         'pandas', 'app', 'viser', 'plotly', 'matplotlib', 'dask', 'sympy']\n"
         "print(rc, [m for m in heavy if m in sys.modules])\n"
     )

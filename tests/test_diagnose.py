@@ -159,16 +159,15 @@ def test_progress_and_cancel():
 
 
 def test_a_solver_failure_reaches_the_caller(monkeypatch):
+    import scipy.optimize
     from scipy.optimize import OptimizeResult
-
-    import cilia_core.laws as laws
 
     def broken(*args, **kwargs):
         return OptimizeResult(x=np.zeros(args[0].shape[1]), status=-1, message="broken on purpose")
 
     # BVLS runs where θ is fitted jointly with the law (an effect's start); the law alone is
     # solved in closed form, rod by rod
-    monkeypatch.setattr(laws, "lsq_linear", broken)
+    monkeypatch.setattr(scipy.optimize, "lsq_linear", broken)  # laws imports it where it is used
     with pytest.raises(CiliaSolverError, match="broken on purpose"):
         diagnose(load_trace(SAMPLES / "hidden_2.csv"), control="smooth", law_size=2,
                  candidates=("quadratic_damping",), n_jobs=1)

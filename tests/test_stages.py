@@ -261,8 +261,6 @@ def test_a_smooth_law_solver_that_stops_short_is_flagged(trace, monkeypatch):
     """
     import scipy.optimize
 
-    from cilia_core import laws
-
     real = scipy.optimize.lsq_linear
 
     def stops_short(*args, **kwargs):
@@ -270,11 +268,12 @@ def test_a_smooth_law_solver_that_stops_short_is_flagged(trace, monkeypatch):
         sol.status, sol.message = 0, "The maximum number of iterations is exceeded."
         return sol
 
-    monkeypatch.setattr(laws, "lsq_linear", stops_short)
+    # laws imports it where it is used (a cold fit never needs scipy.optimize), so from here
+    monkeypatch.setattr(scipy.optimize, "lsq_linear", stops_short)
     opts = dict(control="smooth", n_intervals=10, verify=False, cache=None,
                 effects=("quadratic_damping",))
     res = fit(trace, **opts)
     assert "optimiser_failed" in [p.kind for p in res.problems] and not res.ok
-    monkeypatch.setattr(laws, "lsq_linear", real)
+    monkeypatch.setattr(scipy.optimize, "lsq_linear", real)
     res = fit(trace, **opts)
     assert "optimiser_failed" not in [p.kind for p in res.problems]
