@@ -95,6 +95,9 @@ DEFAULT_NULL_REPLICATES = 100
 DEFAULT_ALPHA = 0.01
 DEFAULT_CALIBRATION_BUDGET = 1800.0  # s of null replicates per diagnosis
 EFFECT_LAW_WINDOW = 10.0  # effects are also tried on simpler laws whose error is within this factor
+#: the progress bar's share of the ranking in a calibrated run: null beats of an effect that
+#: passes the screen take 10–30× the ranking's seconds (bench_calibration_cost.py)
+RANKING_SHARE = 0.05
 
 
 # ------------------------------------------------------------------ diagnosis
@@ -222,13 +225,20 @@ def diagnose(
     ladder = _ladder(control, law_size)
     if law_offset is not None and law_size is not None:
         ladder = [LawSpec(control, int(law_size), float(law_offset))]
-    n_units = len(ladder) + len(included) + len(cand)
+    n_units = len(ladder) + len(included) + len(cand)  # the effects' part is replanned below
     done = [0]
+
+    # a calibration, when it has anything to test, takes some 20× the ranking: the bar (and
+    # the ETA that the CLI and the app read from it) gives it that share
+    top = RANKING_SHARE if calibrate else 0.98
+
+    shown = [0.0]
 
     def step(text: str) -> None:
         done[0] += 1
-        top = 0.88 if calibrate else 0.98
-        say(min(top, 0.02 + (top - 0.02) * done[0] / max(n_units, 1)), text)
+        # never backwards: once the effects' (law, effect) pairs are known the plan grows
+        shown[0] = max(shown[0], min(top, 0.02 + (top - 0.02) * done[0] / max(n_units, 1)))
+        say(shown[0], text)
 
     def rel(rss: float) -> float:
         return float(np.sqrt(rss / n_obs)) / scale
@@ -399,7 +409,7 @@ def diagnose(
             inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
             jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev, common=common,
             base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel,
-            cycles=cycles)
+            cycles=cycles, span=(RANKING_SHARE, 0.9 if detect else 0.98))
         calib.update(record)
         calib["seconds"] = time.perf_counter() - t0
         timings["calibration"] = calib["seconds"]

@@ -21,12 +21,14 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
                phase, phi_frames, bidx, complete, included, inc_theta, *, n_obs: int, n_null: int,
                alpha: float, seed: int, jobs: int, damping: float, smoothing, max_nfev: int,
                common: dict, base_rss: float, rho: float, budget: float, say,
-               cancel, cycles: np.ndarray | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+               cancel, cycles: np.ndarray | None = None,
+               span: tuple[float, float] = (0.05, 0.98)) -> tuple[dict[str, Any], dict[str, Any]]:
     """p-values of the screened effects by a parametric bootstrap; updates ``ranking`` in place.
 
     Returns the calibration's JSON-safe record and, for the detectability, what it made:
     the whole recording's spline (``whole``), each generator law's null motion (``clean``)
-    and each screened effect's null Λ (``null_lam``).
+    and each screened effect's null Λ (``null_lam``). Progress is reported over ``span`` of
+    the bar, by null beats settled (an effect settled early counts as all of its share).
 
     The null beats of an effect come from the closest law (lowest held-out error) among
     those that explain the motion at least as well as the (law, effect) pair, when there
@@ -38,6 +40,8 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     null beats are the effect's own law without it. A candidate stops drawing replicates
     once its raw p can no longer fall below alpha (the Holm-adjusted p is never smaller).
     """
+    lo_bar, hi_bar = span
+    say(lo_bar, "the null model: simulating the fitted motion without each screened effect")
     # one spline of the whole recording serves the noise estimate and every null motion
     whole = smooth_periodic(phase, phi_frames, lam=smoothing)
     noise = estimate_noise(phase, phi_frames, smooth=whole)
@@ -119,8 +123,8 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
             if k >= n_null or (n_ge >= 1 and (1 + n_ge) / (n_null + 1) >= alpha):
                 settled[i] = k
                 break
-        frac = sum(settled.get(j, len(got[j])) for j in got) / max(1, n_null * len(screened))
-        say(0.88 + 0.1 * frac, f"null beat {len(got[i])}/{n_null} for {ranking[i].effect}")
+        frac = sum(n_null if j in settled else len(got[j]) for j in got) / max(1, n_null * len(got))
+        say(lo_bar + (hi_bar - lo_bar) * frac, f"null beat {len(got[i])}/{n_null} for {ranking[i].effect}")
 
     stream_tasks(next_task, None, n_jobs=jobs, on_done=null_done, cancel=cancel, payload=payload)
     for i in got:

@@ -15,7 +15,7 @@ import pytest
 from scipy import stats
 
 from cilia_core.calibrate import bootstrap_p_value, estimate_noise, holm_adjust
-from cilia_core.diagnose import diagnose
+from cilia_core.diagnose import RANKING_SHARE, diagnose
 from cilia_core.formats import load_trace
 from cilia_core.pipeline import resolve_period
 from cilia_core.smoothing import fold_phase
@@ -74,9 +74,16 @@ CHEAP = ("fluid_drag", "quadratic_damping", "cubic_stiffness")
 
 @pytest.fixture(scope="module")
 def hand_null_calibrated():
-    """hidden_8 (the paper's law, no effect, 13 frames per beat and 1°), calibrated on 2 workers."""
+    """hidden_8 (the paper's law, no effect, 13 frames per beat and 1°), calibrated on 2 workers.
+
+    The progress reports it made are kept on the result as ``reports``.
+    """
     tr = load_trace(SAMPLES / "hidden_8.csv")
-    return diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=100, n_jobs=2)
+    reports: list[tuple[float, str]] = []
+    d = diagnose(tr, candidates=CHEAP, simulate_angles=False, calibrate=True, n_null=100, n_jobs=2,
+                 progress=lambda f, t: reports.append((f, t)))
+    d.reports = reports
+    return d
 
 
 @pytest.mark.slow
@@ -109,6 +116,20 @@ def test_null_beats_do_not_depend_on_which_worker_finishes_first(hand_null_calib
     assert one.calibration["tests"] == two.calibration["tests"]
     assert ([(s.effect, s.p_value, s.p_adjusted, s.p_method) for s in one.ranking]
             == [(s.effect, s.p_value, s.p_adjusted, s.p_method) for s in two.ranking])
+
+
+@pytest.mark.slow
+def test_the_progress_bar_gives_the_calibration_its_share(hand_null_calibrated):
+    """The CLI's and the app's ETA come from the fraction reported: the ranking takes at most
+    RANKING_SHARE of the bar, the null beats the rest up to 0.98, and it never goes back."""
+    rep = hand_null_calibrated.reports
+    fr = [f for f, _ in rep]
+    assert fr == sorted(fr) and fr[-1] == 1.0
+    null = [f for f, t in rep if t.startswith("null beat")]
+    assert null, "the screen passed an effect, so null beats were drawn"
+    before = [f for f, t in rep[: next(i for i, (_, t) in enumerate(rep) if t.startswith("null beat"))]]
+    assert max(before) <= RANKING_SHARE
+    assert RANKING_SHARE < null[0] and null[-1] == pytest.approx(0.98)
 
 
 # the p-value on an effect beat (hidden_3, p < alpha) is tested with its detectability in
