@@ -21,6 +21,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 from bench_diagnose import clean_beats, noisy
@@ -66,13 +67,6 @@ def main() -> None:
               f"{', '.join(s.effect for s in effs if s.significant) or 'none'}", flush=True)
 
 
-class _Entry:
-    """The ranking fields this table reads, from the JSON."""
-
-    def __init__(self, e: dict) -> None:
-        self.effect, self.screened, self.significant = e["effect"], e["screened"], e["significant"]
-
-
 def run_cli(tr, args, draw: int):
     """Wall seconds of ``cilia diagnose`` on ``tr`` (the period given, as the library run has it)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -88,7 +82,7 @@ def run_cli(tr, args, draw: int):
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         secs = time.perf_counter() - t0
         d = json.loads(out.read_text())
-    effs = [_Entry(e) for e in d["ranking"] if e["kind"] == "effect"]
+    effs = [SimpleNamespace(**e) for e in d["ranking"] if e["kind"] == "effect"]
     return secs, effs, d.get("calibration", {})
 
 

@@ -128,7 +128,7 @@ def stream_tasks(next_task: Callable[[], tuple | None], folds: list[Fold] | None
             if not ok:
                 raise res
             on_done(*res)
-            exhausted = False  # on_done may have made more work (a settled p frees nothing)
+            exhausted = False  # ask again: on_done may have made more work
         pool.close()
     except BaseException:
         pool.terminate()

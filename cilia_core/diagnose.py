@@ -228,10 +228,9 @@ def diagnose(
     n_units = len(ladder) + len(included) + len(cand)  # the effects' part is replanned below
     done = [0]
 
-    # a calibration, when it has anything to test, takes some 20× the ranking: the bar (and
-    # the ETA that the CLI and the app read from it) gives it that share
+    # the bar, and the time left that the CLI and the app read from it, leaves a calibration
+    # the share its null beats take (RANKING_SHARE)
     top = RANKING_SHARE if calibrate else 0.98
-
     shown = [0.0]
 
     def step(text: str) -> None:

@@ -84,24 +84,19 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     # not depend on which worker finished first) where all n_null are in, or where a null
     # beat did as well and the empirical p, which more replicates can only raise, has
     # reached alpha (with none at or above, the tail beyond the replicates decides).
-    got: dict[int, dict[int, float]] = {i: {} for i in active}
+    got: dict[int, dict[int, float]] = {i: {} for i in active}  # replicate b's Λ, as they end
     sent = dict.fromkeys(active, 0)
-    settled: dict[int, int] = {}
-    order = list(active)
+    seen = dict.fromkeys(active, 0)  # replicates 0…seen−1 are in and counted
+    n_ge = dict.fromkeys(active, 0)  # of those, at or above the observed Λ
+    settled: set[int] = set()
     turn = [0]
     t_start = time.perf_counter()
-
-    def prefix(i: int) -> list[float]:
-        out_i = []
-        while len(out_i) in got[i]:
-            out_i.append(got[i][len(out_i)])
-        return out_i
 
     def next_task():
         if time.perf_counter() - t_start >= budget:
             return None
-        for _ in range(len(order)):
-            i = order[turn[0] % len(order)]
+        for _ in range(len(active)):
+            i = active[turn[0] % len(active)]
             turn[0] += 1
             if i not in settled and sent[i] < n_null:
                 b = sent[i]
@@ -116,19 +111,17 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
         if i in settled:
             return
         got[i][b] = res[0]
-        x = prefix(i)
-        n_ge = 0
-        for k, v in enumerate(x, start=1):  # a failed replicate (nan) counts against
-            n_ge += not (v < lam_obs[i])
-            if k >= n_null or (n_ge >= 1 and (1 + n_ge) / (n_null + 1) >= alpha):
-                settled[i] = k
-                break
+        while i not in settled and seen[i] in got[i]:
+            n_ge[i] += not (got[i][seen[i]] < lam_obs[i])  # a failed replicate (nan) counts against
+            seen[i] += 1
+            if seen[i] >= n_null or (n_ge[i] >= 1 and (1 + n_ge[i]) / (n_null + 1) >= alpha):
+                settled.add(i)
         frac = sum(n_null if j in settled else len(got[j]) for j in got) / max(1, n_null * len(got))
         say(lo_bar + (hi_bar - lo_bar) * frac, f"null beat {len(got[i])}/{n_null} for {ranking[i].effect}")
 
     stream_tasks(next_task, None, n_jobs=jobs, on_done=null_done, cancel=cancel, payload=payload)
     for i in got:
-        null_lam[i] = prefix(i)[: settled.get(i, n_null)]
+        null_lam[i] = [got[i][b] for b in range(seen[i])]
     active = [i for i in active if i not in settled]
     pvals: list[float | None] = []
     how: dict[int, str] = {}
