@@ -364,5 +364,24 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def run() -> None:
+    """The ``cilia`` console script: :func:`main` in a process of its own.
+
+    The process's objects are frozen out of the garbage collector once the package is
+    imported, and again before the exit. numba and llvmlite leave a large graph of
+    objects that lives until the end anyway; without the freeze, every full collection
+    during the command and the interpreter's last one at shutdown walk it again (on a
+    cold ``cilia fit`` 0.1 s of about 1 s, measured by ``benchmarks/bench_refit.py``).
+    Only the console script does this: :func:`main` called in a running process leaves
+    that process's collector alone.
+    """
+    import gc
+
+    gc.freeze()
+    code = main()
+    gc.freeze()
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

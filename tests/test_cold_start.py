@@ -93,6 +93,46 @@ def test_fit_path_skips_unused_heavy_modules():
     assert out == "0 []"
 
 
+
+def test_console_script_runs_main_with_the_collector_frozen(tmp_path):
+    """``cilia`` is :func:`cli.run`: main's exit status, with the imported objects frozen out
+    of the garbage collector (issue 15's cold start); ``cli.main`` in-process leaves gc alone."""
+    import gc
+    import tomllib
+    from pathlib import Path
+
+    from cilia_core import cli
+
+    root = Path(__file__).resolve().parents[1]
+    scripts = tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["cilia"] == "cilia_core.cli:run"
+    code = (
+        "import gc, sys, io, contextlib\n"
+        "from cilia_core import cli\n"
+        "seen = []\n"
+        "main = cli.main\n"
+        "def spy(argv=None):\n"
+        "    seen.append(gc.get_freeze_count())\n"
+        "    return main(argv)\n"
+        "cli.main = spy\n"
+        "sys.argv = ['cilia'] + sys.argv[1:]\n"
+        "try:\n"
+        "    with contextlib.redirect_stdout(io.StringIO()):\n"
+        "        cli.run()\n"
+        "except SystemExit as exc:\n"
+        "    print(exc.code, seen[0] > 1000, gc.get_freeze_count() >= seen[0])\n"
+    )
+    run = lambda *a: subprocess.run([sys.executable, "-c", code, *a], cwd=root,  # noqa: E731
+                                    capture_output=True, text=True, timeout=300, check=True)
+    assert run("fit", "sample_data/ciliary_beat.csv").stdout.split("\n")[-2] == "0 True True"
+    bad = tmp_path / "bad.csv"
+    bad.write_text("not,a\ntrace,at all\n")
+    assert run("fit", str(bad)).stdout.split("\n")[-2] == "2 True True"
+    before = gc.get_freeze_count()
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    assert gc.get_freeze_count() == before
+
 # ---------------------------------------------------------------- tables without pandas
 _OLD_PLAIN = __import__("re").compile(r"[+-]?(?:\d+\.?\d*|\.\d+)")
 
