@@ -7,7 +7,8 @@ its own smooth fit plus 0.5° noise, with no period stated (so it is estimated, 
 most angle tables). Each warm refit changes one of b, C, L or the law, as a student
 dragging the app's sliders does; the cold fit runs the same settings with ``cache=None``.
 The cold CLI time is the wall time of ``cilia fit sample_data/ciliary_beat.csv`` in a
-fresh subprocess, import included; a second table splits such a fresh run into the import
+fresh subprocess, import included (the console script, and alternately ``cli.main`` called
+without its garbage-collector freeze); a second table splits such a fresh run into the import
 of ``cilia_core.cli`` (numpy, scipy.linalg and scipy.optimize, numba: the diagnosis, pandas
 and scipy.signal/stats are no longer imported by a fit), the first numba call (loading the
 compiled kernels from numba's on-disk cache) and the rest of the fit. One BLAS thread, as
@@ -82,18 +83,26 @@ def refits(trace, repeat: int):
     return warm, cold, stages, cache
 
 
-def cold_cli(runs: int) -> list[tuple[float, float]]:
+def cold_cli(runs: int) -> dict[str, list[tuple[float, float]]]:
+    """(wall, CPU) of fresh ``cilia fit`` runs: the console script (``cli.run``, the collector
+    frozen after the import and before the exit) and, alternately, ``cli.main`` called the
+    plain way (``sys.exit(main())``, the script before that change)."""
     exe = Path(sys.executable).with_name("cilia")
-    cmd = [str(exe), "fit", str(SAMPLE)] if exe.exists() else [
-        sys.executable, "-m", "cilia_core.cli", "fit", str(SAMPLE)]
-    out = []
-    for _ in range(runs):
-        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
-        wall = time.perf_counter() - t0
-        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        out.append((wall, r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime))
+    cmds = {"cilia (cli.run)": [str(exe), "fit", str(SAMPLE)] if exe.exists() else [
+                sys.executable, "-m", "cilia_core.cli", "fit", str(SAMPLE)],
+            "sys.exit(cli.main())": [sys.executable, "-c",
+                                     "import sys\nfrom cilia_core.cli import main\nsys.exit(main())",
+                                     "fit", str(SAMPLE)]}
+    out: dict[str, list[tuple[float, float]]] = {k: [] for k in cmds}
+    for k in range(runs):
+        for label in (list(cmds) if k % 2 == 0 else list(cmds)[::-1]):
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run(cmds[label], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           check=False)
+            wall = time.perf_counter() - t0
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            out[label].append((wall, r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime))
     return out
 
 
@@ -154,10 +163,11 @@ def main() -> None:
           f"misses {dict(cache.misses)}\n")
     cli = cold_cli(args.cli_runs)
     print("## cold `cilia fit sample_data/ciliary_beat.csv` (fresh process, import included)\n")
-    walls, cpus = [w for w, _ in cli], [c for _, c in cli]
-    print("| runs | median wall s | min wall s | median CPU s |\n|---|---|---|---|")
-    print(f"| {len(cli)} | {statistics.median(walls):.2f} | {min(walls):.2f} | "
-          f"{statistics.median(cpus):.2f} |")
+    print("| entry | runs | median wall s | min wall s | median CPU s |\n|---|---|---|---|---|")
+    for label, v in cli.items():
+        walls, cpus = [w for w, _ in v], [c for _, c in v]
+        print(f"| {label} | {len(v)} | {statistics.median(walls):.2f} | {min(walls):.2f} | "
+              f"{statistics.median(cpus):.2f} |")
     split = cold_split(args.cli_runs)
     print("\n| part (median of fresh runs) | wall s | CPU s |\n|---|---|---|")
     for k, label in enumerate(("import cilia_core.cli", "first numba call (cache load)", "load + fit + print")):
