@@ -107,12 +107,12 @@ def verdicts(effs, target: str | None, flag: str) -> tuple[bool, list[str], bool
     """found, false discoveries, wrong pick, reading significance from ``flag``.
 
     ``screened`` is what ``--fast`` (the screen alone) decides: its ranking puts the
-    screened effects first, by the error they leave; ``significant`` is the calibrated
-    verdict, and the ranking as it stands.
+    screened effects first, by their pair's IC (ΔIC), as the diagnosis ranks significant
+    ones; ``significant`` is the calibrated verdict, and the ranking as it stands.
     """
     sig = [s for s in effs if getattr(s, flag)]
     if flag == "screened":
-        top = min(sig, key=lambda s: s.error_after, default=effs[0])
+        top = min(sig, key=lambda s: s.delta_ic, default=effs[0])
     else:
         top = effs[0]
     found = bool(target and top.effect == target and getattr(top, flag))

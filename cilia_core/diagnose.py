@@ -24,7 +24,10 @@ dissipative effect could "explain").
    switches, the identification) leaves errors of a few per cent that any flexible force
    absorbs; such a residual is smooth in phase, not noise, and the IC alone would count a
    small gain many times over.
-4. **Confounding.** Significant candidates are ranked by the error they leave. Two
+4. **Confounding.** Significant candidates are ranked by the IC of their (law, effect)
+   pair, the criterion that chose the pair: it counts the law's parameters as well as the
+   effect's, so an effect that needs a richer law to leave the same error ranks below one
+   that does it with the simpler law. Two
    candidates (significant effects, or a richer law) are told apart when one leaves a
    10% lower held-out error *and* a lower one in every fold; otherwise each is listed in
    the other's ``confounded_with``. ``best`` is None when the top effect is confounded
@@ -455,8 +458,9 @@ def diagnose(
                          and (o.significant or o.kind == "control")
                          and not told_apart(sc, o) and not told_apart(o, sc))
         out.append(replace(sc, confounded_with=conf))
-    # best first: significant effects by the error they leave, then the rest
-    ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.error_after))
+    # best first: significant effects by their pair's IC (the criterion that chose each
+    # pair, so a richer law counts against its effect), then the rest by the same
+    ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.delta_ic))
 
     # where it fails: the whole recording, the chosen law, by rod × phase bin
     t0 = time.perf_counter()

@@ -96,7 +96,7 @@ def test_json_contract(diagnoses):
                 "confounded_with"):
         assert key in first
     assert isinstance(first["confounded_with"], list)
-    order = [(not s["significant"], s["kind"] == "control", s["error_after"]) for s in js["ranking"]]
+    order = [(not s["significant"], s["kind"] == "control", s["delta_ic"]) for s in js["ranking"]]
     assert order == sorted(order)
 
 
@@ -181,3 +181,32 @@ def test_bad_options():
         diagnose(tr, effects=("nonsense",))
     with pytest.raises(CiliaInputError, match="law size"):
         diagnose(tr, control="free", law_size=0)
+
+
+def test_a_richer_law_counts_against_its_effect():
+    """N = 20, the smooth law (M = 2) + fluid drag, 3 beats × 100 frames at 0.1° (the issue
+    10 matrix's first draw): wall drag leaves a slightly lower held-out error, but only
+    with one more harmonic (smooth M = 3: 40 more parameters) where fluid drag keeps the
+    true M = 2. The ranking counts those parameters (the pairs' IC), so fluid drag is first,
+    with wall drag listed as confounded and no single best effect named."""
+    from cilia_core.effects import make_effect
+    from cilia_core.laws import travelling_wave_control
+    from cilia_core.synthetic import generate_beat
+    from cilia_core.trace import make_trace
+
+    n = 20
+    extras = [make_effect("fluid_drag").bind({"xi_t": 10.0, "xi_n": 20.0}, n_rods=n)]
+    clean = generate_beat(travelling_wave_control(n), extras=extras, frames_per_beat=100,
+                          n_beats=3, noise_deg=0.0, phase_offset=0.21)
+    rng = np.random.default_rng(1000)
+    phi = clean.phi_clean + np.deg2rad(0.1) * rng.standard_normal(clean.phi_clean.shape)
+    d = diagnose(make_trace(clean.trace.time, phi, period=clean.trace.period), n_jobs=2)
+    effects = {s.effect: s for s in d.ranking if s.kind == "effect"}
+    fd, wd = effects["fluid_drag"], effects["wall_drag"]
+    assert fd.significant and wd.significant
+    assert (fd.law, wd.law) == ("smooth M=2", "smooth M=3")
+    assert wd.error_after < fd.error_after  # by the error alone, wall drag would be first
+    assert fd.delta_ic < wd.delta_ic
+    assert d.ranking[0].effect == "fluid_drag" and "wall_drag" in d.ranking[0].confounded_with
+    assert d.best is None
+    assert fd.coefficients["xi_n"] == pytest.approx(20.0, rel=0.15)
