@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -74,8 +75,9 @@ def run_cli(tr, args, draw: int):
         cols = ",".join(f"phi_{i + 1}" for i in range(tr.phi.shape[1]))
         np.savetxt(path, np.column_stack([tr.time, tr.phi]), delimiter=",", fmt="%.17g",
                    header=f"time,{cols}", comments="")
-        cmd = ["cilia", "diagnose", str(path), "--period", repr(tr.period), "--seed", str(draw),
-               "--jobs", str(args.jobs), "--null-beats", str(args.null_beats), "--json", str(out)]
+        exe = Path(sys.executable).with_name("cilia")  # this environment's, not the first on PATH
+        cmd = [str(exe) if exe.exists() else "cilia", "diagnose", str(path), "--period", repr(tr.period),
+               "--seed", str(draw), "--jobs", str(args.jobs), "--null-beats", str(args.null_beats), "--json", str(out)]
         if args.stress:
             cmd += ["--min-gain", "0", "--min-delta-ic", "0"]
         t0 = time.perf_counter()

@@ -371,7 +371,7 @@ def run() -> None:
     imported, and again before the exit. numba and llvmlite leave a large graph of
     objects that lives until the end anyway; without the freeze, every full collection
     during the command and the interpreter's last one at shutdown walk it again (on a
-    cold ``cilia fit`` 0.1 s of about 1 s, measured by ``benchmarks/bench_refit.py``).
+    cold ``cilia fit`` 0.16 s of 1.04 s, measured by ``benchmarks/bench_refit.py``).
     Only the console script does this: :func:`main` called in a running process leaves
     that process's collector alone.
     """

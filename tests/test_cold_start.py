@@ -93,7 +93,6 @@ def test_fit_path_skips_unused_heavy_modules():
     assert out == "0 []"
 
 
-
 def test_console_script_runs_main_with_the_collector_frozen(tmp_path):
     """``cilia`` is :func:`cli.run`: main's exit status, with the imported objects frozen out
     of the garbage collector (issue 15's cold start); ``cli.main`` in-process leaves gc alone."""
@@ -132,6 +131,7 @@ def test_console_script_runs_main_with_the_collector_frozen(tmp_path):
     with pytest.raises(SystemExit):
         cli.main(["--help"])
     assert gc.get_freeze_count() == before
+
 
 # ---------------------------------------------------------------- tables without pandas
 _OLD_PLAIN = __import__("re").compile(r"[+-]?(?:\d+\.?\d*|\.\d+)")
