@@ -1,0 +1,109 @@
+"""Why the drag coefficients come out far off under the paper's law: noise, or the method?
+
+The matrix (``bench_diagnose.py``) finds ξ 5–82% off on paper-law fluid-drag beats, where the
+smooth law's are within 3%. This script takes one such beat (N = 20, 3 × 100 frames, the
+matrix's generator and noise draw) and fits fluid and wall drag exactly as the diagnosis
+does (``trajectory.fit_effect`` over leave-one-beat-out folds), with the law fixed at free
+L = 10, under four conditions:
+
+- ``noisy``: the trace as the user has it (0.1° noise in training and held-out frames);
+- ``clean training``: the training beats' noise removed, held-out frames still noisy;
+- ``clean held-out``: the reverse;
+- ``clean``: no noise at all.
+
+Each at the diagnosis's grid offset (1/3 of an interval) and at the beat's true one (0.3).
+It also reports how well the control identified at the *true* θ matches the true
+stiffness: c/c_true over every rod and interval of the first fold.
+
+Run: ``python benchmarks/bench_paper_law_bias.py [--draw 0] [--truth fluid_drag]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from bench_diagnose import clean_beats, coefficients, noisy  # same folder: the matrix's beats
+
+from cilia_core.diagnose import beat_index
+from cilia_core.effects import make_effect
+from cilia_core.smoothing import fold_phase, smooth_periodic
+from cilia_core.trajectory import Fold, LawSpec, fit_effect, force_space_start, identify_control
+
+CONDITIONS = ("noisy", "clean training", "clean held-out", "clean")
+#: the matrix records the paper-law beats from 0.37 of the control's cycle: the switches
+#: fall at trace phase 0.03 + k/10, 0.3 of an interval into the analysis grid, and the
+#: control's interval k + 4 is the law's interval k
+TRUE_OFFSET, ROLL = 0.3, 4
+
+
+def folds_for(beat, train_phi: np.ndarray, test_phi: np.ndarray) -> list[Fold]:
+    """Leave-one-beat-out folds as ``trajectory.make_folds`` builds them, from two sources."""
+    tr = beat.trace
+    phase = fold_phase(tr.time, tr.period)
+    idx, beats = beat_index(tr.time, tr.period)
+    out = []
+    for k in beats:
+        test = idx == k
+        train = np.isin(idx, [b for b in beats if b != k])
+        sb = smooth_periodic(phase[train], train_phi[train])
+        out.append(Fold(sb, phase[test], test_phi[test], beat.damping))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--draw", type=int, default=0, help="noise draw (seed 1000 + draw, as the matrix)")
+    ap.add_argument("--truth", default="fluid_drag", choices=("fluid_drag", "quadratic_damping"))
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    beat = clean_beats("paper", args.truth, 20)[100]
+    print(f"# paper law, N = 20, 3 × 100 frames, hidden {args.truth} "
+          f"{coefficients('paper', args.truth)}; beats made in {time.perf_counter() - t0:.0f} s")
+    noisy_phi = noisy(beat, 0.1, 1000 + args.draw, "bias").phi
+    clean_phi = beat.phi_clean
+    sources = {"noisy": (noisy_phi, noisy_phi), "clean training": (clean_phi, noisy_phi),
+               "clean held-out": (noisy_phi, clean_phi), "clean": (clean_phi, clean_phi)}
+    names = ["fluid_drag", "wall_drag"] if args.truth == "fluid_drag" else [args.truth]
+    print(f"{'condition':15s} {'offset':>6s}  " + "  ".join(f"{n:>34s}" for n in names))
+    for cond in CONDITIONS:
+        folds = folds_for(beat, *sources[cond])
+        for off in (1 / 3, TRUE_OFFSET):
+            spec = LawSpec("free", 10, off)
+            cells = []
+            for name in names:
+                e = make_effect(name)
+                fit = fit_effect(folds, spec, e, start=force_space_start(folds[0], spec, e))
+                rel = float(np.sqrt(np.mean(fit.residual**2)))
+                coef = ", ".join(f"{c} {v:6.1f}" for c, v in zip(e.coefficients, fit.theta,
+                                                                  strict=True))
+                cells.append(f"{coef}  RMS {np.rad2deg(rel):.3f}°")
+            print(f"{cond:15s} {off:6.3f}  " + "  ".join(f"{c:>34s}" for c in cells), flush=True)
+    # the control identified at the true θ against the true stiffness
+    e = make_effect(args.truth)
+    theta = np.array([coefficients("paper", args.truth)[c] for c in e.coefficients])
+    c_true = np.roll(beat.control.c, -ROLL, axis=0)
+    spec = LawSpec("free", 10, TRUE_OFFSET)
+    grids = {}
+    for cond in ("noisy", "clean"):
+        fold = folds_for(beat, *sources[cond])[0]
+        ctl = identify_control(fold, spec, effects=[e], theta=theta)
+        ratio = ctl.c / c_true
+        p10, p50, p90 = np.percentile(ratio, [10, 50, 90])
+        print(f"# {cond}: identified c / true c at the true θ, over 20 rods × 10 intervals: "
+              f"median {p50:.2f}, 10–90% {p10:.2f}–{p90:.2f}")
+        grids[cond] = fold.on_grid(spec.grid(), spec.shift)["psi"].reshape(10, -1, 20)
+    # what the data say about c in each interval: how far ψ moves there, against how far
+    # the noisy training spline is off
+    spread = np.rad2deg(np.median(grids["clean"].std(axis=1), axis=1))
+    err = np.rad2deg(np.sqrt(np.mean((grids["noisy"] - grids["clean"]) ** 2, axis=(1, 2))))
+    print("# ψ's standard deviation within each interval (°, median rod): "
+          + " ".join(f"{v:.2f}" for v in spread))
+    print("# the noisy training spline's ψ error in each interval (° RMS): "
+          + " ".join(f"{v:.3f}" for v in err))
+    print(f"# {time.perf_counter() - t0:.0f} s in all")
+
+
+if __name__ == "__main__":
+    main()
