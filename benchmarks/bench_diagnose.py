@@ -23,7 +23,9 @@ coefficient error of the true effect's own row, and the median runtime.
 Run: ``python benchmarks/bench_diagnose.py [--rods 20] [--draws 5] [--first-draw 0]
 [--jobs 2] [--null-beats 100] [--fast] [--csv out/diagnose_matrix.csv]``; rows are
 appended to the CSV as they are measured, the draw outermost; ``--table CSV`` prints a
-CSV's table.
+CSV's table. ``--families``, ``--truths``, ``--frames`` (100, 13) and ``--candidates``
+narrow the run; ``--detect`` adds the truth's 80%-power size (``detect.py``) to each row,
+to tell a miss below the trace's power from one above it.
 """
 
 from __future__ import annotations
@@ -136,10 +138,13 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
             coef = coefficients(family, truth)
             target = truth if coef else None
             for fpb, noise in QUALITIES:
+                if fpb not in args.frames:
+                    continue
                 tr = noisy(beats[fpb], noise, 1000 + draw, f"{family}-{truth}-{fpb}-{draw}")
                 t1 = time.perf_counter()
                 d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False,
-                             calibrate=not args.fast, n_null=args.null_beats, seed=draw)
+                             calibrate=not args.fast, n_null=args.null_beats, seed=draw,
+                             candidates=args.candidates, detect=args.detect and not args.fast)
                 secs = time.perf_counter() - t1
                 effs = [s for s in d.ranking if s.kind == "effect"]
                 row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
@@ -151,15 +156,19 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                         found, false, wrong = verdicts(effs, target, flag)
                     row |= {f"{mode}_found": found, f"{mode}_false": ";".join(false),
                             f"{mode}_wrong_pick": wrong}
-                err = err_main = np.nan
+                err = err_main = detectable = np.nan
                 if coef:
                     own = next(s for s in effs if s.effect == target)
                     errs = {k: abs(own.coefficients[k] / v - 1) for k, v in coef.items()}
                     err = float(max(errs.values()))
                     err_main = float(errs[MAIN[truth]])
+                    detectable = (own.detectable_above or {}).get(MAIN[truth], np.nan)
                 cal = d.calibration.get("seconds", 0.0) if d.calibration else 0.0
                 row |= dict(coef_err=err, coef_err_main=err_main, fast_seconds=round(secs - cal, 1),
                             seconds=round(secs, 1), base_error=d.base_error, p_values=p_values(effs))
+                if args.detect:  # the truth's main coefficient at 80% power, beside its value
+                    row |= dict(detectable_main=detectable,
+                                truth_main=coef[MAIN[truth]] if coef else np.nan)
                 rows.append(row)
                 append_row(path, row)
                 print(f"{family:6s} {truth:18s} {fpb:3d} {noise:3.1f}° #{draw} law {row['law']:16s} "
@@ -205,6 +214,12 @@ def main() -> None:
     ap.add_argument("--null-beats", type=int, default=100)
     ap.add_argument("--fast", action="store_true", help="the screen alone, as `cilia diagnose --fast`")
     ap.add_argument("--families", default="smooth,paper")
+    ap.add_argument("--frames", default="100,13", type=lambda v: {int(x) for x in v.split(",")},
+                    help="the qualities to run, by frames per beat")
+    ap.add_argument("--candidates", default=None, type=lambda v: v.split(","),
+                    help="effects tried (default all; fewer means a smaller Holm correction)")
+    ap.add_argument("--detect", action="store_true",
+                    help="also the truth's size at 80%% power (detectable_main in the CSV)")
     ap.add_argument("--truths", default=",".join(TRUTHS))
     ap.add_argument("--csv", type=Path, default=OUT / "diagnose_matrix.csv",
                     help="rows are appended here")

@@ -15,7 +15,12 @@ Each at the diagnosis's grid offset (1/3 of an interval) and at the beat's true 
 It also reports how well the control identified at the *true* θ matches the true
 stiffness: c/c_true over every rod and interval of the first fold.
 
-Run: ``python benchmarks/bench_paper_law_bias.py [--draw 0] [--truth fluid_drag]``.
+``--beats 3,5,8`` asks instead how the error falls with the length of the recording: one
+recording of the largest number of beats (the matrix's control and drag), its first k
+beats with each draw's noise, fluid and wall drag fitted at both offsets.
+
+Run: ``python benchmarks/bench_paper_law_bias.py [--draw 0] [--truth fluid_drag]`` or
+``python benchmarks/bench_paper_law_bias.py --beats 3,5,8 [--draws 5]``.
 """
 
 from __future__ import annotations
@@ -24,11 +29,13 @@ import argparse
 import time
 
 import numpy as np
-from bench_diagnose import clean_beats, coefficients, noisy  # same folder: the matrix's beats
+from bench_diagnose import PHASE_OFFSET, clean_beats, coefficients, control_for, noisy
 
 from cilia_core.diagnose import beat_index
 from cilia_core.effects import make_effect
 from cilia_core.smoothing import fold_phase, smooth_periodic
+from cilia_core.synthetic import generate_beat
+from cilia_core.trace import Trace, make_trace
 from cilia_core.trajectory import Fold, LawSpec, fit_effect, force_space_start, identify_control
 
 CONDITIONS = ("noisy", "clean training", "clean held-out", "clean")
@@ -38,9 +45,9 @@ CONDITIONS = ("noisy", "clean training", "clean held-out", "clean")
 TRUE_OFFSET, ROLL = 0.3, 4
 
 
-def folds_for(beat, train_phi: np.ndarray, test_phi: np.ndarray) -> list[Fold]:
+def folds_for(tr: Trace, damping: float, train_phi: np.ndarray,
+              test_phi: np.ndarray) -> list[Fold]:
     """Leave-one-beat-out folds as ``trajectory.make_folds`` builds them, from two sources."""
-    tr = beat.trace
     phase = fold_phase(tr.time, tr.period)
     idx, beats = beat_index(tr.time, tr.period)
     out = []
@@ -48,15 +55,61 @@ def folds_for(beat, train_phi: np.ndarray, test_phi: np.ndarray) -> list[Fold]:
         test = idx == k
         train = np.isin(idx, [b for b in beats if b != k])
         sb = smooth_periodic(phase[train], train_phi[train])
-        out.append(Fold(sb, phase[test], test_phi[test], beat.damping))
+        out.append(Fold(sb, phase[test], test_phi[test], damping))
     return out
+
+
+def fit_drags(folds: list[Fold], offset: float) -> dict[str, tuple[np.ndarray, float]]:
+    """Fluid and wall drag's θ and held-out RMS (°) under free L = 10 at ``offset``."""
+    spec = LawSpec("free", 10, offset)
+    out = {}
+    for name in ("fluid_drag", "wall_drag"):
+        e = make_effect(name)
+        fit = fit_effect(folds, spec, e, start=force_space_start(folds[0], spec, e))
+        out[name] = (fit.theta, float(np.rad2deg(np.sqrt(np.mean(fit.residual**2)))))
+    return out
+
+
+def sweep_beats(counts: list[int], draws: int) -> None:
+    """ξ_n of fluid drag, and which drag leaves the lower error, against the beats recorded."""
+    t0 = time.perf_counter()
+    coef = coefficients("paper", "fluid_drag")
+    extras = [make_effect("fluid_drag").bind(coef, n_rods=20)]
+    made = generate_beat(control_for("paper", 20, extras), extras=extras, frames_per_beat=100,
+                         n_beats=max(counts), noise_deg=0.0, phase_offset=PHASE_OFFSET["paper"])
+    print(f"# paper law + fluid drag {coef}, N = 20, 100 frames per beat, 0.1°; "
+          f"{max(counts)} beats made in {time.perf_counter() - t0:.0f} s")
+    print(f"{'beats':>5s} {'offset':>6s}  ξ_n of fluid drag per draw (truth 20)   "
+          "median error  fluid drag's error lower")
+    for k in counts:
+        n = 100 * k
+        tr = make_trace(made.trace.time[:n], made.phi_clean[:n], period=made.trace.period,
+                        source="bias")
+        per_draw = []
+        for draw in range(draws):
+            rng = np.random.default_rng(1000 + draw)  # as bench_diagnose.noisy
+            phi = made.phi_clean[:n] + np.deg2rad(0.1) * rng.standard_normal((n, 20))
+            folds = folds_for(tr, made.damping, phi, phi)
+            per_draw.append({off: fit_drags(folds, off) for off in (1 / 3, TRUE_OFFSET)})
+        for off in (1 / 3, TRUE_OFFSET):
+            xi_n = [d[off]["fluid_drag"][0][1] for d in per_draw]
+            lower = sum(d[off]["fluid_drag"][1] < d[off]["wall_drag"][1] for d in per_draw)
+            err = np.median(np.abs(np.array(xi_n) / coef["xi_n"] - 1))
+            print(f"{k:5d} {off:6.3f}  " + " ".join(f"{v:5.1f}" for v in xi_n)
+                  + f"   {100 * err:10.0f}%  {lower} of {draws}", flush=True)
+    print(f"# {time.perf_counter() - t0:.0f} s in all")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draw", type=int, default=0, help="noise draw (seed 1000 + draw, as the matrix)")
     ap.add_argument("--truth", default="fluid_drag", choices=("fluid_drag", "quadratic_damping"))
+    ap.add_argument("--beats", default=None, help="e.g. 3,5,8: the sweep over recording length")
+    ap.add_argument("--draws", type=int, default=5, help="noise draws of the sweep")
     args = ap.parse_args()
+    if args.beats:
+        sweep_beats([int(k) for k in args.beats.split(",")], args.draws)
+        return
     t0 = time.perf_counter()
     beat = clean_beats("paper", args.truth, 20)[100]
     print(f"# paper law, N = 20, 3 × 100 frames, hidden {args.truth} "
@@ -68,7 +121,7 @@ def main() -> None:
     names = ["fluid_drag", "wall_drag"] if args.truth == "fluid_drag" else [args.truth]
     print(f"{'condition':15s} {'offset':>6s}  " + "  ".join(f"{n:>34s}" for n in names))
     for cond in CONDITIONS:
-        folds = folds_for(beat, *sources[cond])
+        folds = folds_for(beat.trace, beat.damping, *sources[cond])
         for off in (1 / 3, TRUE_OFFSET):
             spec = LawSpec("free", 10, off)
             cells = []
@@ -87,7 +140,7 @@ def main() -> None:
     spec = LawSpec("free", 10, TRUE_OFFSET)
     grids = {}
     for cond in ("noisy", "clean"):
-        fold = folds_for(beat, *sources[cond])[0]
+        fold = folds_for(beat.trace, beat.damping, *sources[cond])[0]
         ctl = identify_control(fold, spec, effects=[e], theta=theta)
         ratio = ctl.c / c_true
         p10, p50, p90 = np.percentile(ratio, [10, 50, 90])
