@@ -19,8 +19,10 @@ stiffness: c/c_true over every rod and interval of the first fold.
 recording of the largest number of beats (the matrix's control and drag), its first k
 beats with each draw's noise, fluid and wall drag fitted at both offsets.
 
-Run: ``python benchmarks/bench_paper_law_bias.py [--draw 0] [--truth fluid_drag]`` or
-``python benchmarks/bench_paper_law_bias.py --beats 3,5,8 [--draws 5]``.
+``--offsets 0.27,0.3,…`` fits both drags on the recorded beat at each offset instead.
+
+Run: ``python benchmarks/bench_paper_law_bias.py [--draw 0] [--truth fluid_drag]``,
+``… --beats 3,5,8 [--draws 5]`` or ``… --offsets 0.27,0.3,0.3333,0.36``.
 """
 
 from __future__ import annotations
@@ -100,15 +102,34 @@ def sweep_beats(counts: list[int], draws: int) -> None:
     print(f"# {time.perf_counter() - t0:.0f} s in all")
 
 
+def scan_offsets(offsets: list[float], draw: int) -> None:
+    """Both drags on the noisy 3-beat trace at each switch-grid offset (in intervals)."""
+    beat = clean_beats("paper", "fluid_drag", 20)[100]
+    phi = noisy(beat, 0.1, 1000 + draw, "bias").phi
+    folds = folds_for(beat.trace, beat.damping, phi, phi)
+    print(f"{'offset':>6s}  {'fluid drag ξ_t, ξ_n, RMS':>26s}  {'wall drag ξ_t, ξ_n, RMS':>26s}"
+          "  lower")
+    for off in offsets:
+        fits = fit_drags(folds, off)
+        cells = [f"{th[0]:6.1f} {th[1]:6.1f} {rms:.4f}°" for th, rms in fits.values()]
+        lower = min(fits, key=lambda k: fits[k][1])
+        print(f"{off:6.3f}  {cells[0]:>26s}  {cells[1]:>26s}  {lower}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draw", type=int, default=0, help="noise draw (seed 1000 + draw, as the matrix)")
     ap.add_argument("--truth", default="fluid_drag", choices=("fluid_drag", "quadratic_damping"))
     ap.add_argument("--beats", default=None, help="e.g. 3,5,8: the sweep over recording length")
     ap.add_argument("--draws", type=int, default=5, help="noise draws of the sweep")
+    ap.add_argument("--offsets", default=None,
+                    help="e.g. 0.27,0.3,0.33: both drags on the recorded beat at these offsets")
     args = ap.parse_args()
     if args.beats:
         sweep_beats([int(k) for k in args.beats.split(",")], args.draws)
+        return
+    if args.offsets:
+        scan_offsets([float(x) for x in args.offsets.split(",")], args.draw)
         return
     t0 = time.perf_counter()
     beat = clean_beats("paper", args.truth, 20)[100]
