@@ -29,43 +29,49 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 from bench_diagnose import PHASE_OFFSET, clean_beats, coefficients, control_for, noisy
 
 from cilia_core.diagnose import beat_index
 from cilia_core.effects import make_effect
-from cilia_core.smoothing import fold_phase, smooth_periodic
+from cilia_core.smoothing import fold_phase
 from cilia_core.synthetic import generate_beat
 from cilia_core.trace import Trace, make_trace
-from cilia_core.trajectory import Fold, LawSpec, fit_effect, force_space_start, identify_control
+from cilia_core.trajectory import (
+    Fold,
+    LawSpec,
+    fit_effect,
+    force_space_start,
+    identify_control,
+    make_folds,
+)
 
 CONDITIONS = ("noisy", "clean training", "clean held-out", "clean")
 #: the matrix records the paper-law beats from 0.37 of the control's cycle: the switches
 #: fall at trace phase 0.03 + k/10, 0.3 of an interval into the analysis grid, and the
 #: control's interval k + 4 is the law's interval k
 TRUE_OFFSET, ROLL = 0.3, 4
+DRAGS = ("fluid_drag", "wall_drag")
 
 
 def folds_for(tr: Trace, damping: float, train_phi: np.ndarray,
               test_phi: np.ndarray) -> list[Fold]:
-    """Leave-one-beat-out folds as ``trajectory.make_folds`` builds them, from two sources."""
+    """``trajectory.make_folds`` (one held-out beat each) of ``train_phi``, scored against
+    ``test_phi`` instead."""
     phase = fold_phase(tr.time, tr.period)
     idx, beats = beat_index(tr.time, tr.period)
-    out = []
-    for k in beats:
-        test = idx == k
-        train = np.isin(idx, [b for b in beats if b != k])
-        sb = smooth_periodic(phase[train], train_phi[train])
-        out.append(Fold(sb, phase[test], test_phi[test], damping))
-    return out
+    folds, _ = make_folds(phase, train_phi, idx, beats, damping=damping)
+    return [replace(f, test_phi=test_phi[idx == k]) for f, k in zip(folds, beats, strict=True)]
 
 
-def fit_drags(folds: list[Fold], offset: float) -> dict[str, tuple[np.ndarray, float]]:
-    """Fluid and wall drag's θ and held-out RMS (°) under free L = 10 at ``offset``."""
+def fit_at(folds: list[Fold], offset: float, names: tuple[str, ...] = DRAGS,
+           ) -> dict[str, tuple[np.ndarray, float]]:
+    """Each effect's θ and held-out RMS (°) under free L = 10 at ``offset``."""
     spec = LawSpec("free", 10, offset)
     out = {}
-    for name in ("fluid_drag", "wall_drag"):
+    for name in names:
         e = make_effect(name)
         fit = fit_effect(folds, spec, e, start=force_space_start(folds[0], spec, e))
         out[name] = (fit.theta, float(np.rad2deg(np.sqrt(np.mean(fit.residual**2)))))
@@ -85,14 +91,13 @@ def sweep_beats(counts: list[int], draws: int) -> None:
           "median error  fluid drag's error lower")
     for k in counts:
         n = 100 * k
-        tr = make_trace(made.trace.time[:n], made.phi_clean[:n], period=made.trace.period,
-                        source="bias")
+        first = replace(made, phi_clean=made.phi_clean[:n], trace=make_trace(
+            made.trace.time[:n], made.phi_clean[:n], period=made.trace.period, source="bias"))
         per_draw = []
         for draw in range(draws):
-            rng = np.random.default_rng(1000 + draw)  # as bench_diagnose.noisy
-            phi = made.phi_clean[:n] + np.deg2rad(0.1) * rng.standard_normal((n, 20))
-            folds = folds_for(tr, made.damping, phi, phi)
-            per_draw.append({off: fit_drags(folds, off) for off in (1 / 3, TRUE_OFFSET)})
+            phi = noisy(first, 0.1, 1000 + draw, "bias").phi
+            folds = folds_for(first.trace, made.damping, phi, phi)
+            per_draw.append({off: fit_at(folds, off) for off in (1 / 3, TRUE_OFFSET)})
         for off in (1 / 3, TRUE_OFFSET):
             xi_n = [d[off]["fluid_drag"][0][1] for d in per_draw]
             lower = sum(d[off]["fluid_drag"][1] < d[off]["wall_drag"][1] for d in per_draw)
@@ -110,7 +115,7 @@ def scan_offsets(offsets: list[float], draw: int) -> None:
     print(f"{'offset':>6s}  {'fluid drag ξ_t, ξ_n, RMS':>26s}  {'wall drag ξ_t, ξ_n, RMS':>26s}"
           "  lower")
     for off in offsets:
-        fits = fit_drags(folds, off)
+        fits = fit_at(folds, off)
         cells = [f"{th[0]:6.1f} {th[1]:6.1f} {rms:.4f}°" for th, rms in fits.values()]
         lower = min(fits, key=lambda k: fits[k][1])
         print(f"{off:6.3f}  {cells[0]:>26s}  {cells[1]:>26s}  {lower}", flush=True)
@@ -139,20 +144,16 @@ def main() -> None:
     clean_phi = beat.phi_clean
     sources = {"noisy": (noisy_phi, noisy_phi), "clean training": (clean_phi, noisy_phi),
                "clean held-out": (noisy_phi, clean_phi), "clean": (clean_phi, clean_phi)}
-    names = ["fluid_drag", "wall_drag"] if args.truth == "fluid_drag" else [args.truth]
+    names = DRAGS if args.truth == "fluid_drag" else (args.truth,)
     print(f"{'condition':15s} {'offset':>6s}  " + "  ".join(f"{n:>34s}" for n in names))
     for cond in CONDITIONS:
         folds = folds_for(beat.trace, beat.damping, *sources[cond])
         for off in (1 / 3, TRUE_OFFSET):
-            spec = LawSpec("free", 10, off)
             cells = []
-            for name in names:
-                e = make_effect(name)
-                fit = fit_effect(folds, spec, e, start=force_space_start(folds[0], spec, e))
-                rel = float(np.sqrt(np.mean(fit.residual**2)))
-                coef = ", ".join(f"{c} {v:6.1f}" for c, v in zip(e.coefficients, fit.theta,
-                                                                  strict=True))
-                cells.append(f"{coef}  RMS {np.rad2deg(rel):.3f}°")
+            for name, (theta, rms) in fit_at(folds, off, names).items():
+                coef = ", ".join(f"{c} {v:6.1f}" for c, v in zip(make_effect(name).coefficients,
+                                                                  theta, strict=True))
+                cells.append(f"{coef}  RMS {rms:.3f}°")
             print(f"{cond:15s} {off:6.3f}  " + "  ".join(f"{c:>34s}" for c in cells), flush=True)
     # the control identified at the true θ against the true stiffness
     e = make_effect(args.truth)
