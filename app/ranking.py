@@ -355,6 +355,9 @@ class RankingPanel:
                 f"{', '.join(score.confounded_with) or '–'} |"
             )
         rows += ["", what_it_could_show(diagnosis)]
+        notes = [html.escape(sc.coefficient_note) for sc in diagnosis.ranking if sc.coefficient_note]
+        if notes:
+            rows += ["", "**Coefficients:**", ""] + [f"- {n}" for n in notes]
         flags = diagnosis.flags_by_kind()
         if flags:
             rows += ["", "Implausible parameters: " + ", ".join(f"{k} × {v}" for k, v in flags.items())]

@@ -25,7 +25,8 @@ Run: ``python benchmarks/bench_diagnose.py [--rods 20] [--draws 5] [--first-draw
 appended to the CSV as they are measured, the draw outermost; ``--table CSV`` prints a
 CSV's table. ``--families``, ``--truths``, ``--frames`` (100, 13) and ``--candidates``
 narrow the run; ``--detect`` adds the truth's 80%-power size (``detect.py``) to each row,
-to tell a miss below the trace's power from one above it.
+to tell a miss below the trace's power from one above it; ``--qd-b2 500`` sets the smooth
+law's quadratic-damping truth (default 250), to try the effect at a size the traces can show.
 """
 
 from __future__ import annotations
@@ -221,6 +222,8 @@ def main() -> None:
     ap.add_argument("--detect", action="store_true",
                     help="also the truth's size at 80%% power (detectable_main in the CSV)")
     ap.add_argument("--truths", default=",".join(TRUTHS))
+    ap.add_argument("--qd-b2", type=float, default=QD["smooth"]["b2"],
+                    help="the smooth law's quadratic-damping truth b2")
     ap.add_argument("--csv", type=Path, default=OUT / "diagnose_matrix.csv",
                     help="rows are appended here")
     ap.add_argument("--table", type=Path, default=None,
@@ -235,6 +238,7 @@ def main() -> None:
                     for r in csv.DictReader(fh)]
         print(table(rows))
         return
+    QD["smooth"] = {"b2": args.qd_b2}
     OUT.mkdir(exist_ok=True)
     rows = run(args, args.csv)
     print(table(rows))

@@ -93,6 +93,14 @@ DEFAULT_LADDER: tuple[LawSpec, ...] = (
     *(LawSpec("free", size, off) for size in (5, 10, 20) for off in GRID_OFFSETS),
 )
 ControlChoice = Literal["auto", "free", "smooth"]
+#: said of a significant effect fitted with a free law (docs/model.md, "Limits under a
+#: piecewise-constant law": on the paper's law the benchmarks' drag and quadratic-damping
+#: coefficients came out up to 170% off, far beyond their standard errors)
+FREE_LAW_NOTE = (
+    "{effect}: fitted with a free law ({law}); on beats of the paper's piecewise-constant law "
+    "at 3 beats, such coefficients came out up to 170% off in the benchmarks, far beyond their "
+    "± (the noise's standard error at a fixed law): read them as an order of magnitude "
+    "(docs/model.md, 'Limits under a piecewise-constant law')")
 CONFOUND_RATIO = 1.10  # a candidate is told apart only if its error is 10% lower, in every fold
 DEFAULT_NULL_REPLICATES = 100
 DEFAULT_ALPHA = 0.01
@@ -457,7 +465,9 @@ def diagnose(
             conf = tuple(o.effect for o in ranking if o.effect != sc.effect
                          and (o.significant or o.kind == "control")
                          and not told_apart(sc, o) and not told_apart(o, sc))
-        out.append(replace(sc, confounded_with=conf))
+        note = (FREE_LAW_NOTE.format(effect=sc.effect, law=sc.law)
+                if sc.significant and sc.kind == "effect" and sc.law.startswith("free") else "")
+        out.append(replace(sc, confounded_with=conf, coefficient_note=note))
     # best first: significant effects by their pair's IC (the criterion that chose each
     # pair, so a richer law counts against its effect), then the rest by the same
     ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.delta_ic))

@@ -41,6 +41,7 @@ class EffectScore:
     p_method: str = ""
     detectable_above: dict[str, float] | None = None  # 80%-power size (calibrated runs)
     detectability: str = ""  # the same, in words
+    coefficient_note: str = ""  # why the coefficients may be off by more than their ±
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -55,7 +56,7 @@ class EffectScore:
             "screened": bool(self.screened), "p_value": self.p_value, "p_adjusted": self.p_adjusted,
             "p_method": self.p_method,
             "detectable_above": self.detectable_above, "detectability": self.detectability,
-            "explanation": self.explanation,
+            "coefficient_note": self.coefficient_note, "explanation": self.explanation,
         }
 
 
@@ -270,6 +271,10 @@ class Diagnosis:
         elif not sig and self.calibration.get("calibrated"):
             lines.append("nothing is significant; run with --detectability to learn how large each effect "
                          "would have to be for this trace to show it")
+        notes = [s.coefficient_note for s in self.ranking if s.coefficient_note]
+        if notes:
+            lines.append("coefficients:")
+            lines += [f"  - {n}" for n in notes]
         if self.problems:
             lines.append("problems:")
             lines += [f"  - {p.kind}: {p.message}" for p in self.problems]

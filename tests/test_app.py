@@ -12,6 +12,7 @@ import json
 import threading
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import msgspec  # noqa: E402
@@ -524,6 +525,12 @@ def test_rank_add_and_follow_the_trace(session, tmp_path, monkeypatch):
     controls = [s for s in diag.ranking if s.kind == "control"]
     assert all(s.effect in text and s.effect not in panel.add_buttons for s in controls)
     assert ("Diagnosis ok" in text) == diag.ok
+    assert "**Coefficients:**" not in text  # the smooth law: no caveat on them
+    noted = replace(diag, ranking=[replace(top, coefficient_note="fitted with a <free> law")]
+                    + diag.ranking[1:])
+    panel._draw(noted)  # a free-law effect's caveat (tests/test_diagnose.py makes a real one)
+    assert "**Coefficients:**\n\n- fitted with a &lt;free&gt; law" in panel.ranking_md.content
+    panel._draw(diag)
     panel.add(top.effect)
     wait_ranking(session)
     settle(session)

@@ -118,6 +118,22 @@ def test_confounded_effects_are_listed(diagnoses):
             assert d.best is None  # never a confident wrong pick
 
 
+def test_free_law_coefficients_carry_a_caveat(diagnoses):
+    """hidden_7 (the paper's law + quadratic damping): the effect is found with a free law,
+    whose coefficients the benchmarks found off far beyond their ± (b2 −30% here, ±41);
+    the result says so in its table, JSON and summary. Under the smooth law it does not."""
+    paper, smooth = diagnoses("hidden_7"), diagnoses("hidden_3")
+    qd = next(s for s in paper.ranking if s.effect == "quadratic_damping")
+    assert qd.significant and qd.law.startswith("free"), paper.summary()
+    assert "far beyond their ±" in qd.coefficient_note and qd.law in qd.coefficient_note
+    assert "coefficients:\n" in paper.summary() and qd.coefficient_note in paper.summary()
+    js = {e["effect"]: e for e in paper.to_json()["ranking"]}
+    assert js["quadratic_damping"]["coefficient_note"] == qd.coefficient_note
+    assert all(not s.coefficient_note for s in paper.ranking if not s.significant)
+    assert not any(s.coefficient_note for s in smooth.ranking)
+    assert "coefficients:\n" not in smooth.summary()
+
+
 def test_no_false_discovery_at_hand_trace_quality():
     """A null of the smooth law at 13 frames per beat and 1°: a miss is fine, a find is not."""
     from cilia_core.diagnose import hidden_effect_beat

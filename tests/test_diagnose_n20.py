@@ -1,0 +1,64 @@
+"""Issue 10 at N = 20: nothing significant on null beats of either control-law family.
+
+The beats are the benchmark matrix's nulls (``benchmarks/bench_diagnose.py``): N = 20,
+3 beats, made once without noise under the smooth law (M = 2, recorded from 0.21 of its
+cycle) and under the paper's law (c and ψ⁰ piecewise constant on 10 intervals, each rod's
+stiffness chain resetting at its own ψ maximum, recorded from 0.37 of its cycle, so its
+switch grid is not the analysis grid). Each draw adds fresh Gaussian angle noise, seeded
+1000 + draw as in the matrix, and is diagnosed as ``cilia diagnose`` does by default
+(the law chosen by the criterion, calibrated with 100 null beats per screened effect; the
+screen alone, ``--fast``, passes drag on draw 3 of the smooth law). A miss costs nothing
+here; any significant effect is a false discovery.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cilia_core.diagnose import diagnose
+from cilia_core.laws import travelling_wave_control
+from cilia_core.synthetic import generate_beat, paper_law_beat
+from cilia_core.trace import make_trace
+
+N_RODS = 20
+#: (frames per beat, noise in degrees, draws): the done-when quality, and hand-trace quality
+QUALITIES = ((100, 0.1, range(5)), (13, 1.0, range(2)))
+
+
+@pytest.fixture(scope="module")
+def clean_beats():
+    """The noise-free null beats, made once per family and frame rate."""
+    cache = {}
+
+    def get(family: str, fpb: int):
+        if (family, fpb) not in cache:
+            if family == "smooth":
+                beat = generate_beat(travelling_wave_control(N_RODS), frames_per_beat=fpb,
+                                     n_beats=3, noise_deg=0.0, phase_offset=0.21)
+            else:
+                beat = paper_law_beat(N_RODS, frames_per_beat=fpb, noise_deg=0.0)
+            cache[family, fpb] = beat
+        return cache[family, fpb]
+
+    return get
+
+
+@pytest.mark.parametrize("family", ["smooth", "paper"])
+@pytest.mark.parametrize(("fpb", "noise_deg", "draws"), QUALITIES, ids=["100-frames", "13-frames"])
+def test_no_false_discovery_on_n20_nulls(clean_beats, family, fpb, noise_deg, draws):
+    beat = clean_beats(family, fpb)
+    assert beat.phi_clean.shape == (3 * fpb, N_RODS)
+    for draw in draws:
+        rng = np.random.default_rng(1000 + draw)
+        phi = beat.phi_clean + np.deg2rad(noise_deg) * rng.standard_normal(beat.phi_clean.shape)
+        d = diagnose(make_trace(beat.trace.time, phi, period=beat.trace.period), n_jobs=2,
+                     calibrate=True, seed=draw)
+        assert d.calibration["calibrated"]
+        effects = [s for s in d.ranking if s.kind == "effect"]
+        assert len(effects) == 6  # every effect of the library was tried
+        assert not any(s.significant for s in effects), (family, fpb, draw, d.summary())
+        assert d.best is None
+        if fpb == 100:  # the law family is chosen from the data (at 13 frames the paper's
+            # law is not resolved: the matrix's choice there is smooth M = 3)
+            assert d.control["law"] == ("free" if family == "paper" else "smooth"), d.control
