@@ -120,7 +120,7 @@ def test_confounded_effects_are_listed(diagnoses):
 
 def test_free_law_coefficients_carry_a_caveat(diagnoses):
     """hidden_7 (the paper's law + quadratic damping): the effect is found with a free law,
-    whose coefficients the benchmarks found off far beyond their ± (b2 −30% here, ±41);
+    whose coefficients the benchmarks found off far beyond their ± (b2 −30% here, ±39);
     the result says so in its table, JSON and summary. Under the smooth law it does not."""
     paper, smooth = diagnoses("hidden_7"), diagnoses("hidden_3")
     qd = next(s for s in paper.ranking if s.effect == "quadratic_damping")
