@@ -4,7 +4,8 @@ The beats are the benchmark matrix's nulls (``benchmarks/bench_diagnose.py``): N
 3 beats, made once without noise under the smooth law (M = 2, recorded from 0.21 of its
 cycle) and under the paper's law (c and ψ⁰ piecewise constant on 10 intervals, each rod's
 stiffness chain resetting at its own ψ maximum, recorded from 0.37 of its cycle, so its
-switch grid is not the analysis grid). Each draw adds fresh Gaussian angle noise, seeded
+switch grid is not the analysis grid; made here by ``synthetic.paper_law_beat``, within
+1e-5 rad of the matrix's beat, the periodicity tolerance). Each draw adds fresh Gaussian angle noise, seeded
 1000 + draw as in the matrix, and is diagnosed as ``cilia diagnose`` does by default
 (the law chosen by the criterion, calibrated with 100 null beats per screened effect; the
 screen alone, ``--fast``, passes drag on draw 3 of the smooth law). A miss costs nothing
@@ -26,28 +27,18 @@ N_RODS = 20
 QUALITIES = ((100, 0.1, range(5)), (13, 1.0, range(2)))
 
 
-@pytest.fixture(scope="module")
-def clean_beats():
-    """The noise-free null beats, made once per family and frame rate."""
-    cache = {}
-
-    def get(family: str, fpb: int):
-        if (family, fpb) not in cache:
-            if family == "smooth":
-                beat = generate_beat(travelling_wave_control(N_RODS), frames_per_beat=fpb,
-                                     n_beats=3, noise_deg=0.0, phase_offset=0.21)
-            else:
-                beat = paper_law_beat(N_RODS, frames_per_beat=fpb, noise_deg=0.0)
-            cache[family, fpb] = beat
-        return cache[family, fpb]
-
-    return get
+def null_beat(family: str, fpb: int):
+    """The noise-free null beat of a family at ``fpb`` frames per beat (3 beats)."""
+    if family == "smooth":
+        return generate_beat(travelling_wave_control(N_RODS), frames_per_beat=fpb, n_beats=3,
+                             noise_deg=0.0, phase_offset=0.21)
+    return paper_law_beat(N_RODS, frames_per_beat=fpb, noise_deg=0.0)
 
 
 @pytest.mark.parametrize("family", ["smooth", "paper"])
 @pytest.mark.parametrize(("fpb", "noise_deg", "draws"), QUALITIES, ids=["100-frames", "13-frames"])
-def test_no_false_discovery_on_n20_nulls(clean_beats, family, fpb, noise_deg, draws):
-    beat = clean_beats(family, fpb)
+def test_no_false_discovery_on_n20_nulls(family, fpb, noise_deg, draws):
+    beat = null_beat(family, fpb)
     assert beat.phi_clean.shape == (3 * fpb, N_RODS)
     for draw in draws:
         rng = np.random.default_rng(1000 + draw)
