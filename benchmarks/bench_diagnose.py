@@ -38,11 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cilia_core.chain import to_relative
 from cilia_core.diagnose import diagnose
 from cilia_core.effects import make_effect
 from cilia_core.laws import travelling_wave_control
-from cilia_core.synthetic import _with_reset, generate_beat, travelling_bend_control
+from cilia_core.synthetic import generate_beat, paper_law_control
 from cilia_core.trace import make_trace
 
 OUT = Path(__file__).resolve().parent / "out"
@@ -69,10 +68,7 @@ def coefficients(family: str, truth: str) -> dict[str, float] | None:
 def control_for(family: str, n_rods: int, extras):
     if family == "smooth":
         return travelling_wave_control(n_rods)
-    ctl = travelling_bend_control(n_rods, 10)
-    beat = generate_beat(ctl, extras=extras, frames_per_beat=200)
-    psi = to_relative(beat.phi_clean)
-    return _with_reset(ctl, (np.argmax(psi, axis=0) * 10) // psi.shape[0])
+    return paper_law_control(n_rods, 10, extras=extras)[0]
 
 
 def clean_beats(family: str, truth: str, n_rods: int):

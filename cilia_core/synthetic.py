@@ -238,6 +238,27 @@ def base_model_beat(
     )
 
 
+def paper_law_control(
+    n_rods: int = 20,
+    n_intervals: int = 10,
+    *,
+    extras: Sequence[ExtraForce] = (),
+    damping: float = 5000.0,
+    **control_kw,
+) -> tuple[Control, SyntheticBeat]:
+    """The paper's law: :func:`travelling_bend_control` with each rod's chain reset at its ψ peak.
+
+    One correction pass: a 200-frame run of the uncorrected control shows where each ψ_i
+    truly peaks, and each rod's stiffness chain is rotated to reset there. Returns the
+    corrected control and that first run (its state is a good start for the next).
+    """
+    ctl = travelling_bend_control(n_rods, n_intervals, **control_kw)
+    beat = generate_beat(ctl, damping=damping, extras=extras, frames_per_beat=200)
+    psi = to_relative(beat.phi_clean)
+    reset = (np.argmax(psi, axis=0) * n_intervals) // psi.shape[0]
+    return _with_reset(ctl, reset), beat
+
+
 def paper_law_beat(
     n_rods: int = 20,
     n_intervals: int = 10,
@@ -254,16 +275,12 @@ def paper_law_beat(
 ) -> SyntheticBeat:
     """A beat of the paper's own law: c and ψ⁰ piecewise constant, per-rod stiffness waves.
 
-    :func:`travelling_bend_control` with each rod's stiffness chain moved to reset where
-    its ψ_i truly peaks (one correction pass from the simulated beat), plus optional
-    hidden ``extras``. The recording starts ``phase_offset`` into the control's cycle, so
-    the switch grid is not the analysis grid.
+    :func:`paper_law_control` (each rod's stiffness chain reset where its ψ_i truly
+    peaks), plus optional hidden ``extras``. The recording starts ``phase_offset`` into
+    the control's cycle, so the switch grid is not the analysis grid.
     """
-    ctl = travelling_bend_control(n_rods, n_intervals, **control_kw)
-    beat = generate_beat(ctl, damping=damping, extras=extras, frames_per_beat=200)
-    psi = to_relative(beat.phi_clean)
-    reset = (np.argmax(psi, axis=0) * n_intervals) // psi.shape[0]
-    ctl = _with_reset(ctl, reset)
+    ctl, beat = paper_law_control(n_rods, n_intervals, extras=extras, damping=damping,
+                                  **control_kw)
     return generate_beat(
         ctl, damping=damping, extras=extras, frames_per_beat=frames_per_beat, n_beats=n_beats,
         noise_deg=noise_deg, seed=seed, phi_start=beat.phi_clean[0], period_s=period_s,

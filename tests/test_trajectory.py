@@ -11,12 +11,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cilia_core.chain import to_relative
 from cilia_core.diagnose import beat_index
 from cilia_core.effects import make_effect
 from cilia_core.forward import COMPILED_EFFECTS, simulate
 from cilia_core.laws import identify_smooth, travelling_wave_control
 from cilia_core.smoothing import fold_phase
-from cilia_core.synthetic import generate_beat, paper_law_beat, travelling_bend_control
+from cilia_core.synthetic import (
+    generate_beat,
+    paper_law_beat,
+    paper_law_control,
+    travelling_bend_control,
+)
 from cilia_core.trajectory import (
     ATOL,
     ATOL_RATE,
@@ -91,6 +97,21 @@ def paper_beat():
     """The paper's law, N = 5, L = 10, recorded from 0.37 of its cycle: switches at 0.03 + k/10."""
     return paper_law_beat(n_rods=5, n_intervals=10, n_beats=2, noise_deg=0.05, seed=3,
                           frames_per_beat=100)
+
+
+def test_paper_law_resets_each_rods_chain_where_its_psi_peaks():
+    """The paper's law: each rod's stiffness drops in the interval where its ψ_i peaks."""
+    ctl, first = paper_law_control(20, 10)
+    peak = (np.argmax(to_relative(first.phi_clean), axis=0) * 10) // first.phi_clean.shape[0]
+    drop = np.argmin(ctl.c - np.roll(ctl.c, 1, axis=0), axis=0)
+    np.testing.assert_array_equal(drop, peak)
+    # the same stiffness levels per rod, only moved, and ψ⁰ untouched
+    base = travelling_bend_control(20, 10)
+    np.testing.assert_allclose(np.sort(ctl.c, axis=0), np.sort(base.c, axis=0))
+    np.testing.assert_array_equal(ctl.psi0, base.psi0)
+    # at N = 20 the correction moves resets (measured: 17 of 20 rods, 6 intervals) into a wave
+    base_drop = np.argmin(base.c - np.roll(base.c, 1, axis=0), axis=0)
+    assert np.sum(drop != base_drop) >= 10 and len(set(drop.tolist())) >= 4
 
 
 def test_a_shifted_switch_grid_finds_the_paper_law(paper_beat):
