@@ -34,9 +34,10 @@ from scipy.optimize import least_squares
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_diagnose as bd  # noqa: E402
 
+from cilia_core.diagnose import beat_index  # noqa: E402
 from cilia_core.effects import make_effect  # noqa: E402
 from cilia_core.forward import Control, simulate  # noqa: E402
-from cilia_core.smoothing import smooth_periodic  # noqa: E402
+from cilia_core.smoothing import fold_phase, smooth_periodic  # noqa: E402
 from cilia_core.trajectory import (  # noqa: E402
     Fold,
     LawSpec,
@@ -56,7 +57,8 @@ RATE_SCALE = 10.0  # rad per cycle: rates are fitted in these units
 class Problem:
     """The multiple-shooting least-squares problem of one trace under one free law."""
 
-    def __init__(self, phase: np.ndarray, phi: np.ndarray, spec: LawSpec, effect, theta0):
+    def __init__(self, phase: np.ndarray, phi: np.ndarray, spec: LawSpec, effect, theta0,
+                 c0: np.ndarray):
         self.phi, self.spec, self.eff = phi, spec, effect
         self.n, self.nl = phi.shape[1], spec.size
         s = phase - spec.shift  # the law's own time, unwrapped
@@ -71,13 +73,13 @@ class Problem:
                     for k, (a, b) in enumerate(self.segs)]
         assert sum(o.size for o in self.obs) == s.size
         self.theta_scale = np.abs(np.asarray(theta0, dtype=float)) + 1e-3
+        self.c_scale = np.maximum(np.abs(c0), 1.0)  # the starting control's stiffness
         self.rows = np.cumsum([0] + [o.size * self.n + (2 * self.n if k < self.m - 1 else 0)
                                      for k, o in enumerate(self.obs)])
         self.n_res = int(self.rows[-1])
 
     # parameters: c / c_scale (L, N), ψ⁰ (L, N), θ / θ_scale, states (M, 2N), rates scaled
     def pack(self, ctl: Control, theta, states) -> np.ndarray:
-        self.c_scale = np.maximum(np.abs(ctl.c), 1.0)
         return np.concatenate([(ctl.c / self.c_scale).ravel(), ctl.psi0.ravel(),
                                np.asarray(theta) / self.theta_scale, states.ravel()])
 
@@ -138,9 +140,9 @@ _P: np.ndarray | None = None
 def _segment_jacobian(k: int):
     base = _PROBLEM.segment(k, _P)
     cols = _PROBLEM.columns(k)
-    block = np.zeros((0 if base is None else base.size, len(cols)))
     if base is None:
         return k, cols, None
+    block = np.zeros((base.size, len(cols)))
     for j, col in enumerate(cols):
         q = _P.copy()
         q[col] += H
@@ -170,7 +172,6 @@ def jacobian(prob: Problem, p: np.ndarray) -> np.ndarray:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--family", default="paper", choices=("paper",))
     ap.add_argument("--truth", default="quadratic_damping", choices=("fluid_drag", "quadratic_damping"))
     ap.add_argument("--effect", default=None, help="the effect fitted (default: the truth)")
     ap.add_argument("--draw", type=int, default=0)
@@ -180,15 +181,15 @@ def main() -> None:
     ap.add_argument("--nfev", type=int, default=40)
     args = ap.parse_args()
 
-    clean = bd.clean_beats(args.family, args.truth, 20)[100]
+    clean = bd.clean_beats("paper", args.truth, 20)[100]
     trace = bd.noisy(clean, 0.1, 1000 + args.draw, "output-error")
     phase = (trace.time - trace.time[0]) / trace.period
     phi = trace.phi
     effect = make_effect(args.effect or args.truth)
     spec = LawSpec("free", 10, args.offset)
-    wrapped = np.mod(phase, 1.0)
-    beat = np.floor(phase + 1e-9).astype(int)
-    folds, _ = make_folds(wrapped, phi, beat, sorted(set(beat.tolist())), damping=DAMPING)
+    wrapped = fold_phase(trace.time, trace.period)
+    beat, complete = beat_index(trace.time, trace.period)
+    folds, _ = make_folds(wrapped, phi, beat, complete, damping=DAMPING)
     t0 = time.perf_counter()
     held = fit_effect(folds, spec, effect, start=force_space_start(folds[0], spec, effect))
     print(f"held-out trajectory fit (as diagnose): {dict(zip(effect.coefficients, held.theta, strict=True))}"
@@ -196,7 +197,7 @@ def main() -> None:
     theta0 = held.theta if args.fix is None else np.asarray(args.fix, dtype=float)
     whole = Fold(smooth_periodic(wrapped, phi), wrapped, phi, DAMPING)
     ctl = identify_control(whole, spec, effects=[effect], theta=theta0)
-    prob = Problem(phase, phi, spec, effect, theta0)
+    prob = Problem(phase, phi, spec, effect, theta0, ctl.c)
     states = np.array([np.concatenate([q, dq / RATE_SCALE]) for q, dq in
                        (whole.state0(spec.shift + np.mod(a, 1.0)) for a, _ in prob.segs)])
     p0 = prob.pack(ctl, theta0, states)
