@@ -94,18 +94,18 @@ def run_ranking(
 
 
 def what_it_could_show(diagnosis: Any) -> str:
-    """What the trace could and could not have shown: the detectability, in words."""
+    """What this diagnosis could and could not have found in this trace, in words."""
     effects = [s for s in diagnosis.ranking if s.kind == "effect"]
     words = [html.escape(s.detectability) for s in effects if s.detectability]
     nothing = not any(s.significant for s in effects)
     if words:
-        head = ("**Nothing is significant. What this trace could and could not have shown:**" if nothing
-                else "**What this trace can show:**")
+        head = ("**Nothing is significant. What this diagnosis could and could not have found in "
+                "this trace:**" if nothing else "**What this diagnosis can find in this trace:**")
         return "\n".join([head, ""] + [f"- {w}" for w in words])
     if nothing:
         return ("**Nothing is significant.** That may mean the effects are absent, or that this trace "
-                "could not show them: tick *Calibrate* and *Detectability* and rank again to learn how "
-                "large each effect would have to be for this trace to show it.")
+                "diagnosis could not find them in this trace: tick *Calibrate* and *Detectability* and rank "
+                "again to learn how large each effect would have to be for it to be found.")
     return ""
 
 
@@ -162,7 +162,7 @@ class RankingPanel:
         self.detect_box = gui.add_checkbox(
             "Detectability", initial_value=False,
             hint="with Calibrate: the size of each effect this trace would show with 80% power, by "
-                 "simulation (minutes more); says what a 'not significant' could and could not have seen")
+                 "simulation (minutes more); says what a 'not significant' could and could not have found")
         self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
         self.cancel_button = gui.add_button("Cancel ranking", icon=viser.Icon.X, color="red", visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
@@ -342,7 +342,7 @@ class RankingPanel:
             f"**Verdicts:** {html.escape(diagnosis.calibration_text().removeprefix('verdicts: '))}",
             "",
             "| candidate | kind | law | before | after | gain | ΔIC | p (Holm) | significant "
-            "| seen (80%) above | confounded with |",
+            "| found (80%) above | confounded with |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for score in diagnosis.ranking:

@@ -133,8 +133,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="seconds the null replicates may take; an effect left incomplete is not judged "
                    "significant (default: %(default)g)")
     d.add_argument("--detectability", action="store_true",
-                   help="also estimate, by simulation, the size of each effect this trace would find with "
-                   "80%% power: what a 'not significant' could and could not have seen (minutes more)")
+                   help="also estimate, by simulation, the size of each effect this diagnosis would find in "
+                   "this trace with 80%% power: what a 'not significant' could and could not have "
+                   "found (minutes more)")
     d.add_argument("--detect-draws", type=int, default=8,
                    help="noise draws per effect size simulated for the detectability (default: %(default)d)")
     d.add_argument("--jobs", type=int, default=None,

@@ -1,7 +1,9 @@
-"""Detectability: the smallest effect this trace could have shown, found by simulation.
+"""Detectability: the smallest effect this diagnosis finds in this trace, by simulation.
 
-"Not significant" says little on its own: there may be no drag, or this trace could never
-show drag of a plausible size (docs/model.md, "Detectability"). For each candidate effect:
+"Not significant" says little on its own: there may be no drag, or this diagnosis could
+never find drag of a plausible size in this trace (docs/model.md, "Detectability"). It is
+the limit of the diagnosis's own test, not of the data: the Cramér–Rao bound of a fit of
+the whole model can lie far below it (README, matrix section). For each candidate effect:
 
 1. **Direction.** Its coefficients grow together along a reference mix θ_ref: fluid and
    wall drag keep ξ_n = 2ξ_t (slender-body theory); each coefficient starts at its search
@@ -69,19 +71,21 @@ class Detectability:
     message: str = ""
 
     def sentence(self) -> str:
-        """What the trace could and could not have shown, in words."""
+        """What this diagnosis could and could not have found in this trace, in words."""
         name = self.effect.replace("_", " ")
         size = ", ".join(f"{k} ≈ {v:.3g}" for k, v in (self.detectable_above or {}).items())
         if self.status == "estimated":
-            return (f"{name} below {size} cannot be seen in this trace "
-                    f"({self.power:.0%} power at alpha {self.alpha:g})")
+            return (f"{name} below {size} is not found by this diagnosis in this trace "
+                    f"({self.power:.0%} power at alpha {self.alpha:g}; the limit of its test, "
+                    "the data may hold more)")
         if self.status == "below_range":
-            return (f"{name} is seen even at {size}, the smallest size simulated: the limit lies "
+            return (f"{name} is found even at {size}, the smallest size simulated: the limit lies "
                     "lower")
         if self.status == "above_range":
             top = max(self.scales) if self.scales else 0.0
             big = ", ".join(f"{k} ≈ {top * v:.3g}" for k, v in self.reference.items())
-            return f"{name} cannot be seen in this trace even at {big}, the largest size simulated"
+            return (f"{name} is not found by this diagnosis in this trace even at {big}, the largest "
+                    "size simulated")
         return f"{name}: detectability not estimated ({self.message})"
 
     def to_json(self) -> dict[str, Any]:

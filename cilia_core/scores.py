@@ -266,11 +266,12 @@ class Diagnosis:
         words = [s.detectability for s in self.ranking if s.kind == "effect" and s.detectability]
         sig = any(s.significant for s in self.ranking if s.kind == "effect")
         if words:
-            lines.append("what this trace can show" + ("" if sig else " (nothing is significant)") + ":")
+            lines.append("what this diagnosis can find in this trace"
+                         + ("" if sig else " (nothing is significant)") + ":")
             lines += [f"  - {w}" for w in words]
         elif not sig and self.calibration.get("calibrated"):
             lines.append("nothing is significant; run with --detectability to learn how large each effect "
-                         "would have to be for this trace to show it")
+                         "would have to be for this diagnosis to find it in this trace")
         notes = [s.coefficient_note for s in self.ranking if s.coefficient_note]
         if notes:
             lines.append("coefficients:")

@@ -608,7 +608,7 @@ def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypat
     """The Effects tab's Calibrate and Detectability boxes reach diagnose; off by default.
 
     Issue 13: the ranking shows p-values and detectability, and says in words what this
-    trace could and could not have shown.
+    diagnosis could and could not have found in this trace.
     """
     import app.ranking as ranking
 
@@ -636,12 +636,13 @@ def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypat
     assert seen == [(True, True)]
     text = panel.ranking_md.content
     assert "**Verdicts:** calibrated" in text and "UNCALIBRATED" not in text, text
-    assert "seen (80%) above" in text
+    assert "found (80%) above" in text
     words = panel.diagnosis.ranking[0].detectability
-    assert words.startswith("quadratic damping") and ("cannot be seen" in words or "seen even at" in words), words
+    assert words.startswith("quadratic damping"), words
+    assert "not found by this diagnosis" in words or "found even at" in words, words
     assert words in text, "the detectability is said in words in the Effects tab"
     if not panel.diagnosis.ranking[0].significant:
-        assert "Nothing is significant. What this trace could and could not have shown" in text
+        assert "Nothing is significant. What this diagnosis could and could not have found in this trace" in text
 
 
 # ---------------------------------------------------------- teacher (issue 14)

@@ -91,7 +91,7 @@ def test_p_value_and_detectability_on_a_beat_of_known_noise_and_effect():
     assert det["status"] == "estimated", det
     b2 = top.detectable_above["b2"]
     assert 0 < b2 < 250, det
-    assert "quadratic damping below b2" in top.detectability and "cannot be seen" in top.detectability
+    assert "quadratic damping below b2" in top.detectability and "not found by this diagnosis" in top.detectability
     assert 0.85 * 0.15 <= np.rad2deg(d.calibration["noise_rad"]) <= 1.2 * 0.15
     js = d.to_json()
     assert js["ranking"][0]["detectable_above"] == pytest.approx({"b2": b2})
@@ -132,11 +132,12 @@ def test_the_limit_is_said_in_words_for_each_outcome():
               reference={"xi_t": 1.0, "xi_n": 2.0}, scales=(2.0, 4.0), found=(2, 8), replicates=8,
               null_replicates=19, law="smooth M=2", guess=3.0, alpha=0.01)
     est = Detectability(status="estimated", **kw)
-    assert est.sentence() == ("fluid drag below xi_t ≈ 3, xi_n ≈ 6 cannot be seen in this trace "
-                              "(80% power at alpha 0.01)")
+    assert est.sentence() == ("fluid drag below xi_t ≈ 3, xi_n ≈ 6 is not found by this diagnosis in "
+                              "this trace (80% power at alpha 0.01; the limit of its test, the data "
+                              "may hold more)")
     assert est.to_json()["sentence"] == est.sentence()
     low = Detectability(status="below_range", **kw)
-    assert low.sentence().startswith("fluid drag is seen even at xi_t ≈ 3, xi_n ≈ 6")
+    assert low.sentence().startswith("fluid drag is found even at xi_t ≈ 3, xi_n ≈ 6")
     high = Detectability(status="above_range", **{**kw, "detectable_above": None})
-    assert high.sentence() == ("fluid drag cannot be seen in this trace even at xi_t ≈ 4, xi_n ≈ 8, "
-                               "the largest size simulated")
+    assert high.sentence() == ("fluid drag is not found by this diagnosis in this trace even at "
+                               "xi_t ≈ 4, xi_n ≈ 8, the largest size simulated")
