@@ -2,22 +2,20 @@
 
 ``cilia diagnose`` fits an effect's θ by the held-out trajectory error, with the control
 re-identified from the smoothed training beats by the inverse method at every θ. Under
-the paper's law its coefficients are far off (README, matrix section). This script asks
-whether a fuller fit does better: the whole model (the free law's c and ψ⁰ on every
-interval, θ, and the chain's state at every switch) fitted to the raw angles of all
-beats at once by least squares, with the forward problem in the loop. That is the
-maximum-likelihood fit under Gaussian angle noise.
+the paper's law its coefficients are far off (README, matrix section). This script fits
+the whole model (the free law's c and ψ⁰ on every interval, θ, and the chain's state at
+the first frame) to the raw angles of all beats at once by least squares, with the
+forward problem in the loop: the maximum-likelihood fit under Gaussian angle noise. It
+starts from the diagnosis: θ from the held-out fit, the control from the inverse method.
 
-It is multiple shooting (one segment per law interval, continuity as weighted residuals,
-the Jacobian by finite differences of each segment on two processes), started from the
-inverse method's control. ``--fix`` holds the effect's coefficients at a value: the
-profile of the likelihood. Each run prints the cost ½Σr² of the angle residuals, and the
-same cost of the noise-free truth for comparison.
+One forward run over the whole record (single shooting); the Jacobian is the chained
+segment sensitivities of ``bench_information.Sensitivity`` (central differences per law
+interval, two processes), ~6 s at N = 20. ``scipy.optimize.least_squares`` ("lm" by
+default; "trf" keeps c ≥ 0 and θ ≥ 0). At the end it prints the Cramér–Rao standard
+deviation of θ at the fit, with the control fitted.
 
 Run: ``python benchmarks/bench_output_error.py --truth quadratic_damping --draw 0
-[--fix 2000] [--nfev 40]`` (N = 20, 3 beats × 100 frames, 0.1°: 40 evaluations took
-202–342 s). At 40 evaluations the fits have not converged (README, matrix section):
-their costs are not yet a profile of the likelihood.
+[--offset 0.3] [--nfev 150]`` (N = 20, 3 beats × 100 frames, 0.1°; README, matrix section).
 """
 
 from __future__ import annotations
@@ -33,10 +31,10 @@ from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_diagnose as bd  # noqa: E402
+import bench_information as bi  # noqa: E402
 
 from cilia_core.diagnose import beat_index  # noqa: E402
 from cilia_core.effects import make_effect  # noqa: E402
-from cilia_core.forward import Control, simulate  # noqa: E402
 from cilia_core.smoothing import fold_phase, smooth_periodic  # noqa: E402
 from cilia_core.trajectory import (  # noqa: E402
     Fold,
@@ -48,179 +46,89 @@ from cilia_core.trajectory import (  # noqa: E402
 )
 
 DAMPING = 5000.0
-RTOL, ATOL = 1e-6, 1e-8  # tight enough for finite differences of step H
-H = 1e-6
-W_CONT = 10.0  # weight of the continuity residuals (state jumps between segments)
-RATE_SCALE = 10.0  # rad per cycle: rates are fitted in these units
-
-
-class Problem:
-    """The multiple-shooting least-squares problem of one trace under one free law."""
-
-    def __init__(self, phase: np.ndarray, phi: np.ndarray, spec: LawSpec, effect, theta0,
-                 c0: np.ndarray):
-        self.phi, self.spec, self.eff = phi, spec, effect
-        self.n, self.nl = phi.shape[1], spec.size
-        s = phase - spec.shift  # the law's own time, unwrapped
-        self.s_obs = s
-        end = s[-1] + 1e-9
-        lo, hi = int(np.floor(s[0] * self.nl)) + 1, int(np.ceil(end * self.nl))
-        bounds = [s[0], *(k / self.nl for k in range(lo, hi)), end]
-        self.segs = list(zip(bounds[:-1], bounds[1:], strict=True))
-        self.m = len(self.segs)
-        self.interval = [int(np.floor(a * self.nl + 1e-9)) % self.nl for a, _ in self.segs]
-        self.obs = [np.flatnonzero((s >= a) & ((s < b) if k < self.m - 1 else True))
-                    for k, (a, b) in enumerate(self.segs)]
-        assert sum(o.size for o in self.obs) == s.size
-        self.theta_scale = np.abs(np.asarray(theta0, dtype=float)) + 1e-3
-        self.c_scale = np.maximum(np.abs(c0), 1.0)  # the starting control's stiffness
-        self.rows = np.cumsum([0] + [o.size * self.n + (2 * self.n if k < self.m - 1 else 0)
-                                     for k, o in enumerate(self.obs)])
-        self.n_res = int(self.rows[-1])
-
-    # parameters: c / c_scale (L, N), ψ⁰ (L, N), θ / θ_scale, states (M, 2N), rates scaled
-    def pack(self, ctl: Control, theta, states) -> np.ndarray:
-        return np.concatenate([(ctl.c / self.c_scale).ravel(), ctl.psi0.ravel(),
-                               np.asarray(theta) / self.theta_scale, states.ravel()])
-
-    def split(self, p):
-        ln = self.nl * self.n
-        k = self.eff.n_coef
-        c = p[:ln].reshape(self.nl, self.n) * self.c_scale
-        return (c, p[ln:2 * ln].reshape(self.nl, self.n), p[2 * ln:2 * ln + k] * self.theta_scale,
-                p[2 * ln + k:].reshape(self.m, 2 * self.n))
-
-    def segment(self, k: int, p) -> np.ndarray | None:
-        """Segment k's angle residuals, then its end state (rates scaled); None if it failed."""
-        c, psi0, theta, x = self.split(p)
-        a, b = self.segs[k]
-        n = self.n
-        extras = [self.eff.bind(theta, n_rods=n)] if np.any(theta) else []
-        try:
-            fw = simulate(Control(c, psi0), damping=DAMPING, phi0=x[k, :n],
-                          dphi0=x[k, n:] * RATE_SCALE, t_span=(a, b),
-                          t_eval=np.append(self.s_obs[self.obs[k]], b), extras=extras,
-                          rtol=RTOL, atol=ATOL)
-        except (np.linalg.LinAlgError, FloatingPointError, ValueError, RuntimeError):
-            return None
-        out = np.concatenate([(fw.phi[:-1] - self.phi[self.obs[k]]).ravel(), fw.phi[-1],
-                              fw.dphi[-1] / RATE_SCALE])
-        return out if fw.success and np.all(np.isfinite(out)) else None
-
-    def columns(self, k: int) -> list[int]:
-        """The parameters segment k depends on: its interval's c and ψ⁰, θ, its start state."""
-        ln, n, j, nc = self.nl * self.n, self.n, self.interval[k], self.eff.n_coef
-        return ([j * n + i for i in range(n)] + [ln + j * n + i for i in range(n)]
-                + list(range(2 * ln, 2 * ln + nc))
-                + [2 * ln + nc + k * 2 * n + i for i in range(2 * n)])
-
-    def residual(self, p) -> np.ndarray:
-        x = self.split(p)[3]
-        parts = []
-        for k in range(self.m):
-            o = self.segment(k, p)
-            if o is None:
-                return np.full(self.n_res, 1.0)
-            no = self.obs[k].size * self.n
-            parts.append(o[:no])
-            if k < self.m - 1:
-                parts.append(W_CONT * (x[k + 1] - o[no:]))
-        return np.concatenate(parts)
-
-    def angle_cost(self, r: np.ndarray) -> float:
-        keep = np.concatenate([np.arange(self.rows[k], self.rows[k] + o.size * self.n)
-                               for k, o in enumerate(self.obs)])
-        return 0.5 * float(np.sum(r[keep] ** 2))
-
-
-_PROBLEM: Problem | None = None
-_P: np.ndarray | None = None
-
-
-def _segment_jacobian(k: int):
-    base = _PROBLEM.segment(k, _P)
-    cols = _PROBLEM.columns(k)
-    if base is None:
-        return k, cols, None
-    block = np.zeros((base.size, len(cols)))
-    for j, col in enumerate(cols):
-        q = _P.copy()
-        q[col] += H
-        o = _PROBLEM.segment(k, q)
-        block[:, j] = 0.0 if o is None else (o - base) / H
-    return k, cols, block
-
-
-def jacobian(prob: Problem, p: np.ndarray) -> np.ndarray:
-    global _PROBLEM, _P
-    _PROBLEM, _P = prob, p
-    with mp.get_context("fork").Pool(2) as pool:
-        blocks = pool.map(_segment_jacobian, range(prob.m))
-    jac = np.zeros((prob.n_res, p.size))
-    n = prob.n
-    for k, cols, block in blocks:
-        if block is None:
-            continue
-        r0, no = prob.rows[k], prob.obs[k].size * n
-        jac[r0:r0 + no, cols] = block[:no]
-        if k < prob.m - 1:
-            jac[r0 + no:r0 + no + 2 * n, cols] = -W_CONT * block[no:]
-            nxt = prob.columns(k + 1)[-2 * n:]
-            jac[r0 + no:r0 + no + 2 * n, nxt] += W_CONT * np.eye(2 * n)
-    return jac
+SOLVER = {"h": 1e-3, "method": "BDF3", "rtol": 1e-6, "atol": 1e-8}  # checked against Radau 1e-8
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--truth", default="quadratic_damping", choices=("fluid_drag", "quadratic_damping"))
-    ap.add_argument("--effect", default=None, help="the effect fitted (default: the truth)")
     ap.add_argument("--draw", type=int, default=0)
     ap.add_argument("--offset", type=float, default=0.3, help="the free law's grid offset (truth: 0.3)")
-    ap.add_argument("--fix", type=float, nargs="*", default=None,
-                    help="hold the coefficients at these values (a profile point)")
-    ap.add_argument("--nfev", type=int, default=40)
+    ap.add_argument("--nfev", type=int, default=150)
+    ap.add_argument("--method", default="lm", choices=("lm", "trf"))
     args = ap.parse_args()
 
     clean = bd.clean_beats("paper", args.truth, 20)[100]
     trace = bd.noisy(clean, 0.1, 1000 + args.draw, "output-error")
-    phase = (trace.time - trace.time[0]) / trace.period
     phi = trace.phi
-    effect = make_effect(args.effect or args.truth)
+    n_beats = phi.shape[0] // 100
+    effect = make_effect(args.truth)
     spec = LawSpec("free", 10, args.offset)
     wrapped = fold_phase(trace.time, trace.period)
     beat, complete = beat_index(trace.time, trace.period)
     folds, _ = make_folds(wrapped, phi, beat, complete, damping=DAMPING)
     t0 = time.perf_counter()
     held = fit_effect(folds, spec, effect, start=force_space_start(folds[0], spec, effect))
-    print(f"held-out trajectory fit (as diagnose): {dict(zip(effect.coefficients, held.theta, strict=True))}"
-          f" in {time.perf_counter() - t0:.1f} s")
-    theta0 = held.theta if args.fix is None else np.asarray(args.fix, dtype=float)
+    theta0 = np.asarray(held.theta, dtype=float)
+    print(f"held-out trajectory fit (as diagnose): {dict(zip(effect.coefficients, theta0, strict=True))}"
+          f" in {time.perf_counter() - t0:.1f} s", flush=True)
     whole = Fold(smooth_periodic(wrapped, phi), wrapped, phi, DAMPING)
     ctl = identify_control(whole, spec, effects=[effect], theta=theta0)
-    prob = Problem(phase, phi, spec, effect, theta0, ctl.c)
-    states = np.array([np.concatenate([q, dq / RATE_SCALE]) for q, dq in
-                       (whole.state0(spec.shift + np.mod(a, 1.0)) for a, _ in prob.segs)])
-    p0 = prob.pack(ctl, theta0, states)
-    free = np.ones(p0.size, bool)
-    if args.fix is not None:
-        k = 2 * prob.nl * prob.n
-        free[k:k + effect.n_coef] = False
+    q, dq = whole.state0(0.0)
+    # the law's own time s = phase − shift, one cycle on so that it stays positive
+    start = bi.Truth("paper", ctl, theta0, np.concatenate([q, dq]), 1.0 - spec.shift)
+    ref = bi.Sensitivity(start, effect, n_beats, **SOLVER)
+    n_u, n_t = ref.n_u, effect.n_coef
+    unit = np.concatenate([ref.u_unit, np.abs(theta0), ref.x_unit])  # the fit's fixed units
 
-    def full(q):
-        p = p0.copy()
-        p[free] = q
-        return p
+    def sensitivity(x: np.ndarray) -> bi.Sensitivity:
+        p = x * unit
+        model = bi.Truth("paper", start.build(p[:n_u]), p[n_u:n_u + n_t], p[n_u + n_t:], start.t0)
+        return bi.Sensitivity(model, effect, n_beats, **SOLVER)
 
-    t0 = time.perf_counter()
-    sol = least_squares(lambda q: prob.residual(full(q)), p0[free],
-                        jac=lambda q: jacobian(prob, full(q))[:, free],
-                        method="trf", x_scale="jac", max_nfev=args.nfev)
-    theta = prob.split(full(sol.x))[2]
+    calls = [0]
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        s = sensitivity(x)
+        try:
+            r = s.whole(s.u, s.truth.theta) - phi.ravel()
+        except RuntimeError:  # a failed run: a large, flat residual the step is rejected on
+            r = np.full(phi.size, 1.0)
+        calls[0] += 1
+        if calls[0] % 10 == 0:
+            print(f"  evaluation {calls[0]}: angle cost {0.5 * np.sum(r ** 2):.5e}, "
+                  f"θ {np.round(s.truth.theta, 2)}", flush=True)
+        return r
+
+    def jacobian(x: np.ndarray) -> np.ndarray:
+        s = sensitivity(x)
+        bi._SENS, bi._STATES = s, s.states()
+        with mp.get_context("fork").Pool(2) as pool:
+            blocks = pool.map(bi._block, range(len(s.segs)))
+        now = np.concatenate([s.u_unit, s.t_unit, s.x_unit])
+        return s.jacobian(bi._STATES, blocks) * (unit / now)[None, :]
+
+    x0 = np.concatenate([ref.u, theta0, start.x0]) / unit
+    x0[:n_u // 2] = np.maximum(x0[:n_u // 2], 1e-6)  # c ≥ 0 (the bounds of "trf")
+    lower = np.full(x0.size, -np.inf)
+    lower[:n_u // 2] = 0.0
+    lower[n_u:n_u + n_t] = 0.0
     truth_cost = 0.5 * float(np.sum((clean.phi_clean - phi) ** 2))
-    print(f"output-error fit{' (fixed)' if args.fix is not None else ''}: "
-          f"{dict(zip(effect.coefficients, np.round(theta, 3), strict=True))}; angle cost "
-          f"{prob.angle_cost(sol.fun):.4e} (noise-free truth: {truth_cost:.4e}); "
-          f"{sol.nfev} evaluations, {time.perf_counter() - t0:.0f} s; {sol.message}")
+    print(f"start: angle cost ½Σr² {0.5 * np.sum(residual(x0) ** 2):.4e} "
+          f"(the noise-free truth's: {truth_cost:.4e})", flush=True)
+    calls[0] = 0  # count the fit's own evaluations
+    t0 = time.perf_counter()
+    sol = least_squares(residual, x0, jac=jacobian, method=args.method, x_scale="jac",
+                        bounds=(lower, np.inf) if args.method == "trf" else (-np.inf, np.inf),
+                        max_nfev=args.nfev)
+    theta = sol.x[n_u:n_u + n_t] * unit[n_u:n_u + n_t]
+    jac = jacobian(sol.x)
+    sd = [bi.bound(jac, n_u + i, np.setdiff1d(np.arange(jac.shape[1]), [n_u + i]), np.deg2rad(0.1))
+          * unit[n_u + i] for i in range(n_t)]
+    fitted = ", ".join(f"{c} = {v:.4g} ± {e:.3g}" for c, v, e in zip(effect.coefficients, theta, sd, strict=True))
+    print(f"output-error fit: {fitted} (± Cramér–Rao at the fit); angle cost {sol.cost:.4e} "
+          f"(noise-free truth: {truth_cost:.4e}); {sol.nfev} evaluations, "
+          f"{time.perf_counter() - t0:.0f} s; {sol.message}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,294 @@
+"""Cramér–Rao bound: how closely could any unbiased estimator pin an effect's coefficients?
+
+Issue 10 asks for coefficients within 15% at 3 beats × 100 frames and 0.1°. Under the
+paper's law the diagnosis misses that by far (README, matrix section). This script asks
+what the data themselves allow. At the truth (the matrix's own beat, noise-free, its own
+control law), it computes the sensitivity J = ∂φ(t_k)/∂p of every recorded angle to every
+parameter a fit has to find: the law's control (the free law's c and ψ⁰ on each interval,
+or the smooth law's c and harmonics), the effect's θ and the chain's state at the first
+frame. With Gaussian angle noise σ, the Fisher information is JᵀJ/σ², and the smallest
+standard deviation an unbiased estimator of θ_j can have is σ/‖(I − P)J_j‖, with P the
+projection onto the other columns: what is left of θ_j's effect on the angles once the
+control has absorbed what it can. It is also printed with the control known (only θ and
+the start fitted), to show what the control costs.
+
+J is built by segments: the record is cut at the law's switches (the paper's law) or at
+tenths of a cycle (the smooth law); each segment's sensitivities to its start state, the
+control it uses and θ are central differences of the forward problem, on two processes;
+they are chained by the state's sensitivity. Four columns are checked against central
+differences of one run over the whole record (``--check``).
+
+Run: ``python benchmarks/bench_information.py --family paper --truth quadratic_damping
+[--beats 3] [--check]``. With Radau at rtol 1e-8 (the default) one bound took 7.5 min at
+N = 20, 3 beats (README, matrix section).
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_diagnose as bd  # noqa: E402
+
+from cilia_core.effects import make_effect  # noqa: E402
+from cilia_core.forward import Control, simulate, simulate_periodic  # noqa: E402
+from cilia_core.laws import SmoothControl  # noqa: E402
+
+N_RODS, DAMPING = 20, 5000.0
+RATE_SCALE = 10.0  # rad per cycle: a unit step of a rate
+SMOOTH_SEGMENT = 0.1  # cycles: the smooth law's segments (it has no switches)
+
+
+@dataclass
+class Truth:
+    """A matrix beat's truth: its control as a parameter vector, θ, and the first frame's state."""
+
+    family: str
+    control: Control
+    theta: np.ndarray
+    x0: np.ndarray  # (2N,) φ and φ̇ at the first frame
+    t0: float  # the first frame's time in the law's own cycle
+
+    @property
+    def n(self) -> int:
+        return self.x0.size // 2
+
+    def control_vector(self) -> tuple[np.ndarray, np.ndarray]:
+        """The control's parameters and the unit of each (a step of one unit is one `scale`)."""
+        if self.family == "paper":
+            u = np.concatenate([self.control.c.ravel(), self.control.psi0.ravel()])
+            return u, np.concatenate([self.control.c.ravel(), np.ones(self.control.psi0.size)])
+        ctl: SmoothControl = self.control
+        # d = c·ψ⁰: a unit of d_i is c_i × 1 rad of the equilibrium
+        u = np.concatenate([ctl.stiffness, ctl.d_coef.ravel()])
+        return u, np.concatenate([ctl.stiffness, np.tile(ctl.stiffness, ctl.d_coef.shape[0])])
+
+    def build(self, u: np.ndarray) -> Control:
+        n = self.n
+        if self.family == "paper":
+            half = u.size // 2
+            return Control(u[:half].reshape(-1, n), u[half:].reshape(-1, n))
+        return SmoothControl.build(u[:n], u[n:].reshape(-1, n))
+
+
+def make_truth(family: str, truth: str, *, harmonics: int | None = None) -> tuple[Truth, object]:
+    """The matrix beat's truth; ``harmonics`` pads the smooth law's d with zero harmonics
+    (the same motion, fitted with a richer law, as the ladder's M = 3 or 4 would)."""
+    effect = make_effect(truth)
+    theta = effect.coef_vector(bd.coefficients(family, truth))
+    extras = [effect.bind(theta, n_rods=N_RODS)]
+    ctl = bd.control_for(family, N_RODS, extras)
+    res, _ = simulate_periodic(ctl, damping=DAMPING, phi0=np.cumsum(ctl.psi0[0]), extras=extras,
+                               tol=1e-6, n_eval=200, method="BDF")
+    off = bd.PHASE_OFFSET[family]
+    fw = simulate(ctl, damping=DAMPING, phi0=res.phi[0], dphi0=res.dphi[0], t_span=(0.0, off),
+                  t_eval=np.array([off]), extras=extras, method="Radau", rtol=1e-10, atol=1e-12)
+    if harmonics is not None and family == "smooth":
+        d = np.zeros((2 * harmonics + 1, ctl.d_coef.shape[1]))
+        rows = min(d.shape[0], ctl.d_coef.shape[0])
+        d[:rows] = ctl.d_coef[:rows]
+        if rows < ctl.d_coef.shape[0]:
+            raise ValueError(f"the truth has {ctl.n_harmonics} harmonics; pad, do not cut")
+        ctl = SmoothControl.build(ctl.stiffness, d)
+    return Truth(family, ctl, theta, np.concatenate([fw.phi[-1], fw.dphi[-1]]), off), effect
+
+
+class Sensitivity:
+    """J = ∂φ(t_k)/∂p by segments, p = (control, θ, x0), each in its own unit."""
+
+    def __init__(self, truth: Truth, effect, n_beats: int, *, frames_per_beat: int = 100,
+                 h: float, method: str, rtol: float, atol: float):
+        self.truth, self.effect, self.h = truth, effect, h
+        self.method, self.rtol, self.atol = method, rtol, atol
+        n = truth.n
+        self.t_obs = truth.t0 + np.arange(frames_per_beat * n_beats) / frames_per_beat
+        end = self.t_obs[-1] + 1e-9
+        if truth.family == "paper":
+            nl = truth.control.n_intervals
+            cuts = [k / nl for k in range(int(np.floor(truth.t0 * nl)) + 1, int(np.ceil(end * nl)))]
+        else:
+            step = SMOOTH_SEGMENT
+            cuts = [k * step for k in range(int(np.floor(truth.t0 / step)) + 1, int(np.ceil(end / step)))]
+        bounds = [truth.t0, *cuts, end]
+        self.segs = list(zip(bounds[:-1], bounds[1:], strict=True))
+        last = len(self.segs) - 1
+        self.obs = [np.flatnonzero((self.t_obs >= a) & ((self.t_obs < b) if k < last else True))
+                    for k, (a, b) in enumerate(self.segs)]
+        assert sum(o.size for o in self.obs) == self.t_obs.size
+        self.u, self.u_unit = truth.control_vector()
+        self.n_u, self.n_t = self.u.size, effect.n_coef
+        self.x_unit = np.concatenate([np.ones(n), np.full(n, RATE_SCALE)])
+        self.t_unit = np.abs(truth.theta)
+
+    def control_columns(self, k: int) -> np.ndarray:
+        """The control parameters segment k uses: its interval's c and ψ⁰, or all of the smooth law."""
+        if self.truth.family != "paper":
+            return np.arange(self.n_u)
+        n, nl = self.truth.n, self.truth.control.n_intervals
+        j = int(np.floor(self.segs[k][0] * nl + 1e-9)) % nl
+        half = self.n_u // 2
+        return np.concatenate([np.arange(j * n, (j + 1) * n), half + np.arange(j * n, (j + 1) * n)])
+
+    def run(self, k: int, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Segment k from state x: its frames' angles, then its end state."""
+        n = self.truth.n
+        a, b = self.segs[k]
+        fw = simulate(self.truth.build(u), damping=DAMPING, phi0=x[:n], dphi0=x[n:], t_span=(a, b),
+                      t_eval=np.append(self.t_obs[self.obs[k]], b),
+                      extras=[self.effect.bind(theta, n_rods=n)], method=self.method,
+                      fallback="none", rtol=self.rtol, atol=self.atol)
+        if not fw.success:
+            raise RuntimeError(f"segment {k}: {fw.message}")
+        return np.concatenate([fw.phi[:-1].ravel(), fw.phi[-1], fw.dphi[-1]])
+
+    def states(self) -> list[np.ndarray]:
+        """The truth's state at every segment's start (and the end)."""
+        xs = [self.truth.x0]
+        for k in range(len(self.segs)):
+            xs.append(self.run(k, xs[-1], self.u, self.truth.theta)[-2 * self.truth.n:])
+        return xs
+
+    def segment_block(self, k: int, x: np.ndarray) -> np.ndarray:
+        """∂(segment k's output)/∂(x_k, its control, θ), per unit of each."""
+        cols = self.control_columns(k)
+        n2 = 2 * self.truth.n
+        nvar = n2 + cols.size + self.n_t
+        block = []
+        for i in range(nvar):
+            out = []
+            for sign in (1.0, -1.0):
+                dx, u, th = x.copy(), self.u.copy(), self.truth.theta.copy()
+                step = sign * self.h
+                if i < n2:
+                    dx[i] += step * self.x_unit[i]
+                elif i < n2 + cols.size:
+                    col = cols[i - n2]
+                    u[col] += step * self.u_unit[col]
+                else:
+                    th[i - n2 - cols.size] += step * self.t_unit[i - n2 - cols.size]
+                out.append(self.run(k, dx, u, th))
+            block.append((out[0] - out[1]) / (2 * self.h))
+        return np.array(block).T
+
+    def jacobian(self, states: list[np.ndarray], blocks: list[np.ndarray]) -> np.ndarray:
+        """Chain the segments: S_k = ∂x_k/∂p, J's rows of segment k from its block and S_k."""
+        n, n2 = self.truth.n, 2 * self.truth.n
+        p = self.n_u + self.n_t + n2
+        it = self.n_u + np.arange(self.n_t)
+        s = np.zeros((n2, p))
+        s[:, self.n_u + self.n_t:] = np.eye(n2)  # the start state, per unit
+        jac = np.zeros((self.t_obs.size * n, p))
+        for k, blk in enumerate(blocks):
+            cols = self.control_columns(k)
+            no = self.obs[k].size * n
+            d = blk[:, :n2] @ s
+            d[:, cols] += blk[:, n2:n2 + cols.size]
+            d[:, it] += blk[:, n2 + cols.size:]
+            r0 = self.obs[k][0] * n
+            jac[r0:r0 + no] = d[:no]
+            s = d[no:] / self.x_unit[:, None]
+        return jac
+
+    def whole(self, u: np.ndarray, theta: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
+        """One run over the whole record (the check of the chained J)."""
+        n = self.truth.n
+        x0 = self.truth.x0 if x0 is None else x0
+        fw = simulate(self.truth.build(u), damping=DAMPING, phi0=x0[:n], dphi0=x0[n:],
+                      t_span=(self.t_obs[0], self.t_obs[-1] + 1e-9), t_eval=self.t_obs,
+                      extras=[self.effect.bind(theta, n_rods=n)], method=self.method,
+                      fallback="none", rtol=self.rtol, atol=self.atol)
+        if not fw.success:
+            raise RuntimeError(fw.message)
+        return fw.phi.ravel()
+
+
+def bound(jac: np.ndarray, target: int, others: np.ndarray, sigma: float) -> float:
+    """σ/‖(I − P)J_target‖: the Cramér–Rao standard deviation, in the target's unit."""
+    a = jac[:, others]
+    y = jac[:, target]
+    coef, *_ = np.linalg.lstsq(a, y, rcond=1e-12)
+    return sigma / float(np.linalg.norm(y - a @ coef))
+
+
+_SENS: Sensitivity | None = None
+_STATES: list[np.ndarray] = []
+
+
+def _block(k: int) -> np.ndarray:
+    return _SENS.segment_block(k, _STATES[k])
+
+
+def main() -> None:
+    global _SENS, _STATES
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--family", default="paper", choices=("paper", "smooth"))
+    ap.add_argument("--truth", default="quadratic_damping", choices=("fluid_drag", "quadratic_damping"))
+    ap.add_argument("--beats", type=int, default=3)
+    ap.add_argument("--harmonics", type=int, default=None,
+                    help="smooth law: fit with this many harmonics (the truth has 2)")
+    ap.add_argument("--frames", type=int, default=100, help="frames per beat")
+    ap.add_argument("--noise-deg", type=float, default=0.1)
+    ap.add_argument("--method", default="Radau", choices=("Radau", "BDF3"))
+    ap.add_argument("--rtol", type=float, default=1e-8)
+    ap.add_argument("--atol", type=float, default=1e-10)
+    ap.add_argument("--h", type=float, default=1e-3, help="the difference step, per unit")
+    ap.add_argument("--check", action="store_true", help="check four columns against one whole run")
+    ap.add_argument("--save", type=Path, default=None, help="save J here (.npy)")
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    truth, effect = make_truth(args.family, args.truth, harmonics=args.harmonics)
+    sens = Sensitivity(truth, effect, args.beats, frames_per_beat=args.frames, h=args.h,
+                       method=args.method, rtol=args.rtol, atol=args.atol)
+    _SENS, _STATES = sens, sens.states()
+    print(f"{args.family} law, {args.truth} {dict(zip(effect.coefficients, truth.theta, strict=True))}, "
+          f"N = {truth.n}, {args.beats} beats × {args.frames} frames: {len(sens.segs)} segments, "
+          f"{sens.n_u} control parameters ({time.perf_counter() - t0:.0f} s to set up)", flush=True)
+    with mp.get_context("fork").Pool(2) as pool:
+        blocks = pool.map(_block, range(len(sens.segs)))
+    jac = sens.jacobian(_STATES, blocks)
+    print(f"J: {jac.shape[0]} angles × {jac.shape[1]} parameters, {time.perf_counter() - t0:.0f} s",
+          flush=True)
+    if args.save:
+        np.save(args.save, jac)
+    sigma = np.deg2rad(args.noise_deg)
+    everything = np.arange(jac.shape[1])
+    starts = sens.n_u + sens.n_t + np.arange(2 * truth.n)
+    for i, name in enumerate(effect.coefficients):
+        t = sens.n_u + i
+        others_theta = sens.n_u + np.setdiff1d(np.arange(sens.n_t), [i])
+        full = bound(jac, t, np.setdiff1d(everything, [t]), sigma) * 100
+        known = bound(jac, t, np.concatenate([others_theta, starts]), sigma) * 100
+        print(f"{name} = {truth.theta[i]:g}: Cramér–Rao sd {full:.2f}% with the control fitted, "
+              f"{known:.3f}% with it known (noise {args.noise_deg}°)", flush=True)
+    if args.check:
+        whole0 = sens.whole(sens.u, truth.theta)
+        chained = np.concatenate([np.zeros(0)] + [
+            sens.run(k, _STATES[k], sens.u, truth.theta)[:sens.obs[k].size * truth.n]
+            for k in range(len(sens.segs))])
+        print(f"check: one whole run against the segments' angles: {np.abs(whole0 - chained).max():.1e} rad")
+        picks = [0, sens.n_u // 3, sens.n_u - 1, sens.n_u]  # c of an early rod, two more, θ_0
+        for col in picks:
+            out = []
+            for sign in (1.0, -1.0):
+                u, th = sens.u.copy(), truth.theta.copy()
+                if col < sens.n_u:
+                    u[col] += sign * args.h * sens.u_unit[col]
+                else:
+                    th[0] += sign * args.h * sens.t_unit[0]
+                out.append(sens.whole(u, th))
+            direct = (out[0] - out[1]) / (2 * args.h)
+            rel = np.linalg.norm(direct - jac[:, col]) / np.linalg.norm(direct)
+            print(f"check: column {col}: chained against one whole run, relative difference {rel:.1e}")
+    print(f"total {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
