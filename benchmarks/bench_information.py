@@ -19,8 +19,10 @@ they are chained by the state's sensitivity. Four columns are checked against ce
 differences of one run over the whole record (``--check``).
 
 Run: ``python benchmarks/bench_information.py --family paper --truth quadratic_damping
-[--beats 3] [--check]``. With Radau at rtol 1e-8 (the default) one bound took 7.5 min at
-N = 20, 3 beats (README, matrix section).
+[--beats 3] [--frames 13 --noise-deg 1] [--check]``. With the default BDF3 at rtol 1e-6,
+J took 5 s at N = 20, 3 beats (after about a minute making the truth); with
+``--method Radau --rtol 1e-8 --atol 1e-10`` 7.5 min, for a bound 1% apart (README, matrix
+section).
 """
 
 from __future__ import annotations
@@ -235,9 +237,9 @@ def main() -> None:
                     help="smooth law: fit with this many harmonics (the truth has 2)")
     ap.add_argument("--frames", type=int, default=100, help="frames per beat")
     ap.add_argument("--noise-deg", type=float, default=0.1)
-    ap.add_argument("--method", default="Radau", choices=("Radau", "BDF3"))
-    ap.add_argument("--rtol", type=float, default=1e-8)
-    ap.add_argument("--atol", type=float, default=1e-10)
+    ap.add_argument("--method", default="BDF3", choices=("Radau", "BDF3"))
+    ap.add_argument("--rtol", type=float, default=1e-6)
+    ap.add_argument("--atol", type=float, default=1e-8)
     ap.add_argument("--h", type=float, default=1e-3, help="the difference step, per unit")
     ap.add_argument("--check", action="store_true", help="check four columns against one whole run")
     ap.add_argument("--save", type=Path, default=None, help="save J here (.npy)")
