@@ -102,6 +102,12 @@ def make_truth(family: str, truth: str, *, harmonics: int | None = None) -> tupl
     return Truth(family, ctl, theta, np.concatenate([fw.phi[-1], fw.dphi[-1]]), off), effect
 
 
+def theta_unit(theta: np.ndarray) -> np.ndarray:
+    """Each coefficient's unit: its size, but not below 5% of the largest (ξ_t may sit at 0)."""
+    a = np.abs(np.asarray(theta, dtype=float))
+    return np.maximum(a, max(0.05 * float(a.max(initial=0.0)), 1e-9))
+
+
 class Sensitivity:
     """J = ∂φ(t_k)/∂p by segments, p = (control, θ, x0), each in its own unit."""
 
@@ -127,7 +133,7 @@ class Sensitivity:
         self.u, self.u_unit = truth.control_vector()
         self.n_u, self.n_t = self.u.size, effect.n_coef
         self.x_unit = np.concatenate([np.ones(n), np.full(n, RATE_SCALE)])
-        self.t_unit = np.abs(truth.theta)
+        self.t_unit = theta_unit(truth.theta)
 
     def control_columns(self, k: int) -> np.ndarray:
         """The control parameters segment k uses: its interval's c and ψ⁰, or all of the smooth law."""

@@ -15,7 +15,8 @@ default; "trf" keeps c ≥ 0 and θ ≥ 0). At the end it prints the Cramér–R
 deviation of θ at the fit, with the control fitted.
 
 Run: ``python benchmarks/bench_output_error.py --truth quadratic_damping --draw 0
-[--offset 0.3] [--nfev 150]`` (N = 20, 3 beats × 100 frames, 0.1°; README, matrix section).
+[--effect wall_drag] [--offset 0.3] [--nfev 150]`` (N = 20, 3 beats × 100 frames, 0.1°:
+150 evaluations took 18–40 min; README, matrix section).
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ SOLVER = {"h": 1e-3, "method": "BDF3", "rtol": 1e-6, "atol": 1e-8}  # checked ag
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--truth", default="quadratic_damping", choices=("fluid_drag", "quadratic_damping"))
+    ap.add_argument("--effect", default=None, choices=("fluid_drag", "wall_drag", "quadratic_damping"),
+                    help="the effect fitted (default: the truth)")
     ap.add_argument("--draw", type=int, default=0)
     ap.add_argument("--offset", type=float, default=0.3, help="the free law's grid offset (truth: 0.3)")
     ap.add_argument("--nfev", type=int, default=150)
@@ -62,7 +65,7 @@ def main() -> None:
     trace = bd.noisy(clean, 0.1, 1000 + args.draw, "output-error")
     phi = trace.phi
     n_beats = phi.shape[0] // 100
-    effect = make_effect(args.truth)
+    effect = make_effect(args.effect or args.truth)
     spec = LawSpec("free", 10, args.offset)
     wrapped = fold_phase(trace.time, trace.period)
     beat, complete = beat_index(trace.time, trace.period)
@@ -79,7 +82,7 @@ def main() -> None:
     start = bi.Truth("paper", ctl, theta0, np.concatenate([q, dq]), 1.0 - spec.shift)
     ref = bi.Sensitivity(start, effect, n_beats, **SOLVER)
     n_u, n_t = ref.n_u, effect.n_coef
-    unit = np.concatenate([ref.u_unit, np.abs(theta0), ref.x_unit])  # the fit's fixed units
+    unit = np.concatenate([ref.u_unit, bi.theta_unit(theta0), ref.x_unit])  # the fit's fixed units
 
     def sensitivity(x: np.ndarray) -> bi.Sensitivity:
         p = x * unit
