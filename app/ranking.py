@@ -103,7 +103,7 @@ def what_it_could_show(diagnosis: Any) -> str:
                 "this trace:**" if nothing else "**What this diagnosis can find in this trace:**")
         return "\n".join([head, ""] + [f"- {w}" for w in words])
     if nothing:
-        return ("**Nothing is significant.** That may mean the effects are absent, or that this trace "
+        return ("**Nothing is significant.** That may mean the effects are absent, or that this "
                 "diagnosis could not find them in this trace: tick *Calibrate* and *Detectability* and rank "
                 "again to learn how large each effect would have to be for it to be found.")
     return ""
@@ -161,8 +161,9 @@ class RankingPanel:
                  "off: the screen alone decides, and the table says the verdicts are uncalibrated")
         self.detect_box = gui.add_checkbox(
             "Detectability", initial_value=False,
-            hint="with Calibrate: the size of each effect this trace would show with 80% power, by "
-                 "simulation (minutes more); says what a 'not significant' could and could not have found")
+            hint="with Calibrate: the size of each effect this diagnosis would find in this trace with "
+                 "80% power, by simulation (minutes more); says what a 'not significant' could and "
+                 "could not have found")
         self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
         self.cancel_button = gui.add_button("Cancel ranking", icon=viser.Icon.X, color="red", visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)

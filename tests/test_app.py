@@ -645,6 +645,35 @@ def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypat
         assert "Nothing is significant. What this diagnosis could and could not have found in this trace" in text
 
 
+
+def test_what_it_could_show_speaks_of_the_diagnosis_not_of_the_data():
+    """Each branch of the Effects tab's detectability words names this diagnosis's test.
+
+    The data may hold more than the test finds (the Cramér–Rao bound, README), so no
+    branch may say that the trace "cannot show" an effect.
+    """
+    from types import SimpleNamespace as NS
+
+    from app.ranking import what_it_could_show
+
+    def diag(words: str, significant: bool) -> NS:
+        return NS(ranking=[NS(kind="control", detectability="", significant=False),
+                           NS(kind="effect", detectability=words, significant=significant)])
+
+    plain = what_it_could_show(diag("", False))
+    assert plain.startswith("**Nothing is significant.** That may mean the effects are absent, or that "
+                            "this diagnosis could not find them in this trace: tick *Calibrate*"), plain
+    words = "quadratic damping below b2 ≈ 176 is not found by this diagnosis in this trace"
+    nothing = what_it_could_show(diag(words, False))
+    assert nothing == ("**Nothing is significant. What this diagnosis could and could not have found in "
+                       f"this trace:**\n\n- {words}")
+    found = what_it_could_show(diag(words, True))
+    assert found == f"**What this diagnosis can find in this trace:**\n\n- {words}"
+    assert what_it_could_show(diag("", True)) == ""
+    for text in (plain, nothing, found):
+        assert "trace could" not in text and "show it" not in text, text
+
+
 # ---------------------------------------------------------- teacher (issue 14)
 def test_teacher_presets_walk_through_the_story(session):
     teacher = session.teacher
