@@ -135,6 +135,16 @@ class Sensitivity:
         self.x_unit = np.concatenate([np.ones(n), np.full(n, RATE_SCALE)])
         self.t_unit = theta_unit(truth.theta)
 
+    @property
+    def parameters(self) -> np.ndarray:
+        """p = (control, θ, x0), in natural units: J's columns, in this order."""
+        return np.concatenate([self.u, self.truth.theta, self.truth.x0])
+
+    @property
+    def units(self) -> np.ndarray:
+        """The unit of each of J's columns (J is per unit)."""
+        return np.concatenate([self.u_unit, self.t_unit, self.x_unit])
+
     def control_columns(self, k: int) -> np.ndarray:
         """The control parameters segment k uses: its interval's c and ψ⁰, or all of the smooth law."""
         if self.truth.family != "paper":
@@ -156,12 +166,15 @@ class Sensitivity:
             raise RuntimeError(f"segment {k}: {fw.message}")
         return np.concatenate([fw.phi[:-1].ravel(), fw.phi[-1], fw.dphi[-1]])
 
-    def states(self) -> list[np.ndarray]:
-        """The truth's state at every segment's start (and the end)."""
-        xs = [self.truth.x0]
+    def trajectory(self) -> tuple[list[np.ndarray], np.ndarray]:
+        """The truth's state at every segment's start (and the end), and its angles at the frames."""
+        n = self.truth.n
+        xs, angles = [self.truth.x0], []
         for k in range(len(self.segs)):
-            xs.append(self.run(k, xs[-1], self.u, self.truth.theta)[-2 * self.truth.n:])
-        return xs
+            out = self.run(k, xs[-1], self.u, self.truth.theta)
+            angles.append(out[:-2 * n])
+            xs.append(out[-2 * n:])
+        return xs, np.concatenate(angles)
 
     def segment_block(self, k: int, x: np.ndarray) -> np.ndarray:
         """∂(segment k's output)/∂(x_k, its control, θ), per unit of each."""
@@ -185,7 +198,7 @@ class Sensitivity:
             block.append((out[0] - out[1]) / (2 * self.h))
         return np.array(block).T
 
-    def jacobian(self, states: list[np.ndarray], blocks: list[np.ndarray]) -> np.ndarray:
+    def jacobian(self, blocks: list[np.ndarray]) -> np.ndarray:
         """Chain the segments: S_k = ∂x_k/∂p, J's rows of segment k from its block and S_k."""
         n, n2 = self.truth.n, 2 * self.truth.n
         p = self.n_u + self.n_t + n2
@@ -225,6 +238,12 @@ def bound(jac: np.ndarray, target: int, others: np.ndarray, sigma: float) -> flo
     return sigma / float(np.linalg.norm(y - a @ coef))
 
 
+def theta_bound(jac: np.ndarray, sens: Sensitivity, i: int, sigma: float) -> float:
+    """The bound on θ_i with every other parameter fitted (the control too), in θ_i's unit."""
+    t = sens.n_u + i
+    return bound(jac, t, np.setdiff1d(np.arange(jac.shape[1]), [t]), sigma)
+
+
 _SENS: Sensitivity | None = None
 _STATES: list[np.ndarray] = []
 
@@ -233,8 +252,17 @@ def _block(k: int) -> np.ndarray:
     return _SENS.segment_block(k, _STATES[k])
 
 
-def main() -> None:
+def chained_jacobian(sens: Sensitivity) -> tuple[np.ndarray, np.ndarray]:
+    """J (per unit) from the segments' blocks on two processes, and the angles of the run."""
     global _SENS, _STATES
+    _STATES, angles = sens.trajectory()
+    _SENS = sens
+    with mp.get_context("fork").Pool(2) as pool:
+        blocks = pool.map(_block, range(len(sens.segs)))
+    return sens.jacobian(blocks), angles
+
+
+def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--family", default="paper", choices=("paper", "smooth"))
     ap.add_argument("--truth", default="quadratic_damping", choices=("fluid_drag", "quadratic_damping"))
@@ -255,32 +283,25 @@ def main() -> None:
     truth, effect = make_truth(args.family, args.truth, harmonics=args.harmonics)
     sens = Sensitivity(truth, effect, args.beats, frames_per_beat=args.frames, h=args.h,
                        method=args.method, rtol=args.rtol, atol=args.atol)
-    _SENS, _STATES = sens, sens.states()
     print(f"{args.family} law, {args.truth} {dict(zip(effect.coefficients, truth.theta, strict=True))}, "
           f"N = {truth.n}, {args.beats} beats × {args.frames} frames: {len(sens.segs)} segments, "
           f"{sens.n_u} control parameters ({time.perf_counter() - t0:.0f} s to set up)", flush=True)
-    with mp.get_context("fork").Pool(2) as pool:
-        blocks = pool.map(_block, range(len(sens.segs)))
-    jac = sens.jacobian(_STATES, blocks)
+    jac, chained = chained_jacobian(sens)
     print(f"J: {jac.shape[0]} angles × {jac.shape[1]} parameters, {time.perf_counter() - t0:.0f} s",
           flush=True)
     if args.save:
         np.save(args.save, jac)
     sigma = np.deg2rad(args.noise_deg)
-    everything = np.arange(jac.shape[1])
     starts = sens.n_u + sens.n_t + np.arange(2 * truth.n)
     for i, name in enumerate(effect.coefficients):
         t = sens.n_u + i
         others_theta = sens.n_u + np.setdiff1d(np.arange(sens.n_t), [i])
-        full = bound(jac, t, np.setdiff1d(everything, [t]), sigma) * 100
+        full = theta_bound(jac, sens, i, sigma) * 100
         known = bound(jac, t, np.concatenate([others_theta, starts]), sigma) * 100
         print(f"{name} = {truth.theta[i]:g}: Cramér–Rao sd {full:.2f}% with the control fitted, "
               f"{known:.3f}% with it known (noise {args.noise_deg}°)", flush=True)
     if args.check:
         whole0 = sens.whole(sens.u, truth.theta)
-        chained = np.concatenate([np.zeros(0)] + [
-            sens.run(k, _STATES[k], sens.u, truth.theta)[:sens.obs[k].size * truth.n]
-            for k in range(len(sens.segs))])
         print(f"check: one whole run against the segments' angles: {np.abs(whole0 - chained).max():.1e} rad")
         picks = [0, sens.n_u // 3, sens.n_u - 1, sens.n_u]  # c of an early rod, two more, θ_0
         for col in picks:

@@ -22,7 +22,6 @@ Run: ``python benchmarks/bench_output_error.py --truth quadratic_damping --draw 
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -82,7 +81,7 @@ def main() -> None:
     start = bi.Truth("paper", ctl, theta0, np.concatenate([q, dq]), 1.0 - spec.shift)
     ref = bi.Sensitivity(start, effect, n_beats, **SOLVER)
     n_u, n_t = ref.n_u, effect.n_coef
-    unit = np.concatenate([ref.u_unit, bi.theta_unit(theta0), ref.x_unit])  # the fit's fixed units
+    unit = ref.units  # the fit's fixed units
 
     def sensitivity(x: np.ndarray) -> bi.Sensitivity:
         p = x * unit
@@ -105,13 +104,9 @@ def main() -> None:
 
     def jacobian(x: np.ndarray) -> np.ndarray:
         s = sensitivity(x)
-        bi._SENS, bi._STATES = s, s.states()
-        with mp.get_context("fork").Pool(2) as pool:
-            blocks = pool.map(bi._block, range(len(s.segs)))
-        now = np.concatenate([s.u_unit, s.t_unit, s.x_unit])
-        return s.jacobian(bi._STATES, blocks) * (unit / now)[None, :]
+        return bi.chained_jacobian(s)[0] * (unit / s.units)[None, :]
 
-    x0 = np.concatenate([ref.u, theta0, start.x0]) / unit
+    x0 = ref.parameters / unit
     x0[:n_u // 2] = np.maximum(x0[:n_u // 2], 1e-6)  # c ≥ 0 (the bounds of "trf")
     lower = np.full(x0.size, -np.inf)
     lower[:n_u // 2] = 0.0
@@ -126,8 +121,7 @@ def main() -> None:
                         max_nfev=args.nfev)
     theta = sol.x[n_u:n_u + n_t] * unit[n_u:n_u + n_t]
     jac = jacobian(sol.x)
-    sd = [bi.bound(jac, n_u + i, np.setdiff1d(np.arange(jac.shape[1]), [n_u + i]), np.deg2rad(0.1))
-          * unit[n_u + i] for i in range(n_t)]
+    sd = [bi.theta_bound(jac, ref, i, np.deg2rad(0.1)) * unit[n_u + i] for i in range(n_t)]
     fitted = ", ".join(f"{c} = {v:.4g} ± {e:.3g}" for c, v, e in zip(effect.coefficients, theta, sd, strict=True))
     print(f"output-error fit: {fitted} (± Cramér–Rao at the fit); angle cost {sol.cost:.4e} "
           f"(noise-free truth: {truth_cost:.4e}); {sol.nfev} evaluations, "
