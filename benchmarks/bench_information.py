@@ -18,6 +18,12 @@ control it uses and θ are central differences of the forward problem, on two pr
 they are chained by the state's sensitivity. Four columns are checked against central
 differences of one run over the whole record (``--check``).
 
+``--rival wall_drag`` adds a rival effect's coefficients to J at 0 and prints the
+noncentrality λ = ‖(I − P)Jθ‖²/σ², P projecting onto the control, the start and the
+rival: the expected Δχ² between the truth and the best rival model, linearised at the
+truth. An efficient test prefers the truth with probability Φ(√λ/2) (Δχ² ≈ N(λ, 4λ)
+between models of the same size).
+
 Run: ``python benchmarks/bench_information.py --family paper --truth quadratic_damping
 [--beats 3] [--frames 13 --noise-deg 1] [--check]``. With the default BDF3 at rtol 1e-6,
 J took 5 s at N = 20, 3 beats (after about a minute making the truth); with
@@ -35,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import norm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_diagnose as bd  # noqa: E402
@@ -102,6 +109,32 @@ def make_truth(family: str, truth: str, *, harmonics: int | None = None) -> tupl
     return Truth(family, ctl, theta, np.concatenate([fw.phi[-1], fw.dphi[-1]]), off), effect
 
 
+class EffectPair:
+    """Two effects side by side, θ = (θ_a, θ_b): the truth's effect and a rival at θ_b = 0.
+
+    With both in J, the rival's columns can stand in for the truth's: what is left of the
+    truth's signal once the rival and the control have absorbed what they can says whether
+    any test could tell the two apart.
+    """
+
+    def __init__(self, a, b):
+        self.a, self.b = a, b
+        self.name = f"{a.name}+{b.name}"
+        self.coefficients = (*a.coefficients, *(f"{b.name}.{c}" for c in b.coefficients))
+        self.n_coef = a.n_coef + b.n_coef
+
+    def bind_all(self, theta: np.ndarray, *, n_rods: int) -> list:
+        na = self.a.n_coef
+        return [self.a.bind(theta[:na], n_rods=n_rods), self.b.bind(theta[na:], n_rods=n_rods)]
+
+
+def with_rival(truth: Truth, effect, rival: str) -> tuple[Truth, EffectPair]:
+    """The same truth with a rival effect added at zero."""
+    pair = EffectPair(effect, make_effect(rival))
+    theta = np.concatenate([truth.theta, np.zeros(pair.b.n_coef)])
+    return Truth(truth.family, truth.control, theta, truth.x0, truth.t0), pair
+
+
 def theta_unit(theta: np.ndarray) -> np.ndarray:
     """Each coefficient's unit: its size, but not below 5% of the largest (ξ_t may sit at 0)."""
     a = np.abs(np.asarray(theta, dtype=float))
@@ -154,13 +187,19 @@ class Sensitivity:
         half = self.n_u // 2
         return np.concatenate([np.arange(j * n, (j + 1) * n), half + np.arange(j * n, (j + 1) * n)])
 
+    def extras(self, theta: np.ndarray) -> list:
+        """The effect (or an :class:`EffectPair`'s two) bound at θ, for the forward problem."""
+        bind_all = getattr(self.effect, "bind_all", None)
+        n = self.truth.n
+        return bind_all(theta, n_rods=n) if bind_all else [self.effect.bind(theta, n_rods=n)]
+
     def run(self, k: int, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """Segment k from state x: its frames' angles, then its end state."""
         n = self.truth.n
         a, b = self.segs[k]
         fw = simulate(self.truth.build(u), damping=DAMPING, phi0=x[:n], dphi0=x[n:], t_span=(a, b),
                       t_eval=np.append(self.t_obs[self.obs[k]], b),
-                      extras=[self.effect.bind(theta, n_rods=n)], method=self.method,
+                      extras=self.extras(theta), method=self.method,
                       fallback="none", rtol=self.rtol, atol=self.atol)
         if not fw.success:
             raise RuntimeError(f"segment {k}: {fw.message}")
@@ -223,7 +262,7 @@ class Sensitivity:
         x0 = self.truth.x0 if x0 is None else x0
         fw = simulate(self.truth.build(u), damping=DAMPING, phi0=x0[:n], dphi0=x0[n:],
                       t_span=(self.t_obs[0], self.t_obs[-1] + 1e-9), t_eval=self.t_obs,
-                      extras=[self.effect.bind(theta, n_rods=n)], method=self.method,
+                      extras=self.extras(theta), method=self.method,
                       fallback="none", rtol=self.rtol, atol=self.atol)
         if not fw.success:
             raise RuntimeError(fw.message)
@@ -236,6 +275,15 @@ def bound(jac: np.ndarray, target: int, others: np.ndarray, sigma: float) -> flo
     y = jac[:, target]
     coef, *_ = np.linalg.lstsq(a, y, rcond=1e-12)
     return sigma / float(np.linalg.norm(y - a @ coef))
+
+
+def noncentrality(jac: np.ndarray, signal: np.ndarray, others: np.ndarray, sigma: float) -> float:
+    """‖(I − P)s‖²/σ², s = J·signal: the expected Δχ² by which the best model spanned by
+    ``others`` (noise-free, linearised) falls short of the truth."""
+    a = jac[:, others]
+    y = jac @ signal
+    coef, *_ = np.linalg.lstsq(a, y, rcond=1e-12)
+    return float(np.sum((y - a @ coef) ** 2)) / sigma**2
 
 
 def theta_bound(jac: np.ndarray, sens: Sensitivity, i: int, sigma: float) -> float:
@@ -276,11 +324,17 @@ def main() -> None:
     ap.add_argument("--atol", type=float, default=1e-8)
     ap.add_argument("--h", type=float, default=1e-3, help="the difference step, per unit")
     ap.add_argument("--check", action="store_true", help="check four columns against one whole run")
+    ap.add_argument("--rival", default=None, choices=("wall_drag", "fluid_drag", "quadratic_damping",
+                                                      "viscoelastic_memory", "cubic_stiffness"),
+                    help="add a rival effect at 0: could any test tell the truth from it?")
     ap.add_argument("--save", type=Path, default=None, help="save J here (.npy)")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
     truth, effect = make_truth(args.family, args.truth, harmonics=args.harmonics)
+    n_true = effect.n_coef
+    if args.rival:
+        truth, effect = with_rival(truth, effect, args.rival)
     sens = Sensitivity(truth, effect, args.beats, frames_per_beat=args.frames, h=args.h,
                        method=args.method, rtol=args.rtol, atol=args.atol)
     print(f"{args.family} law, {args.truth} {dict(zip(effect.coefficients, truth.theta, strict=True))}, "
@@ -293,13 +347,32 @@ def main() -> None:
         np.save(args.save, jac)
     sigma = np.deg2rad(args.noise_deg)
     starts = sens.n_u + sens.n_t + np.arange(2 * truth.n)
-    for i, name in enumerate(effect.coefficients):
+    for i, name in enumerate(effect.coefficients[:n_true]):
         t = sens.n_u + i
         others_theta = sens.n_u + np.setdiff1d(np.arange(sens.n_t), [i])
         full = theta_bound(jac, sens, i, sigma) * 100
         known = bound(jac, t, np.concatenate([others_theta, starts]), sigma) * 100
         print(f"{name} = {truth.theta[i]:g}: Cramér–Rao sd {full:.2f}% with the control fitted, "
               f"{known:.3f}% with it known (noise {args.noise_deg}°)", flush=True)
+    if args.rival:
+        rival = sens.n_u + np.arange(n_true, sens.n_t)
+        control_and_start = np.concatenate([np.arange(sens.n_u), starts])
+        signal = np.zeros(jac.shape[1])
+        signal[sens.n_u:sens.n_u + n_true] = truth.theta[:n_true] / sens.t_unit[:n_true]
+        lam_none = noncentrality(jac, signal, control_and_start, sigma)
+        lam = noncentrality(jac, signal, np.concatenate([control_and_start, rival]), sigma)
+        print(f"{args.truth} against no effect, control fitted: noncentrality {lam_none:.4g} "
+              f"(expected Δχ² of the best fit without it)")
+        print(f"{args.truth} against {args.rival}, control fitted: noncentrality {lam:.4g}; "
+              f"an efficient test prefers the truth with probability {norm.cdf(np.sqrt(lam) / 2):.3f}, "
+              f"by Δχ² > 10 with {norm.cdf((lam - 10) / (2 * np.sqrt(max(lam, 1e-300)))):.3f}")
+        if args.check:
+            th0 = truth.theta.copy()
+            th0[:n_true] = 0.0
+            exact = sens.whole(sens.u, truth.theta) - sens.whole(sens.u, th0)
+            lin = jac @ signal
+            print(f"check: the truth's signal, linearised against exact: relative difference "
+                  f"{np.linalg.norm(lin - exact) / np.linalg.norm(exact):.2f}")
     if args.check:
         whole0 = sens.whole(sens.u, truth.theta)
         print(f"check: one whole run against the segments' angles: {np.abs(whole0 - chained).max():.1e} rad")
