@@ -21,7 +21,9 @@ beat's **noise-free** angles (so the number is the model's error, not the noise)
 (the law's parameters fitted to the training beats' raw angles by the same quarter-cycle
 runs from the same states, ``least_squares`` "trf" from the inverse method's control, at
 most K evaluations of the residual, each step with a finite-difference Jacobian of one
-run per parameter; c ≥ 0) before it predicts the held-out beat. ``--probe
+run per parameter; c ≥ 0) before it predicts the held-out beat. ``--chord K``
+does it with one Jacobian per fold (at the θ = 0 control) reused at every θ: up to K
+Levenberg–Marquardt steps on it, each kept only if the training error falls. ``--probe
 'quadratic_damping:200;wall_drag:9.5,16.6'`` scores other models in the truth's place.
 
 ``--scales 1,3,10`` repeats the noisy identification with each rod's smoothing strength
@@ -29,7 +31,7 @@ GCV's λ times the scale: GCV chooses λ to predict φ, not its second derivativ
 the inverse method needs.
 
 Run: ``python benchmarks/bench_heldout_floor.py --family smooth --truth quadratic_damping
---draw 2 [--law smooth:2 | free:10:0.3] [--refine 5] [--probe ...] [--scales 1,3,10]``
+--draw 2 [--law smooth:2 | free:10:0.3] [--refine 5] [--chord 8] [--probe ...] [--scales 1,3,10]``
 (N = 20, 3 beats × 100 frames, 0.1°). The smooth law's beat takes 20–30 s to make, the
 paper law's 3–5 min; a refinement of 5 evaluations takes about 2 s per fold under smooth
 M = 2 and 12 s under free L = 10 (README, matrix section).
@@ -101,40 +103,94 @@ def folds(phase, phi, test_phi, beat, beats, scale: float) -> list[tuple[Fold, F
     return out
 
 
-def refine_control(ctl, extras, training: Fold, spec: LawSpec, *, max_nfev: int):
-    """Output error on the training beats: the law's parameters (the smooth law's c and d,
-    or the free law's c and ψ⁰ on every interval) fitted to the training frames' raw angles
-    by the same quarter-cycle runs from the training spline's states, from the inverse
-    method's control. c ≥ 0, as in the identification."""
+def law_parameters(ctl, spec: LawSpec):
+    """The law's parameters as one vector, their units, and the control they build.
+
+    Smooth: c and d (d in units of c × 1 rad of ψ⁰); free: c and ψ⁰ on every interval.
+    """
     if spec.law == "smooth":
         c0, d0 = ctl.stiffness, ctl.d_coef
-        p0 = np.concatenate([c0, d0.ravel()])
         cu = np.maximum(c0, 1e-3 * c0.max())  # a rod at c = 0 still needs a unit
-        unit = np.concatenate([cu, np.tile(cu, d0.shape[0])])  # d: c × 1 rad of ψ⁰
         n_c = c0.size
 
         def build(p: np.ndarray):
             return SmoothControl.build(p[:n_c], p[n_c:].reshape(d0.shape))
-    else:
-        p0 = np.concatenate([ctl.c.ravel(), ctl.psi0.ravel()])
-        n_c = ctl.c.size
-        unit = np.concatenate([np.maximum(ctl.c.ravel(), 1e-3 * ctl.c.max()), np.ones(n_c)])
 
-        def build(p: np.ndarray):
-            return Control(p[:n_c].reshape(ctl.c.shape), p[n_c:].reshape(ctl.psi0.shape))
+        return np.concatenate([c0, d0.ravel()]), np.concatenate([cu, np.tile(cu, d0.shape[0])]), build, n_c
+    n_c = ctl.c.size
+    shape = ctl.c.shape
 
-    def residual(x: np.ndarray) -> np.ndarray:
+    def build(p: np.ndarray):
+        return Control(p[:n_c].reshape(shape), p[n_c:].reshape(shape))
+
+    unit = np.concatenate([np.maximum(ctl.c.ravel(), 1e-3 * ctl.c.max()), np.ones(n_c)])
+    return np.concatenate([ctl.c.ravel(), ctl.psi0.ravel()]), unit, build, n_c
+
+
+def training_residual(build, extras, training: Fold, spec: LawSpec):
+    """The training frames' residual of the control ``build(p)``: the same quarter-cycle runs."""
+    def residual(p: np.ndarray) -> np.ndarray:
         try:
-            return control_error(build(x * unit), extras, training, training, phase_shift=spec.shift,
+            return control_error(build(p), extras, training, training, phase_shift=spec.shift,
                                  time_shift=0.0).ravel()
         except RuntimeError:
             return np.full(training.test_phi.size, 1.0)
+    return residual
 
+
+def refine_control(ctl, extras, training: Fold, spec: LawSpec, *, max_nfev: int):
+    """Output error on the training beats: the law's parameters fitted to the training
+    frames' raw angles by the same quarter-cycle runs from the training spline's states,
+    from the inverse method's control. c ≥ 0, as in the identification."""
+    p0, unit, build, n_c = law_parameters(ctl, spec)
+    res = training_residual(build, extras, training, spec)
     lower = np.full(unit.size, -np.inf)
     lower[:n_c] = 0.0
-    sol = least_squares(residual, p0 / unit, method="trf", x_scale="jac", max_nfev=max_nfev,
-                        bounds=(lower, np.inf))
+    sol = least_squares(lambda x: res(x * unit), p0 / unit, method="trf", x_scale="jac",
+                        max_nfev=max_nfev, bounds=(lower, np.inf))
     return build(sol.x * unit)
+
+
+class ChordRefiner:
+    """The same refinement with one Jacobian per fold: J of the training residual at the
+    θ = 0 control, reused at every θ. Each step is Levenberg–Marquardt on that J (columns
+    scaled by their norms, as ``x_scale="jac"``), accepted only if the training cost falls;
+    c is clipped at 0."""
+
+    def __init__(self, ctl0, training: Fold, spec: LawSpec, *, h: float = 1e-4):
+        p0, self.unit, self.build, self.n_c = law_parameters(ctl0, spec)
+        self.training, self.spec = training, spec
+        res = training_residual(self.build, [], training, spec)
+        r0 = res(p0)
+        cols = []
+        for j in range(p0.size):
+            p = p0.copy()
+            p[j] += h * self.unit[j]
+            cols.append((res(p) - r0) / h)
+        jac = np.array(cols).T
+        self.scale = np.maximum(np.linalg.norm(jac, axis=0), 1e-12)
+        self.u, self.sv, self.vt = np.linalg.svd(jac / self.scale, full_matrices=False)
+
+    def __call__(self, ctl, extras, *, steps: int = 3):
+        p, _, _, _ = law_parameters(ctl, self.spec)
+        res = training_residual(self.build, extras, self.training, self.spec)
+        r = res(p)
+        cost = float(r @ r)
+        mu = 1e-4 * self.sv[0] ** 2
+        for _ in range(steps):
+            g = self.u.T @ r
+            for _ in range(8):
+                step = -(self.vt.T @ (self.sv / (self.sv**2 + mu) * g)) / self.scale * self.unit
+                q = p + step
+                q[:self.n_c] = np.maximum(q[:self.n_c], 0.0)
+                rq = res(q)
+                if float(rq @ rq) < cost:
+                    p, r, cost, mu = q, rq, float(rq @ rq), mu / 3
+                    break
+                mu *= 10
+            else:
+                break
+        return self.build(p)
 
 
 def control_error(ctl, extras, states: Fold, scored: Fold, *, phase_shift: float,
@@ -176,6 +232,9 @@ def main() -> None:
     ap.add_argument("--refine", type=int, default=0,
                     help="refine the identified control by output error on the training "
                          "frames, at most this many evaluations (0: off)")
+    ap.add_argument("--chord", type=int, default=0,
+                    help="also refine the probes by this many chord steps with one Jacobian per "
+                         "fold (at θ = 0), reused at every θ")
     ap.add_argument("--probe", default=None,
                     help="also score other models in the truth's place, e.g. "
                          "'quadratic_damping:250;wall_drag:9.5,16.6' (coefficients in order)")
@@ -246,26 +305,38 @@ def main() -> None:
                 line(f"... refined on the training frames, {name}, noisy states" + tag,
                      identified(noisy_folds, noisy_folds, th, training))
                 print(f"  (refinement {time.perf_counter() - t1:.0f} s)", flush=True)
+    chords = []
+    if args.chord:
+        t1 = time.perf_counter()
+        chords = [ChordRefiner(identify_control(f, spec), t, spec) for f, t in zip(noisy_folds, training,
+                                                                                   strict=True)]
+        print(f"  (chord Jacobians of the three folds: {time.perf_counter() - t1:.1f} s)", flush=True)
     for item in (args.probe.split(";") if args.probe else []):
         # a probe replaces the truth's effect: the model a diagnosis would score instead
         name, values = item.split(":")
         probe = make_effect(name)
         th_p = probe.coef_vector([float(v) for v in values.split(",")])
         ex_p = [probe.bind(th_p, n_rods=args.rods)]
-        for label, tr_k in (("", None), (", refined", training)):
-            if tr_k is not None and not args.refine:
+        for label, tr_k in (("", None), (", refined", training), (", chord", "chord")):
+            if (tr_k is training and not args.refine) or (tr_k == "chord" and not args.chord):
                 continue
-            errs = []
+            errs, chord_s = [], 0.0
             for k, f in enumerate(noisy_folds):
                 ctl_k = identify_control(f, spec, effects=[probe], theta=th_p)
-                if tr_k is not None:
+                if tr_k is training:
                     ctl_k = refine_control(ctl_k, ex_p, tr_k[k], spec, max_nfev=args.refine)
+                elif tr_k == "chord":
+                    t1 = time.perf_counter()
+                    ctl_k = chords[k](ctl_k, ex_p, steps=args.chord)
+                    chord_s += time.perf_counter() - t1
                 try:
                     errs.append(rms_deg(control_error(ctl_k, ex_p, f, clean_folds[k],
                                                       phase_shift=spec.shift, time_shift=0.0)))
                 except RuntimeError:
                     errs.append(np.inf)
             line(f"{item} instead{label}, noisy states", errs)
+            if tr_k == "chord":
+                print(f"  (chord steps of the three folds: {chord_s:.2f} s)")
     print(f"total {time.perf_counter() - t0:.0f} s")
 
 
