@@ -23,7 +23,9 @@ runs from the same states, ``least_squares`` "trf" from the inverse method's con
 most K evaluations of the residual, each step with a finite-difference Jacobian of one
 run per parameter; c ≥ 0) before it predicts the held-out beat. ``--chord K``
 does it with one Jacobian per fold (at the θ = 0 control) reused at every θ: up to K
-Levenberg–Marquardt steps on it, each kept only if the training error falls. ``--probe
+Levenberg–Marquardt steps on it, each kept only if the training error falls
+(``--chord-damping D``: every step at the fixed damping D × the largest singular value²,
+none rejected, so that the result is smooth in θ). ``--probe
 'quadratic_damping:200;wall_drag:9.5,16.6'`` scores other models in the truth's place.
 
 ``--scales 1,3,10`` repeats the noisy identification with each rod's smoothing strength
@@ -31,7 +33,8 @@ GCV's λ times the scale: GCV chooses λ to predict φ, not its second derivativ
 the inverse method needs.
 
 Run: ``python benchmarks/bench_heldout_floor.py --family smooth --truth quadratic_damping
---draw 2 [--law smooth:2 | free:10:0.3] [--refine 5] [--chord 8] [--probe ...] [--scales 1,3,10]``
+--draw 2 [--law smooth:2 | free:10:0.3] [--refine 5] [--chord 8 [--chord-damping 1e-4]]
+[--probe ...] [--scales 1,3,10]``
 (N = 20, 3 beats × 100 frames, 0.1°). The smooth law's beat takes 20–30 s to make, the
 paper law's 3–5 min; a refinement of 5 evaluations takes about 2 s per fold under smooth
 M = 2 and 12 s under free L = 10 (README, matrix section).
@@ -171,10 +174,19 @@ class ChordRefiner:
         self.scale = np.maximum(np.linalg.norm(jac, axis=0), 1e-12)
         self.u, self.sv, self.vt = np.linalg.svd(jac / self.scale, full_matrices=False)
 
-    def __call__(self, ctl, extras, *, steps: int = 3):
+    def __call__(self, ctl, extras, *, steps: int = 3, damping: float | None = None):
+        """``damping`` (relative to the largest singular value squared): every step taken
+        with that fixed damping, none rejected, so that the result is smooth in θ."""
         p, _, _, _ = law_parameters(ctl, self.spec)
         res = training_residual(self.build, extras, self.training, self.spec)
         r = res(p)
+        if damping is not None:
+            mu = damping * self.sv[0] ** 2
+            for _ in range(steps):
+                p = p - (self.vt.T @ (self.sv / (self.sv**2 + mu) * (self.u.T @ r))) / self.scale * self.unit
+                p[:self.n_c] = np.maximum(p[:self.n_c], 0.0)
+                r = res(p)
+            return self.build(p)
         cost = float(r @ r)
         mu = 1e-4 * self.sv[0] ** 2
         for _ in range(steps):
@@ -235,6 +247,9 @@ def main() -> None:
     ap.add_argument("--chord", type=int, default=0,
                     help="also refine the probes by this many chord steps with one Jacobian per "
                          "fold (at θ = 0), reused at every θ")
+    ap.add_argument("--chord-damping", type=float, default=None,
+                    help="chord steps with this fixed damping (× the largest singular value²), "
+                         "none rejected: smooth in θ")
     ap.add_argument("--probe", default=None,
                     help="also score other models in the truth's place, e.g. "
                          "'quadratic_damping:250;wall_drag:9.5,16.6' (coefficients in order)")
@@ -327,7 +342,7 @@ def main() -> None:
                     ctl_k = refine_control(ctl_k, ex_p, tr_k[k], spec, max_nfev=args.refine)
                 elif tr_k == "chord":
                     t1 = time.perf_counter()
-                    ctl_k = chords[k](ctl_k, ex_p, steps=args.chord)
+                    ctl_k = chords[k](ctl_k, ex_p, steps=args.chord, damping=args.chord_damping)
                     chord_s += time.perf_counter() - t1
                 try:
                     errs.append(rms_deg(control_error(ctl_k, ex_p, f, clean_folds[k],
