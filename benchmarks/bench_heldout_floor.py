@@ -61,6 +61,7 @@ from cilia_core.smoothing import SmoothBeat, fold_phase, smooth_periodic  # noqa
 from cilia_core.trajectory import (  # noqa: E402
     ATOL,
     ATOL_RATE,
+    FAILED_RESIDUAL,
     RTOL,
     SEGMENTS,
     Fold,
@@ -137,7 +138,7 @@ def training_residual(build, extras, training: Fold, spec: LawSpec):
             return control_error(build(p), extras, training, training, phase_shift=spec.shift,
                                  time_shift=0.0).ravel()
         except RuntimeError:
-            return np.full(training.test_phi.size, 1.0)
+            return np.full(training.test_phi.size, FAILED_RESIDUAL)
     return residual
 
 
@@ -174,6 +175,12 @@ class ChordRefiner:
         self.scale = np.maximum(np.linalg.norm(jac, axis=0), 1e-12)
         self.u, self.sv, self.vt = np.linalg.svd(jac / self.scale, full_matrices=False)
 
+    def step(self, p: np.ndarray, r: np.ndarray, mu: float) -> np.ndarray:
+        """p after one Levenberg–Marquardt step of damping mu on the fixed J, c clipped at 0."""
+        q = p - (self.vt.T @ (self.sv / (self.sv**2 + mu) * (self.u.T @ r))) / self.scale * self.unit
+        q[:self.n_c] = np.maximum(q[:self.n_c], 0.0)
+        return q
+
     def __call__(self, ctl, extras, *, steps: int = 3, damping: float | None = None):
         """``damping`` (relative to the largest singular value squared): every step taken
         with that fixed damping, none rejected, so that the result is smooth in θ."""
@@ -181,20 +188,15 @@ class ChordRefiner:
         res = training_residual(self.build, extras, self.training, self.spec)
         r = res(p)
         if damping is not None:
-            mu = damping * self.sv[0] ** 2
             for _ in range(steps):
-                p = p - (self.vt.T @ (self.sv / (self.sv**2 + mu) * (self.u.T @ r))) / self.scale * self.unit
-                p[:self.n_c] = np.maximum(p[:self.n_c], 0.0)
+                p = self.step(p, r, damping * self.sv[0] ** 2)
                 r = res(p)
             return self.build(p)
         cost = float(r @ r)
         mu = 1e-4 * self.sv[0] ** 2
         for _ in range(steps):
-            g = self.u.T @ r
             for _ in range(8):
-                step = -(self.vt.T @ (self.sv / (self.sv**2 + mu) * g)) / self.scale * self.unit
-                q = p + step
-                q[:self.n_c] = np.maximum(q[:self.n_c], 0.0)
+                q = self.step(p, r, mu)
                 rq = res(q)
                 if float(rq @ rq) < cost:
                     p, r, cost, mu = q, rq, float(rq @ rq), mu / 3
@@ -281,15 +283,16 @@ def main() -> None:
 
     clean_folds = [f for f, _ in folds(phase, truth, truth, beat, complete, 1.0)]
 
-    def identified(states: list[Fold], source: list[Fold], th, training=None) -> list[float]:
-        """The control identified on ``source``'s training spline at θ, run from ``states``
-        (refined on ``training``'s frames first, when given)."""
-        ex = [effect.bind(th, n_rods=args.rods)] if effect else []
+    def identified(states: list[Fold], source: list[Fold], th, *, effs=effects,
+                   refine=None) -> list[float]:
+        """The control identified on ``source``'s training spline with ``effs`` at θ, run
+        from ``states``; ``refine(k, control, extras)`` refines fold k's first, when given."""
+        ex = [e.bind(th, n_rods=args.rods) for e in effs]
         out = []
         for k, (f, st, c) in enumerate(zip(source, states, clean_folds, strict=True)):
-            ctl_k = identify_control(f, spec, effects=effects, theta=th)
-            if training is not None:
-                ctl_k = refine_control(ctl_k, ex, training[k], spec, max_nfev=args.refine)
+            ctl_k = identify_control(f, spec, effects=effs, theta=th)
+            if refine is not None:
+                ctl_k = refine(k, ctl_k, ex)
             try:
                 out.append(rms_deg(control_error(ctl_k, ex, st, c, phase_shift=spec.shift,
                                                  time_shift=0.0)))
@@ -301,6 +304,10 @@ def main() -> None:
          [rms_deg(control_error(ctl, extras, c, c, phase_shift=0.0, time_shift=shift))
           for c in clean_folds])
     line("identified from noise-free beats, true θ", identified(clean_folds, clean_folds, theta))
+
+    def by_output_error(k: int, ctl_k, ex):
+        return refine_control(ctl_k, ex, training[k], spec, max_nfev=args.refine)
+
     for scale in args.scales:
         pairs = folds(phase, trace.phi, truth, beat, complete, scale)
         noisy_folds, training = [f for f, _ in pairs], [t for _, t in pairs]
@@ -318,7 +325,7 @@ def main() -> None:
             if args.refine:
                 t1 = time.perf_counter()
                 line(f"... refined on the training frames, {name}, noisy states" + tag,
-                     identified(noisy_folds, noisy_folds, th, training))
+                     identified(noisy_folds, noisy_folds, th, refine=by_output_error))
                 print(f"  (refinement {time.perf_counter() - t1:.0f} s)", flush=True)
     chords = []
     if args.chord:
@@ -326,32 +333,27 @@ def main() -> None:
         chords = [ChordRefiner(identify_control(f, spec), t, spec) for f, t in zip(noisy_folds, training,
                                                                                    strict=True)]
         print(f"  (chord Jacobians of the three folds: {time.perf_counter() - t1:.1f} s)", flush=True)
+    chord_s = [0.0]  # the chord steps' seconds, per probe
+
+    def by_chord(k: int, ctl_k, ex):
+        t1 = time.perf_counter()
+        out = chords[k](ctl_k, ex, steps=args.chord, damping=args.chord_damping)
+        chord_s[0] += time.perf_counter() - t1
+        return out
+
     for item in (args.probe.split(";") if args.probe else []):
         # a probe replaces the truth's effect: the model a diagnosis would score instead
         name, values = item.split(":")
         probe = make_effect(name)
         th_p = probe.coef_vector([float(v) for v in values.split(",")])
-        ex_p = [probe.bind(th_p, n_rods=args.rods)]
-        for label, tr_k in (("", None), (", refined", training), (", chord", "chord")):
-            if (tr_k is training and not args.refine) or (tr_k == "chord" and not args.chord):
-                continue
-            errs, chord_s = [], 0.0
-            for k, f in enumerate(noisy_folds):
-                ctl_k = identify_control(f, spec, effects=[probe], theta=th_p)
-                if tr_k is training:
-                    ctl_k = refine_control(ctl_k, ex_p, tr_k[k], spec, max_nfev=args.refine)
-                elif tr_k == "chord":
-                    t1 = time.perf_counter()
-                    ctl_k = chords[k](ctl_k, ex_p, steps=args.chord, damping=args.chord_damping)
-                    chord_s += time.perf_counter() - t1
-                try:
-                    errs.append(rms_deg(control_error(ctl_k, ex_p, f, clean_folds[k],
-                                                      phase_shift=spec.shift, time_shift=0.0)))
-                except RuntimeError:
-                    errs.append(np.inf)
-            line(f"{item} instead{label}, noisy states", errs)
-            if tr_k == "chord":
-                print(f"  (chord steps of the three folds: {chord_s:.2f} s)")
+        chord_s[0] = 0.0
+        for label, refine, on in (("", None, True), (", refined", by_output_error, args.refine),
+                                  (", chord", by_chord, args.chord)):
+            if on:
+                line(f"{item} instead{label}, noisy states",
+                     identified(noisy_folds, noisy_folds, th_p, effs=[probe], refine=refine))
+        if args.chord:
+            print(f"  (chord steps of the three folds: {chord_s[0]:.2f} s)")
     print(f"total {time.perf_counter() - t0:.0f} s")
 
 

@@ -269,21 +269,22 @@ class Sensitivity:
         return fw.phi.ravel()
 
 
+def unexplained(jac: np.ndarray, y: np.ndarray, others: np.ndarray) -> float:
+    """‖(I − P)y‖, P projecting onto J's columns ``others``: what they cannot absorb of y."""
+    a = jac[:, others]
+    coef, *_ = np.linalg.lstsq(a, y, rcond=1e-12)
+    return float(np.linalg.norm(y - a @ coef))
+
+
 def bound(jac: np.ndarray, target: int, others: np.ndarray, sigma: float) -> float:
     """σ/‖(I − P)J_target‖: the Cramér–Rao standard deviation, in the target's unit."""
-    a = jac[:, others]
-    y = jac[:, target]
-    coef, *_ = np.linalg.lstsq(a, y, rcond=1e-12)
-    return sigma / float(np.linalg.norm(y - a @ coef))
+    return sigma / unexplained(jac, jac[:, target], others)
 
 
 def noncentrality(jac: np.ndarray, signal: np.ndarray, others: np.ndarray, sigma: float) -> float:
     """‖(I − P)s‖²/σ², s = J·signal: the expected Δχ² by which the best model spanned by
     ``others`` (noise-free, linearised) falls short of the truth."""
-    a = jac[:, others]
-    y = jac @ signal
-    coef, *_ = np.linalg.lstsq(a, y, rcond=1e-12)
-    return float(np.sum((y - a @ coef) ** 2)) / sigma**2
+    return unexplained(jac, jac @ signal, others) ** 2 / sigma**2
 
 
 def theta_bound(jac: np.ndarray, sens: Sensitivity, i: int, sigma: float) -> float:
@@ -354,6 +355,7 @@ def main() -> None:
         known = bound(jac, t, np.concatenate([others_theta, starts]), sigma) * 100
         print(f"{name} = {truth.theta[i]:g}: Cramér–Rao sd {full:.2f}% with the control fitted, "
               f"{known:.3f}% with it known (noise {args.noise_deg}°)", flush=True)
+    whole0 = sens.whole(sens.u, truth.theta) if args.check else None  # the check's reference run
     if args.rival:
         rival = sens.n_u + np.arange(n_true, sens.n_t)
         control_and_start = np.concatenate([np.arange(sens.n_u), starts])
@@ -369,12 +371,11 @@ def main() -> None:
         if args.check:
             th0 = truth.theta.copy()
             th0[:n_true] = 0.0
-            exact = sens.whole(sens.u, truth.theta) - sens.whole(sens.u, th0)
+            exact = whole0 - sens.whole(sens.u, th0)
             lin = jac @ signal
             print(f"check: the truth's signal, linearised against exact: relative difference "
                   f"{np.linalg.norm(lin - exact) / np.linalg.norm(exact):.2f}")
     if args.check:
-        whole0 = sens.whole(sens.u, truth.theta)
         print(f"check: one whole run against the segments' angles: {np.abs(whole0 - chained).max():.1e} rad")
         picks = [0, sens.n_u // 3, sens.n_u - 1, sens.n_u]  # c of an early rod, two more, θ_0
         for col in picks:
