@@ -645,7 +645,6 @@ def test_calibrate_box_asks_the_core_for_a_calibrated_ranking(session, monkeypat
         assert "Nothing is significant. What this diagnosis could and could not have found in this trace" in text
 
 
-
 def test_what_it_could_show_speaks_of_the_diagnosis_not_of_the_data():
     """Each branch of the Effects tab's detectability words names this diagnosis's test.
 
