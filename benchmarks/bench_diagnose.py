@@ -27,6 +27,8 @@ CSV's table. ``--families``, ``--truths``, ``--frames`` (100, 13) and ``--candid
 narrow the run; ``--detect`` adds the truth's 80%-power size (``detect.py``) to each row,
 to tell a miss below the trace's power from one above it; ``--qd-b2 500`` sets the smooth
 law's quadratic-damping truth (default 250), to try the effect at a size the traces can show.
+``--refine 60`` refines every control by output error (``cilia diagnose --refine``), and
+``--control smooth|free`` keeps the ladder to one family.
 """
 
 from __future__ import annotations
@@ -141,7 +143,8 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                 t1 = time.perf_counter()
                 d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False,
                              calibrate=not args.fast, n_null=args.null_beats, seed=draw,
-                             candidates=args.candidates, detect=args.detect and not args.fast)
+                             candidates=args.candidates, detect=args.detect and not args.fast,
+                             control=args.control, refine=args.refine)
                 secs = time.perf_counter() - t1
                 effs = [s for s in d.ranking if s.kind == "effect"]
                 row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
@@ -217,6 +220,11 @@ def main() -> None:
                     help="effects tried (default all; fewer means a smaller Holm correction)")
     ap.add_argument("--detect", action="store_true",
                     help="also the truth's size at 80%% power (detectable_main in the CSV)")
+    ap.add_argument("--refine", type=int, default=0, metavar="RUNS",
+                    help="refine every control by output error, at most RUNS training runs "
+                         "(`cilia diagnose --refine`; 0: off)")
+    ap.add_argument("--control", default="auto", choices=("auto", "free", "smooth"),
+                    help="the control-law family of the ladder")
     ap.add_argument("--truths", default=",".join(TRUTHS))
     ap.add_argument("--qd-b2", type=float, default=QD["smooth"]["b2"],
                     help="the smooth law's quadratic-damping truth b2")

@@ -55,8 +55,7 @@ import bench_diagnose as bd  # noqa: E402
 
 from cilia_core.diagnose import beat_index  # noqa: E402
 from cilia_core.effects import make_effect  # noqa: E402
-from cilia_core.forward import Control, simulate  # noqa: E402
-from cilia_core.laws import SmoothControl  # noqa: E402
+from cilia_core.forward import simulate  # noqa: E402
 from cilia_core.smoothing import SmoothBeat, fold_phase, smooth_periodic  # noqa: E402
 from cilia_core.trajectory import (  # noqa: E402
     ATOL,
@@ -67,6 +66,8 @@ from cilia_core.trajectory import (  # noqa: E402
     Fold,
     LawSpec,
     identify_control,
+    law_control,
+    law_vector,
 )
 
 DAMPING = 5000.0
@@ -108,27 +109,11 @@ def folds(phase, phi, test_phi, beat, beats, scale: float) -> list[tuple[Fold, F
 
 
 def law_parameters(ctl, spec: LawSpec):
-    """The law's parameters as one vector, their units, and the control they build.
-
-    Smooth: c and d (d in units of c × 1 rad of ψ⁰); free: c and ψ⁰ on every interval.
-    """
-    if spec.law == "smooth":
-        c0, d0 = ctl.stiffness, ctl.d_coef
-        cu = np.maximum(c0, 1e-3 * c0.max())  # a rod at c = 0 still needs a unit
-        n_c = c0.size
-
-        def build(p: np.ndarray):
-            return SmoothControl.build(p[:n_c], p[n_c:].reshape(d0.shape))
-
-        return np.concatenate([c0, d0.ravel()]), np.concatenate([cu, np.tile(cu, d0.shape[0])]), build, n_c
-    n_c = ctl.c.size
-    shape = ctl.c.shape
-
-    def build(p: np.ndarray):
-        return Control(p[:n_c].reshape(shape), p[n_c:].reshape(shape))
-
-    unit = np.concatenate([np.maximum(ctl.c.ravel(), 1e-3 * ctl.c.max()), np.ones(n_c)])
-    return np.concatenate([ctl.c.ravel(), ctl.psi0.ravel()]), unit, build, n_c
+    """The law's parameters as one vector, their units, the control they build, and how
+    many are stiffnesses (``trajectory.law_vector`` / ``law_control``)."""
+    p, unit, n_c = law_vector(ctl, spec)
+    n = ctl.stiffness.size if spec.law == "smooth" else ctl.c.shape[1]
+    return p, unit, (lambda q: law_control(q, spec, n)), n_c
 
 
 def training_residual(build, extras, training: Fold, spec: LawSpec):

@@ -13,7 +13,7 @@ from threadpoolctl import threadpool_limits
 
 from .calibrate import alternative_scores, score_replicate
 from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
-from .trajectory import Fold, fit_effect, heldout_residual
+from .trajectory import Fold, chord_for, fit_effect, fold_residual, heldout_residual
 
 _WORKER: dict[str, Any] = {}
 
@@ -45,8 +45,20 @@ def _run_task(task: tuple) -> tuple:
         return key, alternative_scores(_WORKER["alt"], kw["spec"], kw["effect"], kw["theta"],
                                        seeds=kw.get("seeds", ()), misfit_only=kw.get("misfit", False))
     folds = _WORKER["folds"]
+    if kind == "chord":  # a refinement's Jacobian and the law's own refinement, one fold
+        fold, spec = folds[kw.pop("fold")], kw.pop("spec")
+        try:
+            chord = chord_for(fold, spec, stiffness_max=kw["stiffness_max"],
+                              functional=kw["functional"])
+        except CiliaSolverError:
+            chord = None
+        fold_residual(fold, spec, **kw)  # the law's own refinement, where not made yet
+        return key, (chord, fold.refined.get(spec))
     if kind == "law":
-        r, failed = heldout_residual(folds, kw.pop("spec"), **kw)
+        spec = kw.pop("spec")
+        r, failed = heldout_residual(folds, spec, **kw)
+        for f in folds:  # a refinement's Jacobian is made again for the laws that need it
+            f.chords.pop(spec, None)
         return key, (r, failed)
     return key, fit_effect(folds, kw.pop("spec"), kw.pop("effect"), **kw)
 

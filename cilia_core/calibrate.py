@@ -158,6 +158,16 @@ class ReplicateScore:
     n_obs: int  # held-out angles
 
 
+def replicate_folds(phase: np.ndarray, phi: np.ndarray, beat: np.ndarray, beats: Sequence[int], *,
+                    damping: float, smoothing: float | None,
+                    chords: Sequence[dict] | None = None) -> list:
+    """The folds of a simulated beat, carrying the trace's refinement Jacobians."""
+    folds, _ = make_folds(phase, phi, beat, beats, damping=damping, smoothing=smoothing)
+    for f, ch in zip(folds, chords or (), strict=False):
+        f.chords.update(ch)
+    return folds
+
+
 def score_replicate(
     phase: np.ndarray,
     phi: np.ndarray,
@@ -173,11 +183,18 @@ def score_replicate(
     functional: Literal["weak", "strong"] = "weak",
     smoothing: float | None = None,
     max_nfev: int = 12,
+    refine: int = 0,
+    chords: Sequence[dict] | None = None,
 ) -> ReplicateScore:
-    """Λ, the gain and the folds improved by ``effect`` over ``spec``, scored as diagnose does."""
-    folds, _ = make_folds(phase, phi, beat, beats, damping=damping, smoothing=smoothing)
+    """Λ, the gain and the folds improved by ``effect`` over ``spec``, scored as diagnose does.
+
+    With ``refine``, each fold's control is refined with the trace's own Jacobians
+    (``chords``, per fold): the same statistic as the trace's, on the null beat.
+    """
+    folds = replicate_folds(phase, phi, beat, beats, damping=damping, smoothing=smoothing,
+                            chords=chords)
     th = np.zeros(0) if inc_theta is None else np.asarray(inc_theta, dtype=float)
-    common = dict(stiffness_max=stiffness_max, functional=functional)
+    common = dict(stiffness_max=stiffness_max, functional=functional, refine=refine)
     r0, _ = heldout_residual(folds, spec, effects=list(included), theta=th if th.size else None,
                              **common)
     start = force_space_start(folds[0], spec, effect, fixed=included, fixed_theta=th,
@@ -257,7 +274,8 @@ def alternative_scores(
     """
     opt = alt["options"]
     inc, inc_th = tuple(opt["included"]), np.asarray(opt["inc_theta"], dtype=float)
-    common = dict(stiffness_max=opt["stiffness_max"], functional=opt["functional"])
+    common = dict(stiffness_max=opt["stiffness_max"], functional=opt["functional"],
+                  refine=opt.get("refine", 0))
     known = alt.get("clean0", {}).get(spec.label)
     try:
         if not np.any(theta) and known is not None:  # no effect: the law's null motion, already run
@@ -267,12 +285,15 @@ def alternative_scores(
                                    effects=inc, theta=inc_th if inc_th.size else None,
                                    added=(effect,), added_theta=np.asarray(theta, dtype=float),
                                    smoothing=opt["smoothing"], smooth=alt["whole"],
-                                   sigma=alt["sigma"], cycles=alt.get("cycles"), **common)
+                                   sigma=alt["sigma"], cycles=alt.get("cycles"),
+                                   stiffness_max=opt["stiffness_max"],
+                                   functional=opt["functional"])
     except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
         return str(exc)[:200] or type(exc).__name__
     if misfit_only:
-        folds, _ = make_folds(alt["phase"], clean, alt["beat"], alt["beats"],
-                              damping=opt["damping"], smoothing=opt["smoothing"])
+        folds = replicate_folds(alt["phase"], clean, alt["beat"], alt["beats"],
+                                damping=opt["damping"], smoothing=opt["smoothing"],
+                                chords=opt.get("chords"))
         r, failed = heldout_residual(folds, spec, effects=list(inc),
                                      theta=inc_th if inc_th.size else None, **common)
         return float(np.sum(r**2)) if not failed else "a held-out forward run failed"

@@ -120,6 +120,11 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--min-gain", type=_number, default=0.25,
                    help="least share of the held-out error an effect must remove to be significant "
                    "(default: %(default)g)")
+    d.add_argument("--refine", type=int, nargs="?", const=60, default=0, metavar="RUNS",
+                   help="refine every control by output error on the training beats' raw angles "
+                   "(at most RUNS training runs each; 60 without a number) before it predicts the "
+                   "held-out beat: more power on noisy beats, several times slower "
+                   "(default: off)")
     d.add_argument("--fast", action="store_true",
                    help="skip the calibration (no null beats, no p-values): quicker, and the verdicts "
                    "are uncalibrated")
@@ -262,7 +267,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
                       law_size=args.law_size, effects=_effects(args.effects),
                       min_delta_ic=args.min_delta_ic, min_gain=args.min_gain, n_jobs=args.jobs,
-                      functional=args.functional, calibrate=not args.fast, n_null=args.null_beats,
+                      functional=args.functional, refine=args.refine, calibrate=not args.fast, n_null=args.null_beats,
                       alpha=args.alpha, seed=args.seed, calibration_budget=args.calibration_budget,
                       detect=args.detectability, detect_replicates=args.detect_draws,
                       progress=progress)

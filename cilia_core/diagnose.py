@@ -63,6 +63,7 @@ from .smoothing import fold_phase
 from .synthetic import HIDDEN_EFFECTS, hidden_effect_beat
 from .trace import Trace
 from .trajectory import (
+    MAX_REFINE,
     EffectFit,
     LawSpec,
     effective_count,
@@ -87,6 +88,8 @@ ERROR_METRIC = (
     "significant at ΔIC ≤ −min_delta_ic against the chosen law, with a gain ≥ min_gain and a "
     "lower error in every fold against its own law without it"
 )
+REFINE_METRIC = ("; each control refined by output error on the training beats' raw angles "
+                 "(at most {k} training runs)")
 GRID_OFFSETS = (0.0, 1 / 3, 2 / 3)  # a free law's switch grid need not start at frame 0
 DEFAULT_LADDER: tuple[LawSpec, ...] = (
     LawSpec("smooth", 1), LawSpec("smooth", 2), LawSpec("smooth", 3), LawSpec("smooth", 4),
@@ -151,6 +154,7 @@ def diagnose(
     history: ErrorHistory | None = None,
     n_jobs: int | None = None,
     max_nfev: int = 12,
+    refine: int = 0,
     calibrate: bool = False,
     n_null: int = DEFAULT_NULL_REPLICATES,
     alpha: float = DEFAULT_ALPHA,
@@ -170,6 +174,13 @@ def diagnose(
     (default: every core) score the candidates; ``progress(fraction, text)`` is called as
     work ends, and setting ``cancel`` stops the work with :class:`CiliaCancelled`.
 
+    ``refine`` (0 = off; else at most that many training runs each, usually
+    :data:`~cilia_core.trajectory.REFINE_RUNS`) refines every control by output error on
+    the training beats' raw angles before it predicts the held-out beat
+    (:func:`cilia_core.trajectory.refine_control`): the control the inverse method
+    identifies from a noisy spline costs the test most of its power (docs/model.md,
+    "Refinement"). The null beats are refined the same way, with the trace's Jacobians.
+
     ``calibrate`` tests every effect that passes the screen (ΔIC, every fold, ``min_gain``)
     by a parametric bootstrap of ``n_null`` null beats (:mod:`cilia_core.calibrate`): it is
     significant when its Holm-adjusted p-value over the candidates tried is below
@@ -188,6 +199,9 @@ def diagnose(
         raise CiliaInputError(f"unknown control law {control!r}; choose auto, free or smooth")
     if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
         raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")
+    if not (isinstance(refine, int | np.integer) and 0 <= refine <= MAX_REFINE):
+        raise CiliaInputError(f"refine (training runs of the output-error refinement) must be an "
+                              f"integer in 0…{MAX_REFINE}, got {refine}")
     if functional not in ("weak", "strong"):
         raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
     if not 0 <= min_gain < 1:
@@ -213,7 +227,7 @@ def diagnose(
                    effects=effects_in, candidates=candidates, stiffness_max=stiffness_max,
                    smoothing=smoothing, period=period, functional=functional,
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
-                   n_jobs=n_jobs, max_nfev=max_nfev, calibrate=calibrate, n_null=n_null,
+                   n_jobs=n_jobs, max_nfev=max_nfev, refine=refine, calibrate=calibrate, n_null=n_null,
                    alpha=alpha, seed=seed, calibration_budget=calibration_budget,
                    detect=detect, detect_replicates=detect_replicates)
     jobs = os.cpu_count() or 1 if n_jobs is None else max(1, int(n_jobs))
@@ -232,7 +246,7 @@ def diagnose(
     timings["prepare"] = time.perf_counter() - t_start
     say(0.02, f"smoothed {len(folds)} folds ({cv_text})")
 
-    common = dict(stiffness_max=stiffness_max, functional=functional)
+    common = dict(stiffness_max=stiffness_max, functional=functional, refine=int(refine))
     ladder = _ladder(control, law_size)
     if law_offset is not None and law_size is not None:
         ladder = [LawSpec(control, int(law_size), float(law_offset))]
@@ -334,6 +348,17 @@ def diagnose(
     other = [k2 for k2 in near if law_specs[k2].law != spec.law]
     if other:  # and the other family's best law, where it comes close
         rungs.append(law_specs[min(other, key=lambda k2: scores[k2].ic)])
+    if refine:  # each rung's Jacobian once per fold, carried to the workers with the folds
+        def chord_done(key, res):
+            chord, refined = res
+            folds[key[1]].chords[rungs[key[0]]] = chord
+            if refined is not None:
+                folds[key[1]].refined[rungs[key[0]]] = refined
+
+        map_tasks([("chord", (r, i), dict(spec=sp, fold=i, **common))
+                   for r, sp in enumerate(rungs) for i in range(len(folds))], folds, n_jobs=jobs,
+                  on_done=chord_done, cancel=cancel)
+        timings["jacobians"] = time.perf_counter() - t0
     pairs = [(k, r) for k in range(len(cand)) for r in range(len(rungs))]
     eff_res: dict[tuple[int, int], EffectFit] = {}
     n_units += len(pairs) - len(cand)
@@ -417,7 +442,8 @@ def diagnose(
         record, made = calibrate_ranking(
             ranking, cand, law_specs, law_res, phase, phi_frames, bidx, complete, included,
             inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
-            jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev, common=common,
+            jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev,
+            common={**common, "chords": [f.chords for f in folds]} if refine else common,
             base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel,
             cycles=cycles, span=(RANKING_SHARE, 0.9 if detect else 0.98))
         calib.update(record)
@@ -428,6 +454,8 @@ def diagnose(
             t0 = time.perf_counter()
             opts = dict(damping=damping, included=tuple(included), inc_theta=inc_theta,
                         smoothing=smoothing, max_nfev=max_nfev, **common)
+            if refine:
+                opts["chords"] = [f.chords for f in folds]
             laws_of = {e.name: chosen[k][0] for k, e in enumerate(cand)}
             floor = {e.name: float(np.sum(chosen[k][1].residual ** 2)) for k, e in enumerate(cand)}
             det = _detectability(ranking, cand, laws_of, floor, folds[0], phase, phi_frames, bidx,
@@ -498,7 +526,8 @@ def diagnose(
             "which cannot show beat-to-beat differences")))
     hist = ErrorHistory() if history is None else history
     diag = Diagnosis(
-        ranking=ranking, error_metric=ERROR_METRIC.format(cv=cv_text), law=spec.law,
+        ranking=ranking, law=spec.law,
+        error_metric=ERROR_METRIC.format(cv=cv_text) + (REFINE_METRIC.format(k=refine) if refine else ""),
         control={"label": spec.label, "law": spec.law, "size": spec.size,
                  "offset": spec.offset, "n_params": spec.n_params(n_rods), "reason": reason},
         laws=scores, effects=tuple(e.name for e in included), coefficients=coefs_in,
@@ -506,7 +535,7 @@ def diagnose(
         n_params=int(p_base), phase_bins=np.linspace(0.0, 1.0, n_bins + 1),
         force_residual=force_map, angle_error=angle_map, flags=flags, history=hist,
         params={"n_rods": int(n_rods), "damping": float(damping), "control": control,
-                "law_size": law_size, "functional": functional,
+                "law_size": law_size, "functional": functional, "refine": int(refine),
                 "min_delta_ic": float(min_delta_ic), "period": float(per), "time_unit": time_unit,
                 "period_method": per_info.get("method"), "cv": cv_text,
                 "n_observations": n_obs, "n_effective": float(n_eff), "residual_lag1": rho,

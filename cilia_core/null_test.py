@@ -62,7 +62,9 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
             clean[lab], dist = null_motion(phase, phi_frames, spec_of[lab], damping=damping, smooth=whole,
                                            effects=included, sigma=noise.noise_rad, cycles=cycles,
                                            theta=inc_theta if len(inc_theta) else None,
-                                           smoothing=smoothing, **common)
+                                           smoothing=smoothing,
+                                           stiffness_max=common["stiffness_max"],
+                                           functional=common["functional"])
             out["null_distance_rad"][lab] = dist
         except (RuntimeError, CiliaSolverError, np.linalg.LinAlgError, ValueError) as exc:
             clean[lab] = None

@@ -93,10 +93,16 @@ class Fold:
     test_phase: np.ndarray  # (F,) in [0, 1)
     test_phi: np.ndarray  # (F, N) raw angles
     damping: float
+    train_phase: np.ndarray | None = None  # the training frames: what a refinement fits
+    train_phi: np.ndarray | None = None
     _grids: dict[tuple[int, float], dict[str, np.ndarray]] = field(default_factory=dict,
                                                                    repr=False)
     _feats: dict[tuple[str, int, float], np.ndarray] = field(default_factory=dict, repr=False)
     _weak: dict[tuple[int, float, int], tuple] = field(default_factory=dict, repr=False)
+    #: a refinement's Jacobian per law (:class:`Chord`), made once and reused
+    chords: dict[LawSpec, Chord | None] = field(default_factory=dict, repr=False)
+    #: each law's own refinement (θ = 0, no effect), made once: where a θ search starts
+    refined: dict[LawSpec, Refined] = field(default_factory=dict, repr=False)
 
     def on_grid(self, g: int, shift: float = 0.0) -> dict[str, np.ndarray]:
         """φ, φ̇, ψ, the positional target y = Q^rel + bψ̇ on a midpoint grid of g samples.
@@ -149,14 +155,14 @@ def make_folds(
             test = beat == k
             train = np.isin(beat, [b for b in beats if b != k])
             sb = smooth_periodic(phase[train], phi[train], lam=smoothing)
-            folds.append(Fold(sb, phase[test], phi[test], damping))
+            folds.append(Fold(sb, phase[test], phi[test], damping, phase[train], phi[train]))
         return folds, f"leave-one-beat-out over {len(beats)} beats"
     idx = np.arange(phase.size)
     folds = []
     for r in (0, 1):
         test, train = idx % 2 == r, idx % 2 != r
         sb = smooth_periodic(phase[train], phi[train], lam=smoothing)
-        folds.append(Fold(sb, phase[test], phi[test], damping))
+        folds.append(Fold(sb, phase[test], phi[test], damping, phase[train], phi[train]))
     return folds, "one beat: even frames predict odd ones and the reverse"
 
 
@@ -209,34 +215,33 @@ def identify_control(
     return lf.control  # (identify_smooth raises CiliaSolverError if its solver fails)
 
 
-def fold_residual(
+def run_control(
     fold: Fold,
     spec: LawSpec,
+    ctl: Control,
+    extras: Sequence,
+    phase: np.ndarray,
+    phi: np.ndarray,
     *,
-    effects: Sequence[Effect] = (),
-    theta: np.ndarray | None = None,
-    stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
     segments: int = SEGMENTS,
+    only: Sequence[int] | None = None,
 ) -> tuple[np.ndarray, bool]:
-    """Forward motion minus the held-out raw angles, (F, N), and whether the run succeeded.
+    """Forward motion of ``ctl`` minus the angles ``phi`` at ``phase``, (F, N), and success.
 
-    The cycle is cut into ``segments`` equal pieces, each simulated from the training
+    The cycle is cut into ``segments`` equal pieces, each simulated from the fold's training
     spline's state at its start (multiple shooting). Over a whole cycle the chain's slow,
     lightly damped swing lets small identification errors grow into a drift, and any
     dissipative effect would then "explain" the drift; a shorter horizon scores the
-    dynamics, not the drift.
+    dynamics, not the drift. ``only`` runs just those segments (the other rows are 0): a
+    free law's parameter acts in the segments its interval overlaps and nowhere else.
     """
-    ctl = identify_control(fold, spec, effects=effects, theta=theta, stiffness_max=stiffness_max,
-                           functional=functional)
-    extras = bound_effects(fold, effects, theta)
     # in the law's own time s = phase − shift
-    s_test = np.mod(fold.test_phase - spec.shift, 1.0)
+    s_test = np.mod(phase - spec.shift, 1.0)
     seg = np.minimum((s_test * segments).astype(int), segments - 1)
-    out = np.empty_like(fold.test_phi)
+    out = np.zeros_like(phi)
     g = spec.grid()
     grid = fold.on_grid(g, spec.shift) if any(getattr(x, "n_aux", 0) for x in extras) else None
-    for j in range(segments):
+    for j in range(segments) if only is None else only:
         sel = seg == j
         if not sel.any():
             continue
@@ -253,11 +258,274 @@ def fold_residual(
                           t_eval=uniq, extras=extras, method="BDF3", rtol=RTOL, atol=ATOL, atol_rate=ATOL_RATE,
                           aux0=aux0, max_rhs=MAX_RHS)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError, RuntimeError):
-            return np.full(fold.test_phi.shape, FAILED_RESIDUAL), False
+            return np.full(phi.shape, FAILED_RESIDUAL), False
         if not fw.success or not np.all(np.isfinite(fw.phi)):
-            return np.full(fold.test_phi.shape, FAILED_RESIDUAL), False
-        out[sel] = fw.phi[inv] - fold.test_phi[sel]
+            return np.full(phi.shape, FAILED_RESIDUAL), False
+        out[sel] = fw.phi[inv] - phi[sel]
     return out, True
+
+
+# ------------------------------------------------------------------ output-error refinement
+#: training runs a refinement may take (``refine``'s usual value). Measured on smooth-law
+#: N = 20 folds (smooth M = 2): 20–60 runs from the inverse method's control
+REFINE_RUNS = 60
+MAX_REFINE = 1000
+REFINE_TOL = 1e-6  # done once a kept step lowers the training cost by less than this fraction
+REFINE_MU0 = 1e-6  # the first step's damping, relative to the largest diagonal of JᵀJ
+REFINE_STEP = 1e-4  # finite-difference step of the Jacobian, in each parameter's unit
+
+
+def law_vector(ctl: Control, spec: LawSpec) -> tuple[np.ndarray, np.ndarray, int]:
+    """A law's parameters as one vector p, each one's unit, and how many are stiffnesses.
+
+    Smooth: c (N) then the harmonics d = cψ⁰ (2M+1, N), d in units of c × 1 rad; free: c
+    then ψ⁰ on every interval (L, N), ψ⁰ in radians. A rod at c = 0 keeps a unit of 10⁻³
+    of the largest c.
+    """
+    if spec.law == "smooth":
+        c0, d0 = ctl.stiffness, ctl.d_coef  # type: ignore[attr-defined]
+        cu = np.maximum(c0, 1e-3 * max(float(c0.max(initial=0.0)), 1e-12))
+        return (np.concatenate([c0, d0.ravel()]), np.concatenate([cu, np.tile(cu, d0.shape[0])]),
+                int(c0.size))
+    c = ctl.c.ravel()
+    unit = np.concatenate([np.maximum(c, 1e-3 * max(float(c.max(initial=0.0)), 1e-12)),
+                           np.ones(c.size)])
+    return np.concatenate([c, ctl.psi0.ravel()]), unit, int(c.size)
+
+
+def law_control(p: np.ndarray, spec: LawSpec, n_rods: int) -> Control:
+    """The control of :func:`law_vector`'s p."""
+    from .laws import SmoothControl
+
+    if spec.law == "smooth":
+        return SmoothControl.build(p[:n_rods], p[n_rods:].reshape(2 * spec.size + 1, n_rods))
+    n_c = spec.size * n_rods
+    return Control(p[:n_c].reshape(spec.size, n_rods), p[n_c:].reshape(spec.size, n_rods))
+
+
+def _columns_segments(spec: LawSpec, n_rods: int, segments: int) -> list[list[int] | None]:
+    """Per parameter, the segments it acts in (None: all, as a smooth law's do)."""
+    if spec.law == "smooth":
+        return [None] * (n_rods * (2 * spec.size + 2))
+    out = []
+    for j in range(2 * spec.size * n_rods):
+        lo, hi = ((j % (spec.size * n_rods)) // n_rods + np.array([0, 1])) / spec.size
+        out.append([k for k in range(segments) if k / segments < hi and (k + 1) / segments > lo])
+    return out
+
+
+@dataclass(frozen=True)
+class Chord:
+    """The training residual's Jacobian in a law's parameters, once per fold and law.
+
+    Made by forward differences at the law's control identified without effects, with its
+    columns scaled to unit norm (``x_scale="jac"`` in SciPy's terms). A refinement starts
+    from it and improves it by Broyden's rank-one updates as it goes, so that one Jacobian
+    per fold and law serves every θ and every null beat.
+    """
+
+    jac: np.ndarray  # (training angles, parameters), columns scaled by 1/scale; float32,
+    # which halves what a worker holds (free L = 20 at N = 20: 13 MB per fold)
+    scale: np.ndarray  # column norms of J in p/unit
+    n_c: int  # stiffness entries (kept in [0, stiffness_max])
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Refined:
+    """Where a refinement ended."""
+
+    p_start: np.ndarray  # the inverse method's control, as a vector (law_vector)
+    p: np.ndarray  # the refined control
+    cost: float  # training RSS at p
+    runs: int  # training runs taken
+
+
+def _fd_jacobian(fold: Fold, spec: LawSpec, p0: np.ndarray, unit: np.ndarray, r0: np.ndarray,
+                 extras: Sequence, step: float = REFINE_STEP) -> np.ndarray:
+    """∂r/∂(p/unit) of the training residual at p0 (r0 its residual), by forward differences.
+
+    A free law's parameter acts only in the segments its interval overlaps, so only those
+    are run; the other rows are exactly 0.
+    """
+    n = fold.train_phi.shape[1]  # type: ignore[union-attr]
+    cols = np.zeros((r0.size, p0.size))
+    for j, only in enumerate(_columns_segments(spec, n, SEGMENTS)):
+        p = p0.copy()
+        p[j] += step * unit[j]
+        r, ok = run_control(fold, spec, law_control(p, spec, n), extras, fold.train_phase,
+                            fold.train_phi, only=only)  # type: ignore[arg-type]
+        if not ok:
+            raise CiliaSolverError(f"{spec.label}: a training run failed while its Jacobian was "
+                                   f"made (parameter {j})")
+        if only is not None:  # the segments not run are the unperturbed ones
+            r = np.where(_rows_in(fold, spec, only), r, r0)
+        cols[:, j] = ((r - r0) / step).ravel()
+    return cols
+
+
+def make_chord(
+    fold: Fold,
+    spec: LawSpec,
+    *,
+    stiffness_max: float = np.inf,
+    functional: Literal["weak", "strong"] = "weak",
+    step: float = REFINE_STEP,
+) -> Chord:
+    """J of the fold's training residual at the law's own control, by forward differences."""
+    if fold.train_phase is None or fold.train_phi is None:
+        raise ValueError("this fold keeps no training frames: it cannot be refined")
+    t0 = time.perf_counter()
+    ctl = identify_control(fold, spec, stiffness_max=stiffness_max, functional=functional)
+    p0, unit, n_c = law_vector(ctl, spec)
+    r0, ok = run_control(fold, spec, ctl, [], fold.train_phase, fold.train_phi)
+    if not ok:
+        raise CiliaSolverError(f"{spec.label}: the training run of its own control failed, so it "
+                               "cannot be refined")
+    cols = _fd_jacobian(fold, spec, p0, unit, r0, [], step)
+    scale = np.maximum(np.linalg.norm(cols, axis=0), 1e-12)
+    return Chord((cols / scale).astype(np.float32), scale, n_c, time.perf_counter() - t0)
+
+
+def _rows_in(fold: Fold, spec: LawSpec, only: Sequence[int]) -> np.ndarray:
+    """(F, 1): which training frames lie in the segments ``only``."""
+    s = np.mod(fold.train_phase - spec.shift, 1.0)  # type: ignore[operator]
+    seg = np.minimum((s * SEGMENTS).astype(int), SEGMENTS - 1)
+    return np.isin(seg, list(only))[:, None]
+
+
+def chord_for(fold: Fold, spec: LawSpec, *, stiffness_max: float = np.inf,
+              functional: Literal["weak", "strong"] = "weak") -> Chord:
+    """The fold's :class:`Chord` of ``spec``, made on first use (a failure is kept too)."""
+    if spec not in fold.chords:
+        try:
+            fold.chords[spec] = make_chord(fold, spec, stiffness_max=stiffness_max,
+                                           functional=functional)
+        except CiliaSolverError:
+            fold.chords[spec] = None  # not retried at every θ
+    chord = fold.chords[spec]
+    if chord is None:
+        raise CiliaSolverError(f"{spec.label}: no Jacobian to refine with (a training run failed)")
+    return chord
+
+
+def refine_control(
+    fold: Fold,
+    spec: LawSpec,
+    ctl: Control,
+    extras: Sequence,
+    *,
+    runs: int = REFINE_RUNS,
+    stiffness_max: float = np.inf,
+    functional: Literal["weak", "strong"] = "weak",
+) -> tuple[Control, Refined]:
+    """``ctl`` refined by output error on the fold's training frames, and where it ended.
+
+    The inverse method identifies the control from the training spline's second
+    derivative, which the noise of a recording shakes. Moving the law's parameters
+    towards the fit of the training beats' raw angles, by the same quarter-cycle runs
+    that score the held-out beat, removes much of that error (docs/model.md,
+    "Refinement"). Levenberg–Marquardt on the fold's :class:`Chord`, updated by Broyden's
+    formula after every kept step (kept steps shrink the damping, rejected ones grow it;
+    a stiffness held at a bound by its gradient stays there), until a kept step gains
+    less than :data:`REFINE_TOL` of the cost or ``runs`` training runs are spent. It
+    starts from the inverse method's control at the θ in question, so the result is a
+    function of θ alone (continuing from a nearby θ's result instead, a search on an N = 5
+    beat with b2 = 2000 ended at 1793 with a held-out error 60% above the unrefined one:
+    the start from θ = 0 lay in another basin).
+
+    It is a *local* refinement from the inverse method's control, not the output-error
+    optimum: on a well-posed N = 5 beat it closed 75% of the training cost's gap to
+    SciPy's converged least squares (33 runs against ~1500); where a law misses an
+    effect, SciPy's optimum was a far-off control (stiffness 10² on three rods, 10⁵ on
+    two) that this does not go to.
+    """
+    n = fold.test_phi.shape[1]
+    p_start, unit, n_c = law_vector(ctl, spec)
+    chord = chord_for(fold, spec, stiffness_max=stiffness_max, functional=functional)
+    p, jac, scale = p_start.copy(), chord.jac.astype(float), chord.scale
+    ata = jac.T @ jac
+
+    def run(q: np.ndarray) -> np.ndarray | None:
+        r, ok = run_control(fold, spec, law_control(q, spec, n), extras, fold.train_phase,
+                            fold.train_phi)  # type: ignore[arg-type]
+        return r.ravel() if ok else None
+
+    r = run(p)
+    if r is None:
+        raise CiliaSolverError(f"{spec.label}: the training run of the control to refine failed")
+    cost, used = float(r @ r), 1
+    mu = REFINE_MU0 * float(np.max(np.diag(ata), initial=1.0))
+    mu_max = 1e12 * float(np.max(np.diag(ata), initial=1.0))
+    eye = np.eye(p.size)
+    while used < runs and mu < mu_max:
+        g = jac.T @ r
+        # a stiffness at a bound that the gradient pushes outwards stays there (active set)
+        free = np.ones(p.size, dtype=bool)
+        free[:n_c] = ~(((p[:n_c] <= 0.0) & (g[:n_c] > 0)) | ((p[:n_c] >= stiffness_max) & (g[:n_c] < 0)))
+        x = np.zeros(p.size)
+        try:
+            x[free] = -np.linalg.solve((ata + mu * eye)[np.ix_(free, free)], g[free])
+        except np.linalg.LinAlgError:
+            mu *= 10.0
+            continue
+        q = p + x / scale * unit
+        q[:n_c] = np.clip(q[:n_c], 0.0, stiffness_max)
+        x = (q - p) / unit * scale  # the step taken, after the bounds
+        rq = run(q)
+        used += 1
+        cq = float(rq @ rq) if rq is not None else np.inf
+        if cq >= cost:
+            mu *= 10.0
+            continue
+        xx = float(x @ x)
+        if xx > 0:  # Broyden, on kept steps only (a rejected one is too long for the model)
+            a = (rq - r - jac @ x) / xx
+            ja = jac.T @ a
+            jac += np.outer(a, x)
+            ata += np.outer(ja, x) + np.outer(x, ja) + float(a @ a) * np.outer(x, x)
+        gain = (cost - cq) / cost
+        p, r, cost, mu = q, rq, cq, mu * 0.3
+        if gain < REFINE_TOL:
+            break
+    return law_control(p, spec, n), Refined(p_start, p, cost, used)
+
+
+def fold_residual(
+    fold: Fold,
+    spec: LawSpec,
+    *,
+    effects: Sequence[Effect] = (),
+    theta: np.ndarray | None = None,
+    stiffness_max: float = np.inf,
+    functional: Literal["weak", "strong"] = "weak",
+    segments: int = SEGMENTS,
+    refine: int = 0,
+) -> tuple[np.ndarray, bool]:
+    """Forward motion minus the held-out raw angles, (F, N), and whether the run succeeded.
+
+    The control is identified on the training beats with the effects at θ held fixed,
+    then (``refine`` > 0: at most that many training runs) refined by output error
+    (:func:`refine_control`), and run over the held-out beat's frames by
+    :func:`run_control`.
+    """
+    ctl = identify_control(fold, spec, effects=effects, theta=theta, stiffness_max=stiffness_max,
+                           functional=functional)
+    extras = bound_effects(fold, effects, theta)
+    if refine:
+        try:
+            if extras:
+                ctl = refine_control(fold, spec, ctl, extras, runs=refine,
+                                     stiffness_max=stiffness_max, functional=functional)[0]
+            else:  # the law's own refinement: made once per fold and kept
+                if spec not in fold.refined:
+                    fold.refined[spec] = refine_control(fold, spec, ctl, extras, runs=refine,
+                                                        stiffness_max=stiffness_max,
+                                                        functional=functional)[1]
+                ctl = law_control(fold.refined[spec].p, spec, fold.test_phi.shape[1])
+        except CiliaSolverError:
+            return np.full(fold.test_phi.shape, FAILED_RESIDUAL), False
+    return run_control(fold, spec, ctl, extras, fold.test_phase, fold.test_phi, segments=segments)
 
 
 def heldout_residual(folds: Sequence[Fold], spec: LawSpec, **kw) -> tuple[np.ndarray, int]:
@@ -337,13 +605,15 @@ def fit_effect(
     stiffness_max: float = np.inf,
     functional: Literal["weak", "strong"] = "weak",
     max_nfev: int = 12,
+    refine: int = 0,
     cancel: Callable[[], None] | None = None,
 ) -> EffectFit:
     """Bounded trust-region least squares over θ of the held-out trajectory residual.
 
     The control is re-identified exactly at every θ, so this searches only the few
     physical coefficients, scaled by :func:`coefficient_scale`. Effects already in the
-    model (``fixed``) keep their coefficients ``fixed_theta``.
+    model (``fixed``) keep their coefficients ``fixed_theta``. With ``refine`` (training
+    runs) the control is refined by output error at every θ (:func:`refine_control`).
     """
     t_start = time.perf_counter()
     lo, hi = effect.coef_bounds()
@@ -358,7 +628,8 @@ def fit_effect(
         nfe[0] += 1
         r, _ = heldout_residual(on, spec, effects=effs,
                                 theta=np.concatenate([th_fixed, u * scale]),
-                                stiffness_max=stiffness_max, functional=functional)
+                                stiffness_max=stiffness_max, functional=functional,
+                                refine=refine)
         return r
 
     u_lo, u_hi = lo / scale, hi / scale

@@ -1,0 +1,193 @@
+"""Output-error refinement of the identified control (``trajectory.refine_control``).
+
+Independent truths: the Jacobian against forward differences of whole runs (every
+segment simulated); the refined control against SciPy's ``least_squares`` on the same
+training residual; a hidden coefficient of a beat made by a different route
+(``generate_beat``), recovered by the refined θ search.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from cilia_core.diagnose import beat_index
+from cilia_core.effects import make_effect
+from cilia_core.errors import CiliaInputError
+from cilia_core.laws import travelling_wave_control
+from cilia_core.smoothing import fold_phase
+from cilia_core.synthetic import generate_beat, paper_law_beat
+from cilia_core.trajectory import (
+    REFINE_RUNS,
+    LawSpec,
+    fit_effect,
+    heldout_residual,
+    identify_control,
+    law_control,
+    law_vector,
+    make_chord,
+    make_folds,
+    refine_control,
+    run_control,
+)
+
+
+def _folds(beat):
+    tr = beat.trace
+    phase = fold_phase(tr.time, tr.period)
+    idx, complete = beat_index(tr.time, tr.period)
+    return make_folds(phase, tr.phi, idx, complete, damping=beat.damping)[0]
+
+
+@pytest.fixture(scope="module")
+def damped_beat():
+    """Smooth law, N = 5, hidden quadratic damping b2 = 2000, 0.1° noise."""
+    extras = [make_effect("quadratic_damping").bind({"b2": 2000.0})]
+    return generate_beat(travelling_wave_control(5), extras=extras, frames_per_beat=100,
+                         n_beats=3, noise_deg=0.1, seed=2, phase_offset=0.21)
+
+
+def test_free_law_jacobian_equals_forward_differences_of_whole_runs():
+    """Columns made by running only the segments a free-law parameter acts in are those of
+    whole runs: the segments not run are exactly the unperturbed ones."""
+    beat = paper_law_beat(n_rods=5, n_intervals=10, n_beats=2, noise_deg=0.05, seed=3,
+                          frames_per_beat=60)
+    fold = _folds(beat)[0]
+    spec = LawSpec("free", 10, 1 / 3)  # a shifted grid: intervals straddle segment ends
+    chord = make_chord(fold, spec, step=1e-4)
+    ctl = identify_control(fold, spec)
+    p0, unit, n_c = law_vector(ctl, spec)
+    assert n_c == 50 and p0.size == 100 and chord.jac.shape == (fold.train_phi.size, 100)
+    r0, ok = run_control(fold, spec, ctl, [], fold.train_phase, fold.train_phi)
+    assert ok
+    for j in (0, 7, 23, 49, 53, 77, 99):
+        p = p0.copy()
+        p[j] += 1e-4 * unit[j]
+        r, ok = run_control(fold, spec, law_control(p, spec, 5), [], fold.train_phase,
+                            fold.train_phi)
+        assert ok
+        whole = ((r - r0) / 1e-4).ravel()
+        np.testing.assert_allclose(chord.jac[:, j] * chord.scale[j], whole, rtol=0,
+                                   atol=1e-6 * np.abs(whole).max())  # float32 storage
+        assert np.count_nonzero(whole) < whole.size  # it acts in some segments only
+
+
+def test_refinement_moves_towards_the_least_squares_optimum():
+    """Against SciPy's trust-region least squares (finite-difference Jacobians, converged)
+    on the same training residual of a well-posed fold: a beat of the fitted law itself
+    (smooth M = 2, N = 5, 30 parameters) with 0.1° noise."""
+    beat = generate_beat(travelling_wave_control(5), frames_per_beat=100, n_beats=3,
+                         noise_deg=0.1, seed=2, phase_offset=0.21)
+    fold = _folds(beat)[0]
+    spec = LawSpec("smooth", 2)
+    ctl = identify_control(fold, spec)
+    p0, unit, n_c = law_vector(ctl, spec)
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        r, ok = run_control(fold, spec, law_control(x * unit, spec, 5), [], fold.train_phase,
+                            fold.train_phi)
+        assert ok
+        return r.ravel()
+
+    start = float(np.sum(residual(p0 / unit) ** 2))
+    lower = np.full(p0.size, -np.inf)
+    lower[:n_c] = 0.0
+    ref = least_squares(residual, p0 / unit, method="trf", x_scale="jac", bounds=(lower, np.inf),
+                        max_nfev=100, ftol=1e-12, xtol=1e-12, gtol=1e-12)
+    best = 2 * ref.cost
+    costs = []
+    for runs in (5, 15, 200):
+        refined, done = refine_control(fold, spec, ctl, [], runs=runs)
+        cost = float(np.sum(residual(law_vector(refined, spec)[0] / unit) ** 2))
+        assert cost == pytest.approx(done.cost, rel=1e-12) and done.runs <= runs
+        costs.append(cost)
+    assert costs[0] >= costs[1] >= costs[2] >= best * (1 - 1e-9)  # more runs never cost
+    assert best < 0.9 * start  # there is something to gain (measured: start 3.49e-3)
+    # measured: 3.12e-3 after 33 runs against SciPy's 3.00e-3, 75% of the way
+    assert (start - costs[2]) > 0.6 * (start - best)
+    assert done.runs < 200  # it stopped by its tolerance
+
+
+def test_refined_theta_search_recovers_a_hidden_coefficient(damped_beat):
+    folds = _folds(damped_beat)
+    spec = LawSpec("smooth", 2)
+    e = make_effect("quadratic_damping")
+    plain = fit_effect(folds, spec, e, start=np.array([500.0]))
+    fit = fit_effect(folds, spec, e, start=np.array([500.0]), refine=60)
+    # measured: 1975 (1.3% off), held-out 0.1066° against the unrefined 0.1083° (b2 2003)
+    assert fit.theta[0] == pytest.approx(2000.0, rel=0.05)
+    assert np.sum(fit.residual**2) < np.sum(plain.residual**2)
+    base, failed = heldout_residual(folds, spec, refine=60)
+    assert failed == 0 and np.sum(fit.residual**2) < 0.5 * np.sum(base**2)
+    # the law's own refinement is made once per fold and kept: the same numbers again
+    again, _ = heldout_residual(folds, spec, refine=60)
+    np.testing.assert_array_equal(base, again)
+    # the refined error is a function of θ alone: the same search gives the same θ
+    fit2 = fit_effect(folds, spec, e, start=np.array([500.0]), refine=60)
+    np.testing.assert_array_equal(fit.theta, fit2.theta)
+
+
+def test_diagnose_refuses_a_bad_refine():
+    from cilia_core.diagnose import diagnose
+    from cilia_core.trace import make_trace
+
+    beat = generate_beat(travelling_wave_control(3), frames_per_beat=30, n_beats=2, noise_deg=0.0)
+    tr = make_trace(beat.trace.time, beat.phi_clean, period=beat.trace.period)
+    for bad in (-1, 2.5, 10_000):
+        with pytest.raises(CiliaInputError, match="refine"):
+            diagnose(tr, refine=bad)
+
+
+def test_cli_refine_is_recorded_in_the_json(tmp_path, capsys):
+    from cilia_core.cli import main
+
+    beat = generate_beat(travelling_wave_control(4), frames_per_beat=40, n_beats=2, noise_deg=0.1,
+                         seed=1)
+    path = tmp_path / "beat.csv"
+    cols = ",".join(f"phi_{i + 1}" for i in range(4))
+    rows = np.column_stack([beat.trace.time, beat.trace.phi])
+    np.savetxt(path, rows, delimiter=",", header="time," + cols, comments="", fmt="%.8f")
+    out = tmp_path / "d.json"
+    rc = main(["diagnose", str(path), "--fast", "--control", "smooth", "--law-size", "2",
+               "--refine", "--no-progress", "--json", str(out),
+               "--period", str(beat.trace.period)])
+    assert rc in (0, 1), capsys.readouterr()
+    js = json.loads(out.read_text())
+    assert js["params"]["refine"] == REFINE_RUNS  # a bare --refine
+    assert "refined by output error" in js["error_metric"]
+    rc = main(["diagnose", str(path), "--fast", "--refine", "-3", "--no-progress"])
+    assert rc == 2 and "refine" in capsys.readouterr().err
+
+
+def test_calibrated_refined_diagnosis_refines_its_null_beats_too():
+    """The null beats are scored by the same statistic: refined, with the trace's own
+    Jacobians (carried to the replicates' folds)."""
+    from cilia_core import calibrate
+    from cilia_core.diagnose import diagnose
+    from cilia_core.trace import make_trace
+
+    extras = [make_effect("quadratic_damping").bind({"b2": 2000.0})]
+    beat = generate_beat(travelling_wave_control(4), extras=extras, frames_per_beat=60, n_beats=2,
+                         noise_deg=0.1, seed=4, phase_offset=0.21)
+    tr = make_trace(beat.trace.time, beat.trace.phi, period=beat.trace.period)
+    seen = []
+    real = calibrate.replicate_folds
+
+    def spy(*a, **kw):
+        folds = real(*a, **kw)
+        seen.append([len(f.chords) for f in folds])
+        return folds
+
+    calibrate.replicate_folds = spy
+    try:
+        d = diagnose(tr, n_jobs=1, control="smooth", law_size=2, candidates=("quadratic_damping",),
+                     refine=20, calibrate=True, n_null=4, simulate_angles=False)
+    finally:
+        calibrate.replicate_folds = real
+    qd = d.ranking[0]
+    assert qd.effect == "quadratic_damping" and qd.screened, d.summary()
+    assert d.calibration["calibrated"] and qd.p_value is not None
+    assert len(seen) >= 4 and all(n >= 1 for counts in seen for n in counts)
