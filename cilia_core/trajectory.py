@@ -436,9 +436,9 @@ def refine_control(
 
     It is a *local* refinement from the inverse method's control, not the output-error
     optimum: on a well-posed N = 5 beat it closed 75% of the training cost's gap to
-    SciPy's converged least squares (33 runs against its 859: 49 evaluations, 27 Jacobians of 30 runs); where a law misses an
-    effect, SciPy's optimum was a far-off control (stiffness 10² on three rods, 10⁵ on
-    two) that this does not go to.
+    SciPy's converged least squares (33 runs against its 859: 49 evaluations, 27
+    Jacobians of 30 runs); where a law misses an effect, SciPy's optimum was a far-off
+    control (stiffness 10² on three rods, 10⁵ on two) that this does not go to.
     """
     n = fold.test_phi.shape[1]
     p_start, unit, n_c = law_vector(ctl, spec)
