@@ -439,11 +439,12 @@ def diagnose(
     if calibrate:
         t0 = time.perf_counter()
         cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
+        fold_chords = [f.chords for f in folds]  # the null beats' refinement Jacobians
         record, made = calibrate_ranking(
             ranking, cand, law_specs, law_res, phase, phi_frames, bidx, complete, included,
             inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
             jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev,
-            common={**common, "chords": [f.chords for f in folds]} if refine else common,
+            common={**common, "chords": fold_chords} if refine else common,
             base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel,
             cycles=cycles, span=(RANKING_SHARE, 0.9 if detect else 0.98))
         calib.update(record)
@@ -455,7 +456,7 @@ def diagnose(
             opts = dict(damping=damping, included=tuple(included), inc_theta=inc_theta,
                         smoothing=smoothing, max_nfev=max_nfev, **common)
             if refine:
-                opts["chords"] = [f.chords for f in folds]
+                opts["chords"] = fold_chords
             laws_of = {e.name: chosen[k][0] for k, e in enumerate(cand)}
             floor = {e.name: float(np.sum(chosen[k][1].residual ** 2)) for k, e in enumerate(cand)}
             det = _detectability(ranking, cand, laws_of, floor, folds[0], phase, phi_frames, bidx,

@@ -32,7 +32,7 @@ from .errors import CiliaSolverError
 from .forward import Control, simulate
 from .identify import identify_free, weak_interval_stats, weak_parts
 from .inverse import inverse_dynamics
-from .laws import identify_smooth, positional_target
+from .laws import SmoothControl, identify_smooth, positional_target
 from .smoothing import SmoothBeat, smooth_periodic
 
 LawName = Literal["free", "smooth"]
@@ -101,7 +101,7 @@ class Fold:
     _weak: dict[tuple[int, float, int], tuple] = field(default_factory=dict, repr=False)
     #: a refinement's Jacobian per law (:class:`Chord`), made once and reused
     chords: dict[LawSpec, Chord | None] = field(default_factory=dict, repr=False)
-    #: each law's own refinement (θ = 0, no effect), made once: where a θ search starts
+    #: each law's own refinement (θ = 0, no effect), made once and kept
     refined: dict[LawSpec, Refined] = field(default_factory=dict, repr=False)
 
     def on_grid(self, g: int, shift: float = 0.0) -> dict[str, np.ndarray]:
@@ -215,6 +215,14 @@ def identify_control(
     return lf.control  # (identify_smooth raises CiliaSolverError if its solver fails)
 
 
+def segment_index(phase: np.ndarray, spec: LawSpec,
+                  segments: int = SEGMENTS) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's time in the law's own cycle, s = phase − shift, and which of the
+    ``segments`` equal pieces of it the frame lies in."""
+    s = np.mod(phase - spec.shift, 1.0)
+    return s, np.minimum((s * segments).astype(int), segments - 1)
+
+
 def run_control(
     fold: Fold,
     spec: LawSpec,
@@ -235,9 +243,7 @@ def run_control(
     dynamics, not the drift. ``only`` runs just those segments (the other rows are 0): a
     free law's parameter acts in the segments its interval overlaps and nowhere else.
     """
-    # in the law's own time s = phase − shift
-    s_test = np.mod(phase - spec.shift, 1.0)
-    seg = np.minimum((s_test * segments).astype(int), segments - 1)
+    s_test, seg = segment_index(phase, spec, segments)
     out = np.zeros_like(phi)
     g = spec.grid()
     grid = fold.on_grid(g, spec.shift) if any(getattr(x, "n_aux", 0) for x in extras) else None
@@ -282,21 +288,20 @@ def law_vector(ctl: Control, spec: LawSpec) -> tuple[np.ndarray, np.ndarray, int
     then ψ⁰ on every interval (L, N), ψ⁰ in radians. A rod at c = 0 keeps a unit of 10⁻³
     of the largest c.
     """
+    def c_unit(c: np.ndarray) -> np.ndarray:
+        return np.maximum(c, 1e-3 * max(float(c.max(initial=0.0)), 1e-12))
+
     if spec.law == "smooth":
         c0, d0 = ctl.stiffness, ctl.d_coef  # type: ignore[attr-defined]
-        cu = np.maximum(c0, 1e-3 * max(float(c0.max(initial=0.0)), 1e-12))
+        cu = c_unit(c0)
         return (np.concatenate([c0, d0.ravel()]), np.concatenate([cu, np.tile(cu, d0.shape[0])]),
                 int(c0.size))
     c = ctl.c.ravel()
-    unit = np.concatenate([np.maximum(c, 1e-3 * max(float(c.max(initial=0.0)), 1e-12)),
-                           np.ones(c.size)])
-    return np.concatenate([c, ctl.psi0.ravel()]), unit, int(c.size)
+    return np.concatenate([c, ctl.psi0.ravel()]), np.concatenate([c_unit(c), np.ones(c.size)]), int(c.size)
 
 
 def law_control(p: np.ndarray, spec: LawSpec, n_rods: int) -> Control:
     """The control of :func:`law_vector`'s p."""
-    from .laws import SmoothControl
-
     if spec.law == "smooth":
         return SmoothControl.build(p[:n_rods], p[n_rods:].reshape(2 * spec.size + 1, n_rods))
     n_c = spec.size * n_rods
@@ -349,6 +354,7 @@ def _fd_jacobian(fold: Fold, spec: LawSpec, p0: np.ndarray, unit: np.ndarray, r0
     are run; the other rows are exactly 0.
     """
     n = fold.train_phi.shape[1]  # type: ignore[union-attr]
+    seg = segment_index(fold.train_phase, spec)[1][:, None]  # type: ignore[arg-type]
     cols = np.zeros((r0.size, p0.size))
     for j, only in enumerate(_columns_segments(spec, n, SEGMENTS)):
         p = p0.copy()
@@ -359,7 +365,7 @@ def _fd_jacobian(fold: Fold, spec: LawSpec, p0: np.ndarray, unit: np.ndarray, r0
             raise CiliaSolverError(f"{spec.label}: a training run failed while its Jacobian was "
                                    f"made (parameter {j})")
         if only is not None:  # the segments not run are the unperturbed ones
-            r = np.where(_rows_in(fold, spec, only), r, r0)
+            r = np.where(np.isin(seg, only), r, r0)
         cols[:, j] = ((r - r0) / step).ravel()
     return cols
 
@@ -385,13 +391,6 @@ def make_chord(
     cols = _fd_jacobian(fold, spec, p0, unit, r0, [], step)
     scale = np.maximum(np.linalg.norm(cols, axis=0), 1e-12)
     return Chord((cols / scale).astype(np.float32), scale, n_c, time.perf_counter() - t0)
-
-
-def _rows_in(fold: Fold, spec: LawSpec, only: Sequence[int]) -> np.ndarray:
-    """(F, 1): which training frames lie in the segments ``only``."""
-    s = np.mod(fold.train_phase - spec.shift, 1.0)  # type: ignore[operator]
-    seg = np.minimum((s * SEGMENTS).astype(int), SEGMENTS - 1)
-    return np.isin(seg, list(only))[:, None]
 
 
 def chord_for(fold: Fold, spec: LawSpec, *, stiffness_max: float = np.inf,
@@ -455,8 +454,8 @@ def refine_control(
     if r is None:
         raise CiliaSolverError(f"{spec.label}: the training run of the control to refine failed")
     cost, used = float(r @ r), 1
-    mu = REFINE_MU0 * float(np.max(np.diag(ata), initial=1.0))
-    mu_max = 1e12 * float(np.max(np.diag(ata), initial=1.0))
+    top = float(np.max(np.diag(ata), initial=1.0))
+    mu, mu_max = REFINE_MU0 * top, 1e12 * top
     eye = np.eye(p.size)
     while used < runs and mu < mu_max:
         g = jac.T @ r
