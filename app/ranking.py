@@ -23,6 +23,7 @@ import viser
 
 from cilia_core.diagnose import ErrorHistory, diagnose
 from cilia_core.errors import CiliaCancelled, CiliaInputError
+from cilia_core.trajectory import MAX_REFINE, REFINE_RUNS
 
 from . import figures, problems_view
 from .fitting import FitParams, FitService, LatestOnlyWorker, trace_key
@@ -57,12 +58,14 @@ def run_ranking(
     add: Any = None,
     calibrate: bool = False,
     detect: bool = False,
+    refine: int = 0,
 ) -> Any:
     """Rank the effects for ``trace`` under ``settings`` (or add ``add`` to a diagnosis).
 
     ``progress(fraction, text)`` is called by the core as its work ends; setting
     ``cancel`` stops it (its worker processes are terminated) and raises
-    :class:`RankingCancelled`.
+    :class:`RankingCancelled`. ``refine`` is ``diagnose``'s (training runs of the
+    output-error refinement, 0 = off); an added effect keeps the diagnosis's own.
     """
     if cancel.is_set():
         raise RankingCancelled
@@ -72,7 +75,8 @@ def run_ranking(
             progress(0.0, f"adding {name} (law {diagnosis.control['label']} kept) and re-ranking the rest…")
             result = diagnosis.add(name, progress=progress, cancel=cancel)
         else:
-            progress(0.0, f"choosing the control law and scoring each candidate on {trace.n_frames} frames…")
+            how = f", each control refined by output error ({refine} runs)" if refine else ""
+            progress(0.0, f"choosing the control law and scoring each candidate on {trace.n_frames} frames{how}…")
             result = diagnose(
                 trace,
                 n_rods=settings.n_rods,
@@ -83,6 +87,7 @@ def run_ranking(
                 history=history,
                 calibrate=calibrate,
                 detect=calibrate and detect,
+                refine=refine,
                 progress=progress,
                 cancel=cancel,
             )
@@ -164,6 +169,12 @@ class RankingPanel:
             hint="with Calibrate: the size of each effect this diagnosis would find in this trace with "
                  "80% power, by simulation (minutes more); says what a 'not significant' could and "
                  "could not have found")
+        self.refine_box = gui.add_number(
+            "Refine runs (0 = off)", initial_value=0, min=0, max=MAX_REFINE, step=1,
+            hint="refine every control by output error on the training beats' raw angles, at most "
+                 f"this many forward runs each ({REFINE_RUNS} is the command line's --refine): the "
+                 "inverse method's control is biased on noisy beats, and refining it gives the test "
+                 "more power; several times slower")
         self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
         self.cancel_button = gui.add_button("Cancel ranking", icon=viser.Icon.X, color="red", visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
@@ -203,9 +214,16 @@ class RankingPanel:
                 self._history, self._history_key = ErrorHistory(), base
             history = self._history
         calibrate, detect = bool(self.calibrate_box.value), bool(self.detect_box.value)
+        runs = self.refine_box.value
+        if not (float(runs).is_integer() and 0 <= runs <= MAX_REFINE):
+            self._notify("Could not rank effects",
+                         f"Refine runs must be a whole number in 0…{MAX_REFINE}, got {runs}.", color="red")
+            return
+        refine = int(runs)
         self._start(key, "ranking", lambda job: run_ranking(trace, params, progress=job.report,
                                                           cancel=job.cancel, history=history,
-                                                          calibrate=calibrate, detect=detect))
+                                                          calibrate=calibrate, detect=detect,
+                                                          refine=refine))
 
     def add(self, name: str) -> None:
         """Add an effect: the fit takes it too, and the rest is re-ranked."""
@@ -342,6 +360,8 @@ class RankingPanel:
             "",
             f"**Verdicts:** {html.escape(diagnosis.calibration_text().removeprefix('verdicts: '))}",
             "",
+            _refined_text(diagnosis.params.get("refine", 0)),
+            "",
             "| candidate | kind | law | before | after | gain | ΔIC | p (Holm) | significant "
             "| found (80%) above | confounded with |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -427,6 +447,13 @@ class RankingPanel:
             if self._job is not None:
                 self._job.cancel.set()
         self.worker.close()
+
+
+def _refined_text(refine: int) -> str:
+    if refine:
+        return (f"**Controls:** refined by output error on the training beats' raw angles (at most "
+                f"{refine} runs each)")
+    return "**Controls:** the inverse method's, not refined (set *Refine runs* for more power on noisy beats)"
 
 
 def _describe(params: dict[str, Any]) -> str:

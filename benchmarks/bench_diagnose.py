@@ -28,13 +28,15 @@ narrow the run; ``--detect`` adds the truth's 80%-power size (``detect.py``) to 
 to tell a miss below the trace's power from one above it; ``--qd-b2 500`` sets the smooth
 law's quadratic-damping truth (default 250), to try the effect at a size the traces can show.
 ``--refine 60`` refines every control by output error (``cilia diagnose --refine``), and
-``--control smooth|free`` keeps the ladder to one family.
+``--control smooth|free`` keeps the ladder to one family; ``--scores FILE`` appends each
+diagnosis's candidates (gain against their own law, ΔIC, folds improved) as a JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import time
 from pathlib import Path
 
@@ -171,6 +173,14 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                                 truth_main=coef[MAIN[truth]] if coef else np.nan)
                 rows.append(row)
                 append_row(path, row)
+                if args.scores:  # every candidate's screen numbers, to set floors from
+                    with args.scores.open("a") as fh:
+                        fh.write(json.dumps(dict(row, refine=args.refine, scores=[
+                            dict(effect=s.effect, kind=s.kind, law=s.law, gain=s.gain,
+                                 gain_same_law=s.gain_same_law, delta_ic=s.delta_ic,
+                                 folds_improved=s.folds_improved, n_folds=s.n_folds,
+                                 screened=s.screened, coefficients=s.coefficients)
+                            for s in d.ranking]), default=float) + "\n")
                 print(f"{family:6s} {truth:18s} {fpb:3d} {noise:3.1f}° #{draw} law {row['law']:16s} "
                       f"top {row['top']:18s} found {row['calibrated_found']!s:5s} "
                       f"false {row['calibrated_false'] or '-':20s} (fast: {row['fast_false'] or '-'}) "
@@ -230,6 +240,9 @@ def main() -> None:
                     help="the smooth law's quadratic-damping truth b2")
     ap.add_argument("--csv", type=Path, default=OUT / "diagnose_matrix.csv",
                     help="rows are appended here")
+    ap.add_argument("--scores", type=Path, default=None,
+                    help="also append every candidate's screen numbers (gain, ΔIC, folds) here, "
+                         "one JSON line per diagnosis")
     ap.add_argument("--table", type=Path, default=None,
                     help="only print the table of a CSV written before (e.g. a partial run)")
     args = ap.parse_args()

@@ -725,3 +725,39 @@ def test_problems_time_unit_and_fourier_download(session, tmp_path):
     with zipfile.ZipFile(io.BytesIO(payload)) as zf:
         assert sorted(zf.namelist()) == sorted(f"hand_{k}_coeffs.dat" for k in
                                                ("x_cos", "x_sin", "y_cos", "y_sin"))
+
+
+def test_refine_runs_reach_the_core_and_a_bad_value_is_refused(session, monkeypatch):
+    """Refine runs (0 = off, the default) reach diagnose as ``refine``; a value that is not a
+    whole number in 0…1000 (a crafted client can send one; viser itself rounds a fraction to
+    the step) is refused by name and no ranking starts."""
+    import app.ranking as ranking
+
+    seen = []
+    real = ranking.diagnose
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("refine"))
+        kwargs.update(candidates=("quadratic_damping",), control="smooth", law_size=2)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ranking, "diagnose", spy)
+    from app.teach import SAMPLE_DIR
+
+    assert session.load_file(SAMPLE_DIR / "hidden_2.csv")
+    settle(session)
+    panel = session.ranking
+    assert panel.refine_box.value == 0
+    for bad in (-1, 1001):
+        panel.refine_box.value = bad
+        panel.rank()
+        title, body = session.notifications[-1]
+        assert title == "Could not rank effects" and f"got {bad}" in body and "0…1000" in body, body
+        assert not panel.rank_button.disabled, "nothing started"
+    assert seen == []
+    panel.refine_box.value = 2
+    panel.rank()
+    wait_ranking(session)
+    assert seen == [2]
+    assert panel.diagnosis.params["refine"] == 2
+    assert "**Controls:** refined by output error" in panel.ranking_md.content

@@ -191,6 +191,34 @@ def test_add_effect_makes_error_fall(app_page: AppPage, tmp_path: Path):
     app_page.shot("11-ranking-cleared")
 
 
+def test_refined_ranking_says_so_and_add_keeps_it(app_page: AppPage, tmp_path: Path):
+    """Refine runs > 0 reaches the diagnosis (issue 10): the ranking says its controls were
+    refined, with how many runs, and an added effect's re-ranking is refined the same way."""
+    page = app_page.page
+    app_page.tab("Data")
+    page.locator("input[type=file]").first.set_input_files(str(angle_table(tmp_path / "four_rods.csv", n_rods=4)))
+    app_page.wait_fit(contains="four_rods.csv")
+    app_page.tab("Effects")
+    app_page.set_number("Refine runs (0 = off)", 2)  # 2 runs: the test's budget, not a useful setting
+    page.get_by_role("button", name="Rank effects").click()
+    add = page.get_by_role("button", name=re.compile("^Add ")).first
+    add.wait_for(timeout=RANK_TIMEOUT_MS)
+    page.get_by_text(re.compile(r"Controls: refined by output error .*at most 2 runs each")).first.wait_for()
+    page.get_by_text(re.compile(r"each control refined by output error .*at most 2 training runs")).first.wait_for()
+    app_page.shot("09b-refined-ranking")
+    history = page.locator("table", has=page.locator("th", has_text="parameters"))
+    assert history.locator("tbody tr").count() == 1
+    app_page.set_number("Refine runs (0 = off)", 0)  # the added effect keeps the diagnosis's own refinement
+    add.click()
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('table')].some(t => t.innerText.includes("
+        "'parameters') && t.querySelectorAll('tbody tr').length >= 2)",
+        timeout=RANK_TIMEOUT_MS,
+    )
+    page.get_by_text(re.compile(r"Controls: refined by output error .*at most 2 runs each")).first.wait_for()
+    assert page.get_by_text("the inverse method's, not refined").count() == 0
+
+
 # ------------------------------------------- issue 14: one test per defect found
 def test_bad_value_is_rejected_and_the_app_recovers(app_page: AppPage):
     app_page.tab("Model")
