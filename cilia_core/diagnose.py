@@ -481,6 +481,8 @@ def diagnose(
             fold_rss[sp.label] = np.array([float(np.sum(x**2))
                                            for x in split_folds(folds, law_res[k][0])])
 
+    at_zero = {e.name: chosen[k][1].at_zero for k, e in enumerate(cand)}
+
     def told_apart(a: EffectScore, b: EffectScore) -> bool:
         """a beats b decisively: by more than the ratio, and in every held-out fold."""
         fa, fb = fold_rss[a.effect], fold_rss[b.effect]
@@ -496,6 +498,9 @@ def diagnose(
                          and not told_apart(sc, o) and not told_apart(o, sc))
         note = (FREE_LAW_NOTE.format(effect=sc.effect, law=sc.law)
                 if sc.significant and sc.kind == "effect" and sc.law.startswith("free") else "")
+        if at_zero.get(sc.effect):
+            note = (f"{sc.effect}: no coefficients found that lower the held-out error, so they are "
+                    "0 (the effect absent)")
         out.append(replace(sc, confounded_with=conf, coefficient_note=note))
     # best first: significant effects by their pair's IC (the criterion that chose each
     # pair, so a richer law counts against its effect), then the rest by the same

@@ -586,6 +586,7 @@ class EffectFit:
     message: str
     stderr: np.ndarray  # Gauss-Newton standard error of θ (white-noise assumption)
     seconds: float = 0.0
+    at_zero: bool = False  # the search ended above θ = 0's error, so θ = 0 was kept
 
 
 def split_folds(folds: Sequence[Fold], r: np.ndarray) -> list[np.ndarray]:
@@ -613,6 +614,12 @@ def fit_effect(
     physical coefficients, scaled by :func:`coefficient_scale`. Effects already in the
     model (``fixed``) keep their coefficients ``fixed_theta``. With ``refine`` (training
     runs) the control is refined by output error at every θ (:func:`refine_control`).
+
+    θ = 0, the effect absent, is in every effect's bounds, so a search that ends with a
+    higher error than θ = 0 has failed to find where the effect helps: θ = 0 is returned
+    (``at_zero``, no standard error), and an effect never scores worse than its absence.
+    Under refinement, whose error is a rougher function of θ, a fluid-drag search on a
+    paper-law beat ended 20% above θ = 0 before this.
     """
     t_start = time.perf_counter()
     lo, hi = effect.coef_bounds()
@@ -655,20 +662,29 @@ def fit_effect(
                         diff_step=0.05, max_nfev=max_nfev, ftol=1e-3, xtol=1e-3, gtol=1e-8)
     if res.status < 0:
         raise CiliaSolverError(f"θ search for {effect.name} failed: {res.message}")
-    parts = split_folds(folds, res.fun)
-    dof = max(res.fun.size - effect.n_coef, 1)
-    sigma2 = float(np.sum(res.fun**2)) / dof
-    try:
-        cov = np.linalg.pinv(res.jac.T @ res.jac) * sigma2
-        se = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * scale
-    except np.linalg.LinAlgError:
+    x, r, status, message = res.x, res.fun, int(res.status), str(res.message)
+    zero = np.zeros(effect.n_coef)
+    r0 = fun(zero)
+    at_zero = float(np.sum(r0**2)) <= float(np.sum(r**2))
+    if at_zero:
+        x, r = zero, r0
+        message = f"no θ found with a lower held-out error than θ = 0 ({message})"
         se = np.full(effect.n_coef, np.nan)
+    else:
+        dof = max(r.size - effect.n_coef, 1)
+        sigma2 = float(np.sum(r**2)) / dof
+        try:
+            cov = np.linalg.pinv(res.jac.T @ res.jac) * sigma2
+            se = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * scale
+        except np.linalg.LinAlgError:
+            se = np.full(effect.n_coef, np.nan)
+    parts = split_folds(folds, r)
     return EffectFit(
-        effect=effect.name, theta=res.x * scale, residual=res.fun,
+        effect=effect.name, theta=x * scale, residual=r,
         fold_rss=np.array([float(np.sum(p**2)) for p in parts]),
         failed_runs=int(sum(bool(np.all(p == FAILED_RESIDUAL)) for p in parts)),
-        nfev=nfe[0], status=int(res.status), message=str(res.message), stderr=se,
-        seconds=time.perf_counter() - t_start)
+        nfev=nfe[0], status=status, message=message, stderr=se,
+        seconds=time.perf_counter() - t_start, at_zero=at_zero)
 
 
 def force_space_start(

@@ -179,3 +179,24 @@ def test_weak_smooth_law_recovers_a_smooth_truth():
                              phi=s["phi"], dphi=s["dphi"], damping=5000.0)
         assert np.allclose(lf.control.stiffness, ctl.stiffness, rtol=0.05)
         assert lf.info["functional"] == ("weak" if weak else "strong")
+
+
+def test_a_search_that_ends_above_theta_zero_keeps_theta_zero(damped_beat, monkeypatch):
+    """θ = 0 (the effect absent) is in every effect's bounds: a θ search that stops where
+    the held-out error is higher than at θ = 0 returns θ = 0 and its error, so no effect
+    is ever reported worse than its absence. Here fluid drag's scan is kept to 8 times
+    its coefficient scale (drag forces near the chain's own) and the search is given one
+    evaluation, so it stops there, on a beat whose missing force is a damping."""
+    import cilia_core.trajectory as trajectory
+
+    folds = _folds(damped_beat)
+    spec = LawSpec("smooth", 2)
+    base, _ = heldout_residual(folds, spec)
+    monkeypatch.setattr(trajectory, "SCAN_SIZES", (8.0,))
+    far = fit_effect(folds, spec, make_effect("fluid_drag"), max_nfev=1)
+    assert far.at_zero and np.all(far.theta == 0.0) and np.all(np.isnan(far.stderr)), far
+    np.testing.assert_allclose(far.residual, base, rtol=0, atol=1e-12)
+    assert "θ = 0" in far.message
+    monkeypatch.undo()
+    found = fit_effect(folds, spec, make_effect("quadratic_damping"), start=np.array([500.0]))
+    assert not found.at_zero and found.theta[0] > 1000.0, "a search that helps keeps its θ"
