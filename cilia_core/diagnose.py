@@ -27,11 +27,11 @@ dissipative effect could "explain").
 4. **Confounding.** Significant candidates are ranked by the IC of their (law, effect)
    pair, the criterion that chose the pair: it counts the law's parameters as well as the
    effect's, so an effect that needs a richer law to leave the same error ranks below one
-   that does it with the simpler law. Two
-   candidates (significant effects, or a richer law) are told apart when one leaves a
-   10% lower held-out error *and* a lower one in every fold; otherwise each is listed in
-   the other's ``confounded_with``. ``best`` is None when the top effect is confounded
-   with another effect.
+   that does it with the simpler law. Two candidates (a significant effect and another
+   significant one, a richer law, or an effect with ΔIC ≤ −``min_delta_ic`` whose pair is
+   no richer) are told apart when one leaves a 10% lower held-out error *and* a lower one
+   in every fold; otherwise each is listed in the other's ``confounded_with``.
+   ``best`` is None when the top effect is confounded with another effect.
 """
 
 from __future__ import annotations
@@ -489,13 +489,29 @@ def diagnose(
         return bool(a.error_after * CONFOUND_RATIO < b.error_after
                     and fa is not None and fb is not None and np.all(fa < fb))
 
+    # every candidate a significant one is not told apart from is listed beside it, if it
+    # is an explanation by the IC itself (ΔIC ≤ −min_delta_ic), whether or not it passed
+    # the rest of the screen: an effect that misses the gain floor by a hair explains the
+    # motion as well (a paper-law drag beat, refined: wall drag +26.4% significant, fluid
+    # drag +24.3% not), and leaving it out made a confident wrong pick. An effect that
+    # leaves the base law's error (no ΔIC gain), or needs a richer law for the same error
+    # (on hidden_3, cubic stiffness with smooth M = 4 against the damping with M = 2), is
+    # no rival. Between effects the listing goes both ways.
+    confs: dict[str, list[str]] = {sc.effect: [] for sc in ranking}
+    for sc in ranking:
+        if not sc.significant:
+            continue
+        for o in ranking:
+            rival = (o.significant or o.kind == "control"
+                     or (o.delta_ic <= -min_delta_ic and o.n_params <= sc.n_params))
+            if o.effect != sc.effect and rival and not told_apart(sc, o) and not told_apart(o, sc):
+                if o.effect not in confs[sc.effect]:
+                    confs[sc.effect].append(o.effect)
+                if o.kind == "effect" and sc.kind == "effect" and sc.effect not in confs[o.effect]:
+                    confs[o.effect].append(sc.effect)
     out = []
     for sc in ranking:
-        conf = ()
-        if sc.significant:
-            conf = tuple(o.effect for o in ranking if o.effect != sc.effect
-                         and (o.significant or o.kind == "control")
-                         and not told_apart(sc, o) and not told_apart(o, sc))
+        conf = tuple(confs[sc.effect])
         note = (FREE_LAW_NOTE.format(effect=sc.effect, law=sc.law)
                 if sc.significant and sc.kind == "effect" and sc.law.startswith("free") else "")
         if at_zero.get(sc.effect):

@@ -226,3 +226,19 @@ def test_a_richer_law_counts_against_its_effect():
     assert d.ranking[0].effect == "fluid_drag" and "wall_drag" in d.ranking[0].confounded_with
     assert d.best is None
     assert fd.coefficients["xi_n"] == pytest.approx(20.0, rel=0.15)
+
+
+def test_an_effect_just_under_the_gain_floor_is_still_a_rival():
+    """hidden_6 (the paper's law + fluid drag): wall drag gains 61.5% over the law, fluid
+    drag 59.3%, with the same law and held-out errors 6% apart. With the floor at 60% only
+    wall drag passes the screen; fluid drag explains the motion about as well, so it is
+    listed beside it and there is no confident (wrong) pick. The damping, which is told
+    apart (a 35% higher error), is not listed."""
+    d = diagnose(load_trace(SAMPLES / "hidden_6.csv"), calibrate=False, min_gain=0.60, n_jobs=2)
+    effects = {s.effect: s for s in d.ranking if s.kind == "effect"}
+    wall, fluid = effects["wall_drag"], effects["fluid_drag"]
+    assert wall.significant and not fluid.significant, d.summary()
+    assert wall.gain_same_law >= 0.60 > fluid.gain_same_law and wall.law == fluid.law
+    assert "fluid_drag" in wall.confounded_with and "wall_drag" in fluid.confounded_with
+    assert d.best is None, "never a confident wrong pick"
+    assert "quadratic_damping" not in wall.confounded_with
