@@ -129,9 +129,15 @@ def test_free_law_coefficients_carry_a_caveat(diagnoses):
     assert "coefficients:\n" in paper.summary() and qd.coefficient_note in paper.summary()
     js = {e["effect"]: e for e in paper.to_json()["ranking"]}
     assert js["quadratic_damping"]["coefficient_note"] == qd.coefficient_note
-    assert all(not s.coefficient_note for s in paper.ranking if not s.significant)
-    assert not any(s.coefficient_note for s in smooth.ranking)
-    assert "coefficients:\n" not in smooth.summary()
+    # the only note an effect that is not significant may carry: its θ search found
+    # nothing better than θ = 0, so its coefficients are 0
+    absent = "(the effect absent)"
+    assert all(not s.coefficient_note or absent in s.coefficient_note
+               for s in paper.ranking if not s.significant)
+    assert not any(s.coefficient_note and absent not in s.coefficient_note for s in smooth.ranking)
+    for s in (*paper.ranking, *smooth.ranking):
+        if s.coefficient_note and absent in s.coefficient_note:
+            assert all(v == 0.0 for v in s.coefficients.values()) and s.gain == pytest.approx(0.0, abs=1e-9)
 
 
 def test_no_false_discovery_at_hand_trace_quality():
