@@ -255,7 +255,7 @@ class Diagnosis:
                  f"{'candidate':26s} {'before':>8s} {'after':>8s} {'gain':>7s} {'ΔIC':>8s} "
                  f"{'p':>8s}  sig  {'with law':16s} coefficients"]
         for s in self.ranking:
-            co = ", ".join(f"{k}={v:.4g}±{s.uncertainty.get(k, np.nan):.2g}"
+            co = ", ".join(_with_error(k, v, s.uncertainty.get(k, np.nan))
                            for k, v in s.coefficients.items())
             name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
             sig = "yes" if s.significant else " no"
@@ -280,6 +280,11 @@ class Diagnosis:
             lines.append("problems:")
             lines += [f"  - {p.kind}: {p.message}" for p in self.problems]
         return "\n".join(lines)
+
+
+def _with_error(name: str, value: float, error: float) -> str:
+    """``name=value±error``; without the ± where there is no error (θ = 0 kept)."""
+    return f"{name}={value:.4g}" + (f"±{error:.2g}" if np.isfinite(error) else "")
 
 
 def _f(x: float | None) -> float | None:
