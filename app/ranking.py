@@ -23,7 +23,7 @@ import viser
 
 from cilia_core.diagnose import ErrorHistory, diagnose
 from cilia_core.errors import CiliaCancelled, CiliaInputError
-from cilia_core.trajectory import MAX_REFINE, REFINE_RUNS
+from cilia_core.trajectory import MAX_REFINE, REFINE_RUNS, check_refine
 
 from . import figures, problems_view
 from .fitting import FitParams, FitService, LatestOnlyWorker, trace_key
@@ -215,11 +215,11 @@ class RankingPanel:
             history = self._history
         calibrate, detect = bool(self.calibrate_box.value), bool(self.detect_box.value)
         runs = self.refine_box.value
-        if not (float(runs).is_integer() and 0 <= runs <= MAX_REFINE):
-            self._notify("Could not rank effects",
-                         f"Refine runs must be a whole number in 0…{MAX_REFINE}, got {runs}.", color="red")
+        try:  # the core's own check, before a worker starts (viser may send 2.0 for 2)
+            refine = check_refine(int(runs) if float(runs).is_integer() else runs)
+        except CiliaInputError as exc:
+            self._notify("Could not rank effects", str(exc), color="red")
             return
-        refine = int(runs)
         self._start(key, "ranking", lambda job: run_ranking(trace, params, progress=job.report,
                                                           cancel=job.cancel, history=history,
                                                           calibrate=calibrate, detect=detect,

@@ -200,7 +200,7 @@ def score_replicate(
     start = force_space_start(folds[0], spec, effect, fixed=included, fixed_theta=th,
                               stiffness_max=stiffness_max)
     ef = fit_effect(folds, spec, effect, fixed=included, fixed_theta=th, start=start,
-                    max_nfev=max_nfev, **common)
+                    max_nfev=max_nfev, zero_residual=r0, **common)
     rss0, rss1 = float(np.sum(r0**2)), float(np.sum(ef.residual**2))
     gain = float(1.0 - np.sqrt(rss1 / rss0)) if rss0 > 0 else 0.0
     own = np.array([float(np.sum(x**2)) for x in split_folds(folds, r0)])

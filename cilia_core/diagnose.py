@@ -63,9 +63,9 @@ from .smoothing import fold_phase
 from .synthetic import HIDDEN_EFFECTS, hidden_effect_beat
 from .trace import Trace
 from .trajectory import (
-    MAX_REFINE,
     EffectFit,
     LawSpec,
+    check_refine,
     effective_count,
     fit_effect,
     force_space_start,
@@ -199,9 +199,7 @@ def diagnose(
         raise CiliaInputError(f"unknown control law {control!r}; choose auto, free or smooth")
     if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
         raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")
-    if not (isinstance(refine, int | np.integer) and 0 <= refine <= MAX_REFINE):
-        raise CiliaInputError(f"refine (training runs of the output-error refinement) must be an "
-                              f"integer in 0…{MAX_REFINE}, got {refine}")
+    refine = check_refine(refine)
     if functional not in ("weak", "strong"):
         raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
     if not 0 <= min_gain < 1:
@@ -246,7 +244,7 @@ def diagnose(
     timings["prepare"] = time.perf_counter() - t_start
     say(0.02, f"smoothed {len(folds)} folds ({cv_text})")
 
-    common = dict(stiffness_max=stiffness_max, functional=functional, refine=int(refine))
+    common = dict(stiffness_max=stiffness_max, functional=functional, refine=refine)
     ladder = _ladder(control, law_size)
     if law_offset is not None and law_size is not None:
         ladder = [LawSpec(control, int(law_size), float(law_offset))]
@@ -373,9 +371,13 @@ def diagnose(
         e, sp = cand[k], rungs[r]
         start = force_space_start(folds[0], sp, e, fixed=included, fixed_theta=inc_theta,
                                   stiffness_max=stiffness_max)
+        # θ = 0 of every pair is a law's residual already run: the base's (with the
+        # effects already in), or a simpler rung's (rungs other than the base exist only
+        # while no effect is included)
+        zero = base_r if sp == spec else law_res[law_specs.index(sp)][0]
         tasks.append(("effect", (k, r), dict(spec=sp, effect=e, fixed=included,
                                              fixed_theta=inc_theta, start=start,
-                                             max_nfev=max_nfev, **common)))
+                                             max_nfev=max_nfev, zero_residual=zero, **common)))
     map_tasks(tasks, folds, n_jobs=jobs, on_done=eff_done, cancel=cancel)
     chosen: dict[int, tuple[LawSpec, EffectFit]] = {}
     for k, e in enumerate(cand):

@@ -28,7 +28,7 @@ from scipy.optimize import least_squares
 
 from .chain import to_relative
 from .effects import Effect
-from .errors import CiliaSolverError
+from .errors import CiliaInputError, CiliaSolverError
 from .forward import Control, simulate
 from .identify import identify_free, weak_interval_stats, weak_parts
 from .inverse import inverse_dynamics
@@ -276,6 +276,15 @@ def run_control(
 #: N = 20 folds (smooth M = 2): 20–60 runs from the inverse method's control
 REFINE_RUNS = 60
 MAX_REFINE = 1000
+
+
+def check_refine(refine: object) -> int:
+    """``refine`` as an int, or :class:`CiliaInputError` naming it: a whole number of training
+    runs in 0…:data:`MAX_REFINE` (0 = off)."""
+    if not (isinstance(refine, int | np.integer) and 0 <= refine <= MAX_REFINE):
+        raise CiliaInputError(f"refine (training runs of the output-error refinement) must be an "
+                              f"integer in 0…{MAX_REFINE}, got {refine}")
+    return int(refine)
 REFINE_TOL = 1e-6  # done once a kept step lowers the training cost by less than this fraction
 REFINE_MU0 = 1e-6  # the first step's damping, relative to the largest diagonal of JᵀJ
 REFINE_STEP = 1e-4  # finite-difference step of the Jacobian, in each parameter's unit
@@ -606,6 +615,7 @@ def fit_effect(
     functional: Literal["weak", "strong"] = "weak",
     max_nfev: int = 12,
     refine: int = 0,
+    zero_residual: np.ndarray | None = None,
     cancel: Callable[[], None] | None = None,
 ) -> EffectFit:
     """Bounded trust-region least squares over θ of the held-out trajectory residual.
@@ -618,6 +628,8 @@ def fit_effect(
     θ = 0, the effect absent, is in every effect's bounds, so a search that ends with a
     higher error than θ = 0 has failed to find where the effect helps: θ = 0 is returned
     (``at_zero``, no standard error), and an effect never scores worse than its absence.
+    ``zero_residual`` is that θ = 0 held-out residual where the caller has it already (the
+    law's own, or the model's with the effects already in it); otherwise it is run here.
     Under refinement, whose error is a rougher function of θ, a fluid-drag search on a
     paper-law beat ended 20% above θ = 0 before this.
     """
@@ -663,11 +675,13 @@ def fit_effect(
     if res.status < 0:
         raise CiliaSolverError(f"θ search for {effect.name} failed: {res.message}")
     x, r, status, message = res.x, res.fun, int(res.status), str(res.message)
-    zero = np.zeros(effect.n_coef)
-    r0 = fun(zero)
-    at_zero = float(np.sum(r0**2)) <= float(np.sum(r**2))
+    if np.any(x):  # a search that ended at θ = 0 holds that residual already
+        zero = np.zeros(effect.n_coef)
+        r0 = fun(zero) if zero_residual is None else np.asarray(zero_residual, dtype=float)
+        if float(np.sum(r0**2)) <= float(np.sum(r**2)):
+            x, r = zero, r0
+    at_zero = not np.any(x)
     if at_zero:
-        x, r = zero, r0
         message = f"no θ found with a lower held-out error than θ = 0 ({message})"
         se = np.full(effect.n_coef, np.nan)
     else:
