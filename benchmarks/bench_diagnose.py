@@ -29,7 +29,10 @@ to tell a miss below the trace's power from one above it; ``--qd-b2 500`` sets t
 law's quadratic-damping truth (default 250), to try the effect at a size the traces can show.
 ``--refine 60`` refines every control by output error (``cilia diagnose --refine``), and
 ``--control smooth|free`` keeps the ladder to one family; ``--scores FILE`` appends each
-diagnosis's candidates (gain against their own law, ΔIC, folds improved) as a JSON line.
+diagnosis's candidates (gain against their own law, ΔIC, folds improved) and its timings
+as a JSON line;
+``--cache DIR`` keeps the noise-free beats (minutes each under the paper's law) for the
+next run.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import pickle
 import time
 from pathlib import Path
 
@@ -82,6 +86,21 @@ def clean_beats(family: str, truth: str, n_rods: int):
     return {fpb: generate_beat(ctl, extras=extras, frames_per_beat=fpb, n_beats=3,
                                noise_deg=0.0, phase_offset=PHASE_OFFSET[family])
             for fpb, _ in QUALITIES}
+
+
+def cached_clean_beats(family: str, truth: str, n_rods: int, cache: Path | None):
+    """:func:`clean_beats`, kept as a pickle in ``cache`` (a paper-law beat takes minutes)."""
+    if cache is None:
+        return clean_beats(family, truth, n_rods)
+    coef = coefficients(family, truth) or {}
+    tag = "_".join(f"{k}{v:g}" for k, v in coef.items())
+    path = cache / f"clean_{family}_{truth}_{tag}_N{n_rods}.pkl"
+    if path.exists():
+        return pickle.loads(path.read_bytes())
+    beats = clean_beats(family, truth, n_rods)
+    cache.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(pickle.dumps(beats))
+    return beats
 
 
 def noisy(clean, noise_deg: float, seed: int, source: str):
@@ -132,7 +151,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
     for truth in args.truths.split(","):
         for family in args.families.split(","):
             t0 = time.perf_counter()
-            made[truth, family] = clean_beats(family, truth, args.rods)
+            made[truth, family] = cached_clean_beats(family, truth, args.rods, args.cache)
             print(f"# {family}/{truth}: beats made in {time.perf_counter() - t0:.0f} s", flush=True)
     for draw in range(args.first_draw, args.first_draw + args.draws):
         for (truth, family), beats in made.items():
@@ -175,7 +194,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                 append_row(path, row)
                 if args.scores:  # every candidate's screen numbers, to set floors from
                     with args.scores.open("a") as fh:
-                        fh.write(json.dumps(dict(row, refine=args.refine, scores=[
+                        fh.write(json.dumps(dict(row, refine=args.refine, timings=d.timings, scores=[
                             dict(effect=s.effect, kind=s.kind, law=s.law, gain=s.gain,
                                  gain_same_law=s.gain_same_law, delta_ic=s.delta_ic,
                                  folds_improved=s.folds_improved, n_folds=s.n_folds,
@@ -243,6 +262,9 @@ def main() -> None:
     ap.add_argument("--scores", type=Path, default=None,
                     help="also append every candidate's screen numbers (gain, ΔIC, folds) here, "
                          "one JSON line per diagnosis")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="keep the noise-free beats here as pickles and reuse them (your own "
+                         "files only: a pickle runs code when it is read)")
     ap.add_argument("--table", type=Path, default=None,
                     help="only print the table of a CSV written before (e.g. a partial run)")
     args = ap.parse_args()

@@ -330,12 +330,14 @@ def _columns_segments(spec: LawSpec, n_rods: int, segments: int) -> list[list[in
 
 @dataclass(frozen=True)
 class Chord:
-    """The training residual's Jacobian in a law's parameters, once per fold and law.
+    """The training residual's Jacobian in a law's parameters.
 
-    Made by forward differences at the law's control identified without effects, with its
-    columns scaled to unit norm (``x_scale="jac"`` in SciPy's terms). A refinement starts
-    from it and improves it by Broyden's rank-one updates as it goes, so that one Jacobian
-    per fold and law serves every θ and every null beat.
+    Made by forward differences, with its columns scaled to unit norm (``x_scale="jac"``
+    in SciPy's terms). The one at the law's own control (no effect) is made once per fold
+    and law and serves its own refinement, the null beats' and a smooth law's at every θ;
+    a free law's refinement with an effect in the chain makes its own at that θ's control
+    (:func:`refine_control`). A refinement improves it by Broyden's rank-one updates as it
+    goes.
     """
 
     jac: np.ndarray  # (training angles, parameters), columns scaled by 1/scale; float32,
@@ -383,21 +385,25 @@ def make_chord(
     fold: Fold,
     spec: LawSpec,
     *,
+    ctl: Control | None = None,
+    extras: Sequence = (),
     stiffness_max: float = np.inf,
     functional: Literal["weak", "strong"] = "weak",
     step: float = REFINE_STEP,
 ) -> Chord:
-    """J of the fold's training residual at the law's own control, by forward differences."""
+    """J of the fold's training residual at ``ctl`` (default: the law's own control) with the
+    effects ``extras`` in the chain, by forward differences."""
     if fold.train_phase is None or fold.train_phi is None:
         raise ValueError("this fold keeps no training frames: it cannot be refined")
     t0 = time.perf_counter()
-    ctl = identify_control(fold, spec, stiffness_max=stiffness_max, functional=functional)
+    if ctl is None:
+        ctl = identify_control(fold, spec, stiffness_max=stiffness_max, functional=functional)
     p0, unit, n_c = law_vector(ctl, spec)
-    r0, ok = run_control(fold, spec, ctl, [], fold.train_phase, fold.train_phi)
+    r0, ok = run_control(fold, spec, ctl, extras, fold.train_phase, fold.train_phi)
     if not ok:
-        raise CiliaSolverError(f"{spec.label}: the training run of its own control failed, so it "
-                               "cannot be refined")
-    cols = _fd_jacobian(fold, spec, p0, unit, r0, [], step)
+        raise CiliaSolverError(f"{spec.label}: the training run of the control to refine failed, "
+                               "so it cannot be refined")
+    cols = _fd_jacobian(fold, spec, p0, unit, r0, extras, step)
     scale = np.maximum(np.linalg.norm(cols, axis=0), 1e-12)
     return Chord((cols / scale).astype(np.float32), scale, n_c, time.perf_counter() - t0)
 
@@ -433,7 +439,7 @@ def refine_control(
     derivative, which the noise of a recording shakes. Moving the law's parameters
     towards the fit of the training beats' raw angles, by the same quarter-cycle runs
     that score the held-out beat, removes much of that error (docs/model.md,
-    "Refinement"). Levenberg–Marquardt on the fold's :class:`Chord`, updated by Broyden's
+    "Refinement"). Levenberg–Marquardt on a :class:`Chord`, updated by Broyden's
     formula after every kept step (kept steps shrink the damping, rejected ones grow it;
     a stiffness held at a bound by its gradient stays there), until a kept step gains
     less than :data:`REFINE_TOL` of the cost or ``runs`` training runs are spent. It
@@ -441,6 +447,13 @@ def refine_control(
     function of θ alone (continuing from a nearby θ's result instead, a search on an N = 5
     beat with b2 = 2000 ended at 1793 with a held-out error 60% above the unrefined one:
     the start from θ = 0 lay in another basin).
+
+    Under a free law with effects in the chain (``extras``), the Jacobian is made again at
+    ``ctl``: the law's own Jacobian, reused at the true θ of an N = 20 paper-law drag beat,
+    left the truth's held-out error 12% *above* θ = 0's (0.187° against 0.167°; made at
+    θ, 0.120°). Under the smooth law reusing it costs nothing measurable (a smooth-law
+    damping beat: 0.106° at the true b2 reused, 0.108° made there), and making it would
+    cost its 2M + 2 runs per rod at every θ.
 
     It is a *local* refinement from the inverse method's control, not the output-error
     optimum: on a well-posed N = 5 beat it closed 75% of the training cost's gap to
@@ -450,7 +463,11 @@ def refine_control(
     """
     n = fold.test_phi.shape[1]
     p_start, unit, n_c = law_vector(ctl, spec)
-    chord = chord_for(fold, spec, stiffness_max=stiffness_max, functional=functional)
+    if extras and spec.law == "free":  # its response to the control changes with the effects
+        chord = make_chord(fold, spec, ctl=ctl, extras=extras, stiffness_max=stiffness_max,
+                           functional=functional)
+    else:
+        chord = chord_for(fold, spec, stiffness_max=stiffness_max, functional=functional)
     p, jac, scale = p_start.copy(), chord.jac.astype(float), chord.scale
     ata = jac.T @ jac
 

@@ -191,3 +191,31 @@ def test_calibrated_refined_diagnosis_refines_its_null_beats_too():
     assert qd.effect == "quadratic_damping" and qd.screened, d.summary()
     assert d.calibration["calibrated"] and qd.p_value is not None
     assert len(seen) >= 4 and all(n >= 1 for counts in seen for n in counts)
+
+
+def test_a_refinement_at_theta_uses_a_jacobian_made_at_that_theta():
+    """Under the paper's law the chain's response to its control changes with the effect in
+    it, so a Jacobian made at θ = 0 and reused at the true θ leaves the refinement far from
+    the fit the truth allows: the true effect then seemed to explain less than its absence
+    (N = 20 paper-law drag beat: held-out 0.187° at the truth against 0.167° at θ = 0). The
+    truth: a paper-law beat with fluid drag, made by ``paper_law_beat``, refined on its own
+    switch grid at the true θ, must fit its training frames near the noise floor and
+    predict the held-out beat far better than θ = 0 does (one fold of two beats)."""
+    e = make_effect("fluid_drag")
+    theta = np.array([30.0, 60.0])
+    extras = [e.bind({"xi_t": 30.0, "xi_n": 60.0}, n_rods=5)]
+    beat = paper_law_beat(n_rods=5, n_intervals=10, extras=extras, n_beats=2, noise_deg=0.1,
+                          seed=4, frames_per_beat=60)
+    fold = _folds(beat)[0]
+    spec = LawSpec("free", 10, 0.3)  # the beat's own grid: it starts 0.37 into the cycle
+    ctl0, done0 = refine_control(fold, spec, identify_control(fold, spec), [], runs=60)
+    ctl, done = refine_control(fold, spec, identify_control(fold, spec, effects=[e], theta=theta),
+                               extras, runs=60)
+    floor = fold.train_phi.size * np.deg2rad(0.1) ** 2  # n σ²
+    r0, ok0 = run_control(fold, spec, ctl0, [], fold.test_phase, fold.test_phi)
+    r, ok = run_control(fold, spec, ctl, extras, fold.test_phase, fold.test_phi)
+    assert ok0 and ok
+    # measured: training cost 1.14 × n σ² at the truth (θ = 0: 4.67), held-out RMS 0.61 of
+    # θ = 0's; with the θ = 0 Jacobian reused, 3.17 × n σ² and 0.87
+    assert done.cost < 2.0 * floor < done0.cost
+    assert np.sum(r**2) < 0.75**2 * np.sum(r0**2)
