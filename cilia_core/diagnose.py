@@ -179,7 +179,8 @@ def diagnose(
     the training beats' raw angles before it predicts the held-out beat
     (:func:`cilia_core.trajectory.refine_control`): the control the inverse method
     identifies from a noisy spline costs the test most of its power (docs/model.md,
-    "Refinement"). The null beats are refined the same way, with the trace's Jacobians.
+    "Refinement"). The null beats are refined the same way, starting from the trace's
+    Jacobians of the laws' own controls (a free law makes its own at every θ).
 
     ``calibrate`` tests every effect that passes the screen (ΔIC, every fold, ``min_gain``)
     by a parametric bootstrap of ``n_null`` null beats (:mod:`cilia_core.calibrate`): it is

@@ -3,7 +3,8 @@
 Independent truths: the Jacobian against forward differences of whole runs (every
 segment simulated); the refined control against SciPy's ``least_squares`` on the same
 training residual; a hidden coefficient of a beat made by a different route
-(``generate_beat``), recovered by the refined θ search.
+(``generate_beat``), recovered by the refined θ search; a paper-law beat with fluid drag,
+refined at its true θ, fitting its training frames near the noise floor.
 """
 
 from __future__ import annotations
