@@ -204,7 +204,7 @@ def test_a_refinement_at_theta_uses_a_jacobian_made_at_that_theta():
     predict the held-out beat far better than θ = 0 does (one fold of two beats)."""
     e = make_effect("fluid_drag")
     theta = np.array([30.0, 60.0])
-    extras = [e.bind({"xi_t": 30.0, "xi_n": 60.0}, n_rods=5)]
+    extras = [e.bind(dict(zip(e.coefficients, theta, strict=True)), n_rods=5)]
     beat = paper_law_beat(n_rods=5, n_intervals=10, extras=extras, n_beats=2, noise_deg=0.1,
                           seed=4, frames_per_beat=60)
     fold = _folds(beat)[0]
