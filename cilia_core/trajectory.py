@@ -24,15 +24,16 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.linalg import lu_factor, lu_solve
 from scipy.optimize import least_squares
 
 from .chain import to_relative
 from .effects import Effect
 from .errors import CiliaInputError, CiliaSolverError
-from .forward import Control, simulate
+from .forward import ChainDynamics, Control, simulate
 from .identify import identify_free, weak_interval_stats, weak_parts
 from .inverse import inverse_dynamics
-from .laws import SmoothControl, identify_smooth, positional_target
+from .laws import SmoothControl, harmonic_basis, identify_smooth, positional_target
 from .smoothing import SmoothBeat, smooth_periodic
 
 LawName = Literal["free", "smooth"]
@@ -223,6 +224,29 @@ def segment_index(phase: np.ndarray, spec: LawSpec,
     return s, np.minimum((s * segments).astype(int), segments - 1)
 
 
+def _run_segment(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequence,
+                 span: tuple[float, float], t_eval: np.ndarray, grid: dict | None):
+    """One quarter cycle's motion from the training spline's state at its start (and the
+    memory effects' states there, from ``grid``), or why it failed (a str)."""
+    a, b = span
+    phi0, dphi0 = fold.state0(spec.shift + a)
+    aux0 = None
+    if grid is not None:
+        g = spec.grid()
+        k = min(int(round(a * g)), g - 1)
+        aux0 = np.concatenate([x.effect.aux_initial(grid["t"], grid["phi"], grid["dphi"], k)
+                               for x in extras if x.n_aux])
+    try:
+        fw = simulate(ctl, damping=fold.damping, phi0=phi0, dphi0=dphi0, t_span=(a, b),
+                      t_eval=t_eval, extras=extras, method="BDF3", rtol=RTOL, atol=ATOL,
+                      atol_rate=ATOL_RATE, aux0=aux0, max_rhs=MAX_RHS)
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError, RuntimeError) as exc:
+        return str(exc) or type(exc).__name__
+    if not fw.success or not np.all(np.isfinite(fw.phi)):
+        return fw.message or "the motion is not finite"
+    return fw
+
+
 def run_control(
     fold: Fold,
     spec: LawSpec,
@@ -253,19 +277,8 @@ def run_control(
             continue
         a, b = j / segments, (j + 1) / segments
         uniq, inv = np.unique(s_test[sel], return_inverse=True)
-        phi0, dphi0 = fold.state0(spec.shift + a)
-        aux0 = None
-        if grid is not None:
-            k = min(int(round(a * g)), g - 1)
-            aux0 = np.concatenate([x.effect.aux_initial(grid["t"], grid["phi"], grid["dphi"], k)
-                                   for x in extras if x.n_aux])
-        try:
-            fw = simulate(ctl, damping=fold.damping, phi0=phi0, dphi0=dphi0, t_span=(a, b),
-                          t_eval=uniq, extras=extras, method="BDF3", rtol=RTOL, atol=ATOL, atol_rate=ATOL_RATE,
-                          aux0=aux0, max_rhs=MAX_RHS)
-        except (np.linalg.LinAlgError, FloatingPointError, ValueError, RuntimeError):
-            return np.full(phi.shape, FAILED_RESIDUAL), False
-        if not fw.success or not np.all(np.isfinite(fw.phi)):
+        fw = _run_segment(fold, spec, ctl, extras, (a, b), uniq, grid)
+        if isinstance(fw, str):
             return np.full(phi.shape, FAILED_RESIDUAL), False
         out[sel] = fw.phi[inv] - phi[sel]
     return out, True
@@ -288,6 +301,13 @@ def check_refine(refine: object) -> int:
 REFINE_TOL = 1e-6  # done once a kept step lowers the training cost by less than this fraction
 REFINE_MU0 = 1e-6  # the first step's damping, relative to the largest diagonal of JᵀJ
 REFINE_STEP = 1e-4  # finite-difference step of the Jacobian, in each parameter's unit
+SENSITIVITY_STEPS = SAMPLES_PER_CYCLE  # the sensitivities' steps: at most 1/800 of a cycle
+# below this many rods a Jacobian by differences is the faster: the compiled runs are cheap
+# and the sensitivities' Python steps are not. Measured per Jacobian (free L = 10 +0.33;
+# smooth M = 2): N = 10, 0.16 s / 0.24 s and 0.24 s / 0.16 s (sensitivities / differences);
+# N = 14, 0.22 / 0.49 and 0.27 / 0.30; N = 20, 0.26 / 0.78 and 0.30 / 0.67. A refined
+# ranking of a 4-rod trace took 229 s with sensitivities, 48 s with differences
+SENSITIVITY_MIN_RODS = 12
 
 
 def law_vector(ctl: Control, spec: LawSpec) -> tuple[np.ndarray, np.ndarray, int]:
@@ -332,12 +352,12 @@ def _columns_segments(spec: LawSpec, n_rods: int, segments: int) -> list[list[in
 class Chord:
     """The training residual's Jacobian in a law's parameters.
 
-    Made by forward differences, with its columns scaled to unit norm (``x_scale="jac"``
-    in SciPy's terms). The one at the law's own control (no effect) is made once per fold
-    and law and serves its own refinement, the null beats' and a smooth law's at every θ;
-    a free law's refinement with an effect in the chain makes its own at that θ's control
-    (:func:`refine_control`). A refinement improves it by Broyden's rank-one updates as it
-    goes.
+    Made by forward sensitivities (:func:`sensitivity_jacobian`), with its columns scaled
+    to unit norm (``x_scale="jac"`` in SciPy's terms). The one at the law's own control (no
+    effect) is made once per fold and law and serves its own refinement, the null beats'
+    and a smooth law's at every θ; a free law's refinement with an effect in the chain
+    makes its own at that θ's control (:func:`refine_control`). A refinement improves it by
+    Broyden's rank-one updates as it goes.
     """
 
     jac: np.ndarray  # (training angles, parameters), columns scaled by 1/scale; float32,
@@ -381,6 +401,121 @@ def _fd_jacobian(fold: Fold, spec: LawSpec, p0: np.ndarray, unit: np.ndarray, r0
     return cols
 
 
+def _sensitivity_grid(a: float, b: float, frames: np.ndarray, switches: Sequence[float],
+                      steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Step ends on [a, b]: every frame time and switch, each gap cut into steps of at most
+    1/``steps`` of a cycle; and each frame's index on that grid."""
+    brk = np.unique(np.concatenate([[a, b], frames, [s for s in switches if a < s < b]]))
+    brk = brk[np.concatenate([[True], np.diff(brk) > 1e-9])]  # a frame a rounding from a switch
+    brk[-1] = b
+    parts = [brk[:1]]
+    for u, v in zip(brk[:-1], brk[1:], strict=True):
+        m = max(1, int(np.ceil((v - u) * steps - 1e-9)))
+        parts.append(u + (v - u) * np.arange(1, m + 1) / m)
+    tt = np.concatenate(parts)
+    return tt, np.abs(tt[None, :] - frames[:, None]).argmin(axis=1)
+
+
+def sensitivity_jacobian(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequence = (), *,
+                         steps: int = SENSITIVITY_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """∂r/∂(p/unit) of the fold's training residual r at ``ctl`` (:func:`law_vector`'s p and
+    units), and r, by forward sensitivities.
+
+    Each quarter cycle's motion is run once, as :func:`run_control` runs it; along it the
+    sensitivities S = ∂(φ, φ̇, z)/∂p obey the linearised chain, Ṡ = J(t) S + ∂f/∂p, with J
+    the analytic Jacobian of ``ChainDynamics`` and S = 0 at the segment's start (its state
+    is the training spline's). They are integrated by BDF2 (L-stable, restarted by a
+    backward Euler step at every switch of a free law) on a grid holding every frame and
+    switch, with steps of at most 1/``steps`` of a cycle. Against a tight central
+    difference (rtol 1e-8) the columns agree to about 1e-3 at 800 steps, where forward
+    differences of the solver's runs at its own tolerance were off by up to 85%
+    (``tests/test_refine.py``), and it costs one run plus the linear steps.
+    """
+    if fold.train_phase is None or fold.train_phi is None:
+        raise ValueError("this fold keeps no training frames: it cannot be refined")
+    n = fold.train_phi.shape[1]
+    p0, unit, n_c = law_vector(ctl, spec)
+    s_all, seg = segment_index(fold.train_phase, spec)
+    cols = np.zeros((fold.train_phi.shape[0], n, p0.size))
+    r0 = np.zeros_like(fold.train_phi)
+    smooth = spec.law == "smooth"
+    n_int = 1 if smooth else spec.size
+    dyn = ChainDynamics(n, fold.damping, extras)
+    pt = dyn.p.T
+    g = spec.grid()
+    grid = fold.on_grid(g, spec.shift) if dyn.n_aux else None
+    if smooth:
+        c_eff = ctl._c_eff()  # type: ignore[attr-defined]
+        c_on = (ctl.stiffness > c_eff * (1 - 1e-12)).astype(float)  # type: ignore[attr-defined]
+        n_h = ctl.n_harmonics  # type: ignore[attr-defined]
+    for j in range(SEGMENTS):
+        sel = seg == j
+        if not sel.any():
+            continue
+        a, b = j / SEGMENTS, (j + 1) / SEGMENTS
+        uniq, inv = np.unique(s_all[sel], return_inverse=True)
+        tt, at = _sensitivity_grid(a, b, uniq, [] if smooth else np.arange(n_int + 1) / n_int, steps)
+        fw = _run_segment(fold, spec, ctl, extras, (a, b), tt, grid)
+        if isinstance(fw, str):
+            raise CiliaSolverError(f"{spec.label}: the training run failed ({fw})")
+        ys = np.hstack([fw.phi, fw.dphi] + ([fw.aux] if dyn.n_aux else []))
+        rows = np.flatnonzero(sel)
+        r0[rows] = fw.phi[at][inv] - fold.train_phi[rows]
+        # the parameters acting here: a free law's intervals overlapping [a, b]; smooth, all
+        if smooth:
+            act = np.arange(p0.size)
+        else:
+            ks = [k for k in range(n_int) if k / n_int < b and (k + 1) / n_int > a]
+            act = np.concatenate([[k * n + i for k in ks for i in range(n)],
+                                  [n_c + k * n + i for k in ks for i in range(n)]]).astype(int)
+            where = {int(col): q for q, col in enumerate(act)}
+        dim = ys.shape[1]
+        eye = np.eye(dim)
+        s_now, s_prev, h_prev, k_prev = np.zeros((dim, act.size)), None, 0.0, -1
+        out = np.zeros((uniq.size, n, act.size))
+        frames_at = {int(m): np.flatnonzero(at == m) for m in np.unique(at)}
+        for m in range(1, tt.size):
+            t, h = tt[m], tt[m] - tt[m - 1]
+            y = ys[m]
+            force = np.zeros((dim, act.size))
+            if smooth:
+                dyn.set_control(*ctl.at(t))  # type: ignore[attr-defined]
+                k = 0
+            else:
+                k = min(int(np.floor(0.5 * (tt[m] + tt[m - 1]) * n_int)), n_int - 1)
+                dyn.set_control(ctl.c[k], ctl.psi0[k])
+            jac = dyn.jac(t, y)
+            a_in = ChainDynamics._solve_spd(dyn._ab(y[:n])[0], pt)  # ∂φ̈/∂Q^rel = A⁻¹Pᵀ
+            psi = to_relative(y[:n])
+            if smooth:
+                force[n:2 * n, :n] = a_in * (-psi * c_on)[None, :]
+                basis = harmonic_basis(np.array([t]), n_h)[0]
+                force[n:2 * n, n:] = np.concatenate([a_in * w for w in basis], axis=1)
+            else:  # Q^rel_i = −c_ki (ψ_i − ψ⁰_ki) on interval k
+                qc, qp = where[k * n], where[n_c + k * n]
+                force[n:2 * n, qc:qc + n] = a_in * (-(psi - ctl.psi0[k]))[None, :]
+                force[n:2 * n, qp:qp + n] = a_in * ctl.c[k][None, :]
+            try:
+                if s_prev is None or k != k_prev:  # backward Euler: a first step or a switch
+                    lu = lu_factor(eye - h * jac, check_finite=False)
+                    s_new = lu_solve(lu, s_now + h * force, check_finite=False)
+                else:  # variable-step BDF2
+                    w = h / h_prev
+                    beta = (1 + w) / (1 + 2 * w)
+                    lu = lu_factor(eye - beta * h * jac, check_finite=False)
+                    rhs = ((1 + w) ** 2 * s_now - w * w * s_prev) / (1 + 2 * w) + beta * h * force
+                    s_new = lu_solve(lu, rhs, check_finite=False)
+            except (np.linalg.LinAlgError, ValueError) as exc:
+                raise CiliaSolverError(f"{spec.label}: the sensitivity step failed ({exc})") from exc
+            s_prev, s_now, h_prev, k_prev = s_now, s_new, h, k
+            for q in frames_at.get(m, ()):
+                out[q] = s_now[:n]
+        cols[np.ix_(rows, np.arange(n), act)] = out[inv]
+    if not np.all(np.isfinite(cols)):
+        raise CiliaSolverError(f"{spec.label}: the sensitivities are not finite")
+    return (cols * unit[None, None, :]).reshape(-1, p0.size), r0
+
+
 def make_chord(
     fold: Fold,
     spec: LawSpec,
@@ -389,21 +524,33 @@ def make_chord(
     extras: Sequence = (),
     stiffness_max: float = np.inf,
     functional: Literal["weak", "strong"] = "weak",
+    jacobian: Literal["auto", "sensitivity", "differences"] = "auto",
     step: float = REFINE_STEP,
 ) -> Chord:
     """J of the fold's training residual at ``ctl`` (default: the law's own control) with the
-    effects ``extras`` in the chain, by forward differences."""
+    effects ``extras`` in the chain: by forward sensitivities (:func:`sensitivity_jacobian`),
+    or by forward differences of ``step`` (a run per parameter's segments). "auto" takes the
+    sensitivities from :data:`SENSITIVITY_MIN_RODS` rods up, where they are also the faster."""
     if fold.train_phase is None or fold.train_phi is None:
         raise ValueError("this fold keeps no training frames: it cannot be refined")
+    if jacobian not in ("auto", "sensitivity", "differences"):
+        raise CiliaInputError(f"jacobian must be 'auto', 'sensitivity' or 'differences', got "
+                              f"{jacobian!r}")
+    if jacobian == "auto":
+        n_rods = fold.train_phi.shape[1]
+        jacobian = "sensitivity" if n_rods >= SENSITIVITY_MIN_RODS else "differences"
     t0 = time.perf_counter()
     if ctl is None:
         ctl = identify_control(fold, spec, stiffness_max=stiffness_max, functional=functional)
     p0, unit, n_c = law_vector(ctl, spec)
-    r0, ok = run_control(fold, spec, ctl, extras, fold.train_phase, fold.train_phi)
-    if not ok:
-        raise CiliaSolverError(f"{spec.label}: the training run of the control to refine failed, "
-                               "so it cannot be refined")
-    cols = _fd_jacobian(fold, spec, p0, unit, r0, extras, step)
+    if jacobian == "sensitivity":
+        cols = sensitivity_jacobian(fold, spec, ctl, extras)[0]
+    else:
+        r0, ok = run_control(fold, spec, ctl, extras, fold.train_phase, fold.train_phi)
+        if not ok:
+            raise CiliaSolverError(f"{spec.label}: the training run of the control to refine "
+                                   "failed, so it cannot be refined")
+        cols = _fd_jacobian(fold, spec, p0, unit, r0, extras, step)
     scale = np.maximum(np.linalg.norm(cols, axis=0), 1e-12)
     return Chord((cols / scale).astype(np.float32), scale, n_c, time.perf_counter() - t0)
 
@@ -451,9 +598,9 @@ def refine_control(
     Under a free law with effects in the chain (``extras``), the Jacobian is made again at
     ``ctl``: the law's own Jacobian, reused at the true θ of an N = 20 paper-law drag beat,
     left the truth's held-out error 12% *above* θ = 0's (0.187° against 0.167°; made at
-    θ, 0.120°). Under the smooth law reusing it costs nothing measurable (a smooth-law
-    damping beat: 0.106° at the true b2 reused, 0.108° made there), and making it would
-    cost its 2M + 2 runs per rod at every θ.
+    θ, 0.120°). Under the smooth law, reusing it changed nothing measurable (a smooth-law
+    damping beat: 0.106° at the true b2 reused, 0.108° made there; both measured with
+    Jacobians by forward differences).
 
     It is a *local* refinement from the inverse method's control, not the output-error
     optimum: on a well-posed N = 5 beat it closed 75% of the training cost's gap to

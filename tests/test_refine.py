@@ -1,10 +1,11 @@
 """Output-error refinement of the identified control (``trajectory.refine_control``).
 
-Independent truths: the Jacobian against forward differences of whole runs (every
-segment simulated); the refined control against SciPy's ``least_squares`` on the same
-training residual; a hidden coefficient of a beat made by a different route
-(``generate_beat``), recovered by the refined θ search; a paper-law beat with fluid drag,
-refined at its true θ, fitting its training frames near the noise floor.
+Independent truths: the Jacobian by differences against forward differences of whole
+runs (every segment simulated), and by sensitivities against tight central differences;
+the refined control against SciPy's ``least_squares`` on the same training residual; a
+hidden coefficient of a beat made by a different route (``generate_beat``), recovered by
+the refined θ search; a paper-law beat with fluid drag, refined at its true θ, fitting
+its training frames near the noise floor.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
+from cilia_core import trajectory
 from cilia_core.diagnose import beat_index
 from cilia_core.effects import make_effect
 from cilia_core.errors import CiliaInputError
@@ -33,6 +35,7 @@ from cilia_core.trajectory import (
     make_folds,
     refine_control,
     run_control,
+    sensitivity_jacobian,
 )
 
 
@@ -51,14 +54,19 @@ def damped_beat():
                          n_beats=3, noise_deg=0.1, seed=2, phase_offset=0.21)
 
 
-def test_free_law_jacobian_equals_forward_differences_of_whole_runs():
+@pytest.fixture(scope="module")
+def paper_beat():
+    """Paper law, N = 5, L = 10, no effect, 0.05° noise, 2 beats of 60 frames."""
+    return paper_law_beat(n_rods=5, n_intervals=10, n_beats=2, noise_deg=0.05, seed=3,
+                          frames_per_beat=60)
+
+
+def test_free_law_jacobian_equals_forward_differences_of_whole_runs(paper_beat):
     """Columns made by running only the segments a free-law parameter acts in are those of
     whole runs: the segments not run are exactly the unperturbed ones."""
-    beat = paper_law_beat(n_rods=5, n_intervals=10, n_beats=2, noise_deg=0.05, seed=3,
-                          frames_per_beat=60)
-    fold = _folds(beat)[0]
+    fold = _folds(paper_beat)[0]
     spec = LawSpec("free", 10, 1 / 3)  # a shifted grid: intervals straddle segment ends
-    chord = make_chord(fold, spec, step=1e-4)
+    chord = make_chord(fold, spec, jacobian="differences", step=1e-4)
     ctl = identify_control(fold, spec)
     p0, unit, n_c = law_vector(ctl, spec)
     assert n_c == 50 and p0.size == 100 and chord.jac.shape == (fold.train_phi.size, 100)
@@ -74,6 +82,57 @@ def test_free_law_jacobian_equals_forward_differences_of_whole_runs():
         np.testing.assert_allclose(chord.jac[:, j] * chord.scale[j], whole, rtol=0,
                                    atol=1e-6 * np.abs(whole).max())  # float32 storage
         assert np.count_nonzero(whole) < whole.size  # it acts in some segments only
+
+
+@pytest.mark.parametrize(("law", "effect", "theta"), [
+    ("free", None, ()),  # a shifted grid: intervals straddle segment ends
+    ("smooth", "fluid_drag", (30.0, 60.0)),
+    ("free", "viscoelastic_memory", (500.0,)),  # a memory state z, with its own sensitivity
+])
+def test_sensitivity_jacobian_matches_tight_central_differences(paper_beat, monkeypatch, law, effect,
+                                                              theta):
+    """The truth: central differences of runs at rtol 1e-8 (step 1e-5 of each parameter's
+    unit), every segment run. The sensitivities must agree to 0.5% per column (measured:
+    at most 1.2e-3; forward differences of the default runs, the Jacobian below 12 rods,
+    were off by up to 85% on smooth-law columns), and their run must give run_control's
+    residual."""
+    fold = _folds(paper_beat)[0]
+    spec = LawSpec("free", 10, 1 / 3) if law == "free" else LawSpec("smooth", 2)
+    extras = []
+    if effect:
+        e = make_effect(effect)
+        extras = [e.bind(dict(zip(e.coefficients, theta, strict=True)), n_rods=5)]
+    ctl = identify_control(fold, spec)
+    p0, unit, _ = law_vector(ctl, spec)
+    jac, r0 = sensitivity_jacobian(fold, spec, ctl, extras)
+    r, ok = run_control(fold, spec, ctl, extras, fold.train_phase, fold.train_phi)
+    assert ok and jac.shape == (fold.train_phi.size, p0.size)
+    np.testing.assert_allclose(r0, r, rtol=0, atol=1e-12)
+    monkeypatch.setattr(trajectory, "RTOL", 1e-8)
+    monkeypatch.setattr(trajectory, "ATOL", 1e-10)
+    monkeypatch.setattr(trajectory, "ATOL_RATE", 1e-10)
+    for j in (0, 23, 53, 99) if law == "free" else (0, 7, 12, 29):
+        rs = []
+        for sign in (1.0, -1.0):
+            p = p0.copy()
+            p[j] += sign * 1e-5 * unit[j]
+            rj, ok = run_control(fold, spec, law_control(p, spec, 5), extras, fold.train_phase,
+                                 fold.train_phi)
+            assert ok
+            rs.append(rj.ravel())
+        ref = (rs[0] - rs[1]) / 2e-5
+        assert np.linalg.norm(jac[:, j] - ref) < 5e-3 * np.linalg.norm(ref), j
+
+
+def test_auto_jacobian_takes_differences_below_12_rods_and_a_bad_name_is_refused(paper_beat):
+    """Below 12 rods the compiled runs of the differences are the cheaper Jacobian; the
+    sensitivities' own accuracy is tested above, and N = 20 diagnoses use them."""
+    fold = _folds(paper_beat)[0]
+    spec = LawSpec("free", 10, 1 / 3)
+    auto = make_chord(fold, spec)
+    np.testing.assert_array_equal(auto.jac, make_chord(fold, spec, jacobian="differences").jac)
+    with pytest.raises(CiliaInputError, match="jacobian must be"):
+        make_chord(fold, spec, jacobian="adjoint")  # type: ignore[arg-type]
 
 
 def test_refinement_moves_towards_the_least_squares_optimum():
