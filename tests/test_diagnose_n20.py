@@ -84,7 +84,7 @@ def test_refined_diagnosis_finds_the_damping_the_plain_one_misses(smooth_damped_
     effects = [s for s in d.ranking if s.kind == "effect"]
     assert d.best is not None and d.best.effect == "quadratic_damping", d.summary()
     assert effects[0].significant and not effects[0].confounded_with, d.summary()
-    assert effects[0].coefficients["b2"] == pytest.approx(250.0, rel=0.15)  # measured: 256.6
+    assert effects[0].coefficients["b2"] == pytest.approx(250.0, rel=0.15)  # measured: 254.3
     # viscoelastic memory, another dissipation, passes this uncalibrated screen too (with
     # smooth M = 3, measured +24% over M = 4); it is told apart: a 10% higher error
     for s in effects[1:]:

@@ -196,8 +196,9 @@ def test_refined_ranking_says_so_and_add_keeps_it(app_page: AppPage, tmp_path: P
     refined, with how many runs, and an added effect's re-ranking is refined the same way."""
     page = app_page.page
     app_page.tab("Data")
-    page.locator("input[type=file]").first.set_input_files(str(angle_table(tmp_path / "four_rods.csv", n_rods=4)))
-    app_page.wait_fit(contains="four_rods.csv")
+    # 3 rods, for the test's budget: this test took 150 s with 4 rods, 88 s with 3
+    page.locator("input[type=file]").first.set_input_files(str(angle_table(tmp_path / "three_rods.csv", n_rods=3)))
+    app_page.wait_fit(contains="three_rods.csv")
     app_page.tab("Effects")
     app_page.set_number("Refine runs (0 = off)", 2)  # 2 runs: the test's budget, not a useful setting
     page.get_by_role("button", name="Rank effects").click()
