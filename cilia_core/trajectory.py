@@ -352,12 +352,12 @@ def _columns_segments(spec: LawSpec, n_rods: int, segments: int) -> list[list[in
 class Chord:
     """The training residual's Jacobian in a law's parameters.
 
-    Made by forward sensitivities (:func:`sensitivity_jacobian`), with its columns scaled
-    to unit norm (``x_scale="jac"`` in SciPy's terms). The one at the law's own control (no
-    effect) is made once per fold and law and serves its own refinement, the null beats'
-    and a smooth law's at every θ; a free law's refinement with an effect in the chain
-    makes its own at that θ's control (:func:`refine_control`). A refinement improves it by
-    Broyden's rank-one updates as it goes.
+    Made by forward sensitivities or, below 12 rods, differences (:func:`make_chord`), with
+    its columns scaled to unit norm (``x_scale="jac"`` in SciPy's terms). The one at the
+    law's own control (no effect) is made once per fold and law and serves its own
+    refinement, the null beats' and a smooth law's at every θ; a free law's refinement
+    with an effect in the chain makes its own at that θ's control (:func:`refine_control`).
+    A refinement improves it by Broyden's rank-one updates as it goes.
     """
 
     jac: np.ndarray  # (training angles, parameters), columns scaled by 1/scale; float32,
