@@ -448,6 +448,7 @@ def sensitivity_jacobian(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequen
         c_eff = ctl._c_eff()  # type: ignore[attr-defined]
         c_on = (ctl.stiffness > c_eff * (1 - 1e-12)).astype(float)  # type: ignore[attr-defined]
         n_h = ctl.n_harmonics  # type: ignore[attr-defined]
+    acts_in = _columns_segments(spec, n, SEGMENTS)  # a free law's: the segments each acts in
     for j in range(SEGMENTS):
         sel = seg == j
         if not sel.any():
@@ -465,9 +466,7 @@ def sensitivity_jacobian(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequen
         if smooth:
             act = np.arange(p0.size)
         else:
-            ks = [k for k in range(n_int) if k / n_int < b and (k + 1) / n_int > a]
-            act = np.concatenate([[k * n + i for k in ks for i in range(n)],
-                                  [n_c + k * n + i for k in ks for i in range(n)]]).astype(int)
+            act = np.array([col for col, only in enumerate(acts_in) if j in only])
             where = {int(col): q for q, col in enumerate(act)}
         dim = ys.shape[1]
         eye = np.eye(dim)
