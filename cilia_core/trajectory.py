@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy.linalg import lu_factor, lu_solve
+from scipy.linalg.lapack import dgesv
 from scipy.optimize import least_squares
 
 from .chain import to_relative
@@ -365,6 +365,7 @@ class Chord:
     scale: np.ndarray  # column norms of J in p/unit
     n_c: int  # stiffness entries (kept in [0, stiffness_max])
     seconds: float
+    residual: np.ndarray  # the training residual at the control it was made at, (F, N)
 
 
 @dataclass(frozen=True)
@@ -494,18 +495,20 @@ def sensitivity_jacobian(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequen
                 qc, qp = where[k * n], where[n_c + k * n]
                 force[n:2 * n, qc:qc + n] = a_in * (-(psi - ctl.psi0[k]))[None, :]
                 force[n:2 * n, qp:qp + n] = a_in * ctl.c[k][None, :]
-            try:
-                if s_prev is None or k != k_prev:  # backward Euler: a first step or a switch
-                    lu = lu_factor(eye - h * jac, check_finite=False)
-                    s_new = lu_solve(lu, s_now + h * force, check_finite=False)
-                else:  # variable-step BDF2
-                    w = h / h_prev
-                    beta = (1 + w) / (1 + 2 * w)
-                    lu = lu_factor(eye - beta * h * jac, check_finite=False)
-                    rhs = ((1 + w) ** 2 * s_now - w * w * s_prev) / (1 + 2 * w) + beta * h * force
-                    s_new = lu_solve(lu, rhs, check_finite=False)
-            except (np.linalg.LinAlgError, ValueError) as exc:
-                raise CiliaSolverError(f"{spec.label}: the sensitivity step failed ({exc})") from exc
+            if s_prev is None or k != k_prev:  # backward Euler: a first step or a switch
+                mat, rhs = eye - h * jac, s_now + h * force
+            else:  # variable-step BDF2
+                w = h / h_prev
+                beta = (1 + w) / (1 + 2 * w)
+                mat = eye - beta * h * jac
+                rhs = ((1 + w) ** 2 * s_now - w * w * s_prev) / (1 + 2 * w) + beta * h * force
+            # LAPACK's gesv at once: SciPy's lu_solve (a threaded getrs on 40 × 120) took
+            # 1–3 ms a step with both cores busy, 20–50 times gesv's whole solve; idle, the
+            # Jacobian at N = 20 still goes from 0.24–0.31 s to 0.19–0.24 s
+            _, _, s_new, info = dgesv(mat, rhs)
+            if info != 0:
+                raise CiliaSolverError(f"{spec.label}: the sensitivity step at phase {t:.4f} "
+                                       f"failed (LAPACK gesv info {info})")
             s_prev, s_now, h_prev, k_prev = s_now, s_new, h, k
             for q in frames_at.get(m, ()):
                 out[q] = s_now[:n]
@@ -543,7 +546,7 @@ def make_chord(
         ctl = identify_control(fold, spec, stiffness_max=stiffness_max, functional=functional)
     p0, unit, n_c = law_vector(ctl, spec)
     if jacobian == "sensitivity":
-        cols = sensitivity_jacobian(fold, spec, ctl, extras)[0]
+        cols, r0 = sensitivity_jacobian(fold, spec, ctl, extras)
     else:
         r0, ok = run_control(fold, spec, ctl, extras, fold.train_phase, fold.train_phi)
         if not ok:
@@ -551,7 +554,7 @@ def make_chord(
                                    "failed, so it cannot be refined")
         cols = _fd_jacobian(fold, spec, p0, unit, r0, extras, step)
     scale = np.maximum(np.linalg.norm(cols, axis=0), 1e-12)
-    return Chord((cols / scale).astype(np.float32), scale, n_c, time.perf_counter() - t0)
+    return Chord((cols / scale).astype(np.float32), scale, n_c, time.perf_counter() - t0, r0)
 
 
 def chord_for(fold: Fold, spec: LawSpec, *, stiffness_max: float = np.inf,
@@ -609,23 +612,28 @@ def refine_control(
     """
     n = fold.test_phi.shape[1]
     p_start, unit, n_c = law_vector(ctl, spec)
-    if extras and spec.law == "free":  # its response to the control changes with the effects
-        chord = make_chord(fold, spec, ctl=ctl, extras=extras, stiffness_max=stiffness_max,
-                           functional=functional)
-    else:
-        chord = chord_for(fold, spec, stiffness_max=stiffness_max, functional=functional)
-    p, jac, scale = p_start.copy(), chord.jac.astype(float), chord.scale
-    ata = jac.T @ jac
 
     def run(q: np.ndarray) -> np.ndarray | None:
         r, ok = run_control(fold, spec, law_control(q, spec, n), extras, fold.train_phase,
                             fold.train_phi)  # type: ignore[arg-type]
         return r.ravel() if ok else None
 
-    r = run(p)
+    r = None
+    if runs > 1 and extras and spec.law == "free":  # its response changes with the effects
+        chord = make_chord(fold, spec, ctl=ctl, extras=extras, stiffness_max=stiffness_max,
+                           functional=functional)
+        r = chord.residual.ravel()  # made at ctl: its start run
+    elif runs > 1:
+        chord = chord_for(fold, spec, stiffness_max=stiffness_max, functional=functional)
+    if r is None:
+        r = run(p_start)
     if r is None:
         raise CiliaSolverError(f"{spec.label}: the training run of the control to refine failed")
     cost, used = float(r @ r), 1
+    if runs <= 1:  # the start run is all it may take: no Jacobian is made
+        return law_control(p_start, spec, n), Refined(p_start, p_start.copy(), cost, used)
+    p, jac, scale = p_start.copy(), chord.jac.astype(float), chord.scale
+    ata = jac.T @ jac
     top = float(np.max(np.diag(ata), initial=1.0))
     mu, mu_max = REFINE_MU0 * top, 1e12 * top
     eye = np.eye(p.size)

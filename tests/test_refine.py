@@ -131,6 +131,13 @@ def test_auto_jacobian_takes_differences_below_12_rods_and_a_bad_name_is_refused
     spec = LawSpec("free", 10, 1 / 3)
     auto = make_chord(fold, spec)
     np.testing.assert_array_equal(auto.jac, make_chord(fold, spec, jacobian="differences").jac)
+    # either way the chord keeps its control's training residual: a refinement's start run
+    r, ok = run_control(fold, spec, identify_control(fold, spec), [], fold.train_phase,
+                        fold.train_phi)
+    assert ok
+    np.testing.assert_array_equal(auto.residual, r)
+    sens = make_chord(fold, spec, jacobian="sensitivity")
+    np.testing.assert_allclose(sens.residual, r, rtol=0, atol=1e-12)
     with pytest.raises(CiliaInputError, match="jacobian must be"):
         make_chord(fold, spec, jacobian="adjoint")  # type: ignore[arg-type]
 
@@ -169,6 +176,27 @@ def test_refinement_moves_towards_the_least_squares_optimum():
     # measured: 3.12e-3 after 33 runs against SciPy's 3.00e-3, 75% of the way
     assert (start - costs[2]) > 0.6 * (start - best)
     assert done.runs < 200  # it stopped by its tolerance
+
+
+def test_a_refinement_of_one_run_makes_no_jacobian(paper_beat, monkeypatch):
+    """refine = 1 is the start run alone: no step can be taken, so no Jacobian is made (one
+    would cost 100 runs at N = 20), and the control comes back as it went in."""
+    fold = _folds(paper_beat)[0]
+    spec = LawSpec("free", 10, 1 / 3)
+    ctl = identify_control(fold, spec)
+
+    def refused(*args, **kwargs):
+        raise AssertionError("a Jacobian was made")
+
+    monkeypatch.setattr(trajectory, "make_chord", refused)
+    e = make_effect("fluid_drag")
+    for extras in ([], [e.bind({"xi_t": 30.0, "xi_n": 60.0}, n_rods=5)]):
+        out, done = refine_control(fold, spec, ctl, extras, runs=1)
+        r, ok = run_control(fold, spec, ctl, extras, fold.train_phase, fold.train_phi)
+        assert ok and done.runs == 1 and done.cost == pytest.approx(float(np.sum(r**2)), rel=1e-12)
+        np.testing.assert_array_equal(done.p, done.p_start)
+        np.testing.assert_allclose(law_vector(out, spec)[0], law_vector(ctl, spec)[0], rtol=1e-12)
+    assert spec not in fold.chords
 
 
 def test_refined_theta_search_recovers_a_hidden_coefficient(damped_beat):
