@@ -22,41 +22,26 @@ its Jacobian the same way. Reported: the held-out RMS (°) over all folds, the t
 cost per fold in units of n σ² (1 is the noise floor), and the gain of each b2 over b2 = 0.
 
 Run: ``python benchmarks/bench_refine_depth.py [--draw 0] [--b2 0,1000,2000,3000]
-[--restarts 6] [--cache FILE]`` (the noise-free beat takes about 2 minutes to make).
+[--restarts 6] [--cache DIR]`` (the noise-free beats, made as ``bench_diagnose.py`` makes
+them and kept in the same cache, take a few minutes).
 """
 
 from __future__ import annotations
 
 import argparse
-import pickle
 import time
 from pathlib import Path
 
 import numpy as np
-from bench_diagnose import PHASE_OFFSET, coefficients, control_for, noisy
+from bench_diagnose import cached_clean_beats, noisy
 from bench_paper_law_bias import folds_for
 
 from cilia_core.effects import make_effect
-from cilia_core.synthetic import generate_beat
 from cilia_core.trajectory import LawSpec, identify_control, refine_control, run_control
 
 N_RODS = 20
 NOISE_DEG = 0.1
 KINDS = ("inverse", "refined 60", "restarted")
-
-
-def paper_damped_beat(cache: Path | None):
-    """The matrix's noise-free paper-law beat with quadratic damping (100 frames/beat)."""
-    if cache is not None and cache.exists():
-        return pickle.loads(cache.read_bytes())
-    coef = coefficients("paper", "quadratic_damping")
-    extras = [make_effect("quadratic_damping").bind(coef, n_rods=N_RODS)]
-    beat = generate_beat(control_for("paper", N_RODS, extras), extras=extras,
-                         frames_per_beat=100, n_beats=3, noise_deg=0.0,
-                         phase_offset=PHASE_OFFSET["paper"])
-    if cache is not None:
-        cache.write_bytes(pickle.dumps(beat))
-    return beat
 
 
 def profile(folds, b2: float, restarts: int) -> dict[str, tuple[np.ndarray, list[float]]]:
@@ -65,9 +50,9 @@ def profile(folds, b2: float, restarts: int) -> dict[str, tuple[np.ndarray, list
     qd = make_effect("quadratic_damping")
     theta = np.array([b2])
     sig2 = np.deg2rad(NOISE_DEG) ** 2
+    extras = [qd.bind(theta, n_rods=N_RODS)]  # at b2 = 0 too: the Jacobian made the same way
     out: dict[str, tuple[list, list[float]]] = {k: ([], []) for k in KINDS}
     for f in folds:
-        extras = [qd.bind(theta, n_rods=N_RODS)]
         n = f.train_phi.size
         start = identify_control(f, spec, effects=[qd], theta=theta)
         r, _ = run_control(f, spec, start, extras, f.train_phase, f.train_phi)
@@ -96,10 +81,11 @@ def main() -> None:
     ap.add_argument("--draw", type=int, default=0, help="noise draw (seed 1000 + draw)")
     ap.add_argument("--b2", default="0,1000,2000,3000", help="the b2 values to profile")
     ap.add_argument("--restarts", type=int, default=6, help="at most this many restarts")
-    ap.add_argument("--cache", type=Path, default=None, help="a pickle of the noise-free beat")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="a folder for the noise-free beats, shared with bench_diagnose.py --cache")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    beat = paper_damped_beat(args.cache)
+    beat = cached_clean_beats("paper", "quadratic_damping", N_RODS, args.cache)[100]
     phi = noisy(beat, NOISE_DEG, 1000 + args.draw, "refine-depth").phi
     folds = folds_for(beat.trace, beat.damping, phi, phi)
     print(f"# paper law + quadratic damping b2 2000, N = {N_RODS}, 3 × 100 frames, "
