@@ -32,7 +32,7 @@ law's quadratic-damping truth (default 250), to try the effect at a size the tra
 diagnosis's candidates (gain against their own law, ΔIC, folds improved) and its timings
 as a JSON line;
 ``--cache DIR`` keeps the noise-free beats (minutes each under the paper's law) for the
-next run.
+next run; its names hold no trace of the generator's code, so delete it after a change there.
 """
 
 from __future__ import annotations
@@ -264,7 +264,9 @@ def main() -> None:
                          "one JSON line per diagnosis")
     ap.add_argument("--cache", type=Path, default=None,
                     help="keep the noise-free beats here as pickles and reuse them (your own "
-                         "files only: a pickle runs code when it is read)")
+                         "files only: a pickle runs code when it is read). A pickle is named by "
+                         "family, truth, coefficients and N only: after a change to the beat "
+                         "generator, delete the folder")
     ap.add_argument("--table", type=Path, default=None,
                     help="only print the table of a CSV written before (e.g. a partial run)")
     args = ap.parse_args()

@@ -41,6 +41,16 @@ def _run_task(task: tuple) -> tuple:
         except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
             lam, gain = np.nan, np.nan
         return key, (lam, gain)
+    if kind == "boot":  # one coefficient replicate: fresh noise on the fitted model, θ refitted
+        bt = _WORKER["boot"]
+        phi = bt["clean"] + bt["sigma"] * np.random.default_rng(kw["seed"]).standard_normal(
+            bt["clean"].shape)
+        try:
+            rep = score_replicate(bt["phase"], phi, bt["beat"], bt["beats"], bt["spec"],
+                                  bt["effect"], **bt["options"])
+        except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
+            return key, None
+        return key, rep.theta
     if kind == "alt":  # the model with the effect at θ: its noise-free misfit, or scored draws
         return key, alternative_scores(_WORKER["alt"], kw["spec"], kw["effect"], kw["theta"],
                                        seeds=kw.get("seeds", ()), misfit_only=kw.get("misfit", False))

@@ -93,6 +93,7 @@ def null_motion(
     cycles: np.ndarray | None = None,
     added: Sequence[Effect] = (),
     added_theta: np.ndarray | None = None,
+    info: dict[str, Any] | None = None,
 ) -> tuple[np.ndarray, float]:
     """The noise-free angles (frames, N) of the model without the tested effect, at ``phase``.
 
@@ -106,7 +107,7 @@ def null_motion(
     ``cycles`` are given, run instead over the recording itself from the data's state at
     the first frame and sampled at each frame's time. Also returns the RMS distance (rad)
     of this motion from the data: the null is a beat like the measured one only when that
-    is small.
+    is small. ``info``, when given, gets ``settled``: False when the recording was run instead.
     """
     sb = smooth_periodic(phase, phi, lam=smoothing) if smooth is None else smooth
     fold = Fold(sb, phase, phi, damping)
@@ -124,6 +125,8 @@ def null_motion(
     except RuntimeError:
         if cycles is None:
             raise
+        if info is not None:
+            info["settled"] = False
         c = np.asarray(cycles, dtype=float)
         uniq, inv = np.unique(c - spec.shift, return_inverse=True)  # the law's own time
         p0 = np.asarray(phase)[int(np.argmin(c))]
@@ -131,6 +134,8 @@ def null_motion(
                       t_span=(float(uniq[0]), float(uniq[-1]) + 1e-9), t_eval=uniq, rtol=1e-7,
                       atol=1e-9, **common)
     else:
+        if info is not None:
+            info["settled"] = True
         s = np.mod(np.asarray(phase) - spec.shift, 1.0)  # the law's own time
         uniq, inv = np.unique(s, return_inverse=True)
         aux0 = per.aux[0] if getattr(per, "aux", None) is not None and per.aux.size else None
@@ -156,6 +161,7 @@ class ReplicateScore:
     folds_improved: int  # held-out folds where the effect lowered the error
     n_folds: int
     n_obs: int  # held-out angles
+    theta: tuple[float, ...] = ()  # the effect's coefficients refitted on this replicate
 
 
 def replicate_folds(phase: np.ndarray, phi: np.ndarray, beat: np.ndarray, beats: Sequence[int], *,
@@ -205,7 +211,8 @@ def score_replicate(
     gain = float(1.0 - np.sqrt(rss1 / rss0)) if rss0 > 0 else 0.0
     own = np.array([float(np.sum(x**2)) for x in split_folds(folds, r0)])
     improved = int(np.sum(ef.fold_rss < own * (1 - 1e-9)))
-    return ReplicateScore(lr_statistic(rss0, rss1, r0.size), gain, improved, len(folds), int(r0.size))
+    return ReplicateScore(lr_statistic(rss0, rss1, r0.size), gain, improved, len(folds), int(r0.size),
+                          tuple(float(v) for v in ef.theta))
 
 
 #: the smallest p reported: a tail beyond double precision is "below this", never exactly 0

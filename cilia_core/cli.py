@@ -137,6 +137,10 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--calibration-budget", type=_number, default=1800.0,
                    help="seconds the null replicates may take; an effect left incomplete is not judged "
                    "significant (default: %(default)g)")
+    d.add_argument("--coefficient-draws", type=int, default=20, metavar="N",
+                   help="noise draws of the fitted model behind each significant effect's coefficient ± "
+                   "(a parametric bootstrap of its θ search; calibrated runs; 0: the search's own "
+                   "Gauss-Newton ±, which understates it) (default: %(default)d)")
     d.add_argument("--detectability", action="store_true",
                    help="also estimate, by simulation, the size of each effect this diagnosis would find in "
                    "this trace with 80%% power: what a 'not significant' could and could not have "
@@ -270,7 +274,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
                       functional=args.functional, refine=args.refine, calibrate=not args.fast, n_null=args.null_beats,
                       alpha=args.alpha, seed=args.seed, calibration_budget=args.calibration_budget,
                       detect=args.detectability, detect_replicates=args.detect_draws,
-                      progress=progress)
+                      n_boot=args.coefficient_draws, progress=progress)
     finally:
         if bar is not None:
             bar.close()

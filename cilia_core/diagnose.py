@@ -73,6 +73,8 @@ from .trajectory import (
     make_folds,
     split_folds,
 )
+from .uncertainty import DEFAULT_REPLICATES as DEFAULT_BOOT
+from .uncertainty import bootstrap_coefficients
 
 __all__ = [
     "CONFOUND_RATIO", "DEFAULT_LADDER", "ERROR_METRIC", "HIDDEN_EFFECTS", "Diagnosis", "EffectScore",
@@ -98,12 +100,13 @@ DEFAULT_LADDER: tuple[LawSpec, ...] = (
 ControlChoice = Literal["auto", "free", "smooth"]
 #: said of a significant effect fitted with a free law (docs/model.md, "Limits under a
 #: piecewise-constant law": on the paper's law the benchmarks' drag and quadratic-damping
-#: coefficients came out up to 170% off, far beyond their standard errors)
+#: coefficients came out up to 170% off, far beyond their standard errors, the bootstrap's
+#: included: bench_coefficient_se.py)
 FREE_LAW_NOTE = (
     "{effect}: fitted with a free law ({law}); on beats of the paper's piecewise-constant law "
     "at 3 beats, such coefficients came out up to 170% off in the benchmarks, far beyond their "
-    "± (the noise's standard error at a fixed law): read them as an order of magnitude "
-    "(docs/model.md, 'Limits under a piecewise-constant law')")
+    "± (a bootstrap ± resamples only the noise, not the free law's own error): read them as an "
+    "order of magnitude (docs/model.md, 'Limits under a piecewise-constant law')")
 CONFOUND_RATIO = 1.10  # a candidate is told apart only if its error is 10% lower, in every fold
 DEFAULT_NULL_REPLICATES = 100
 DEFAULT_ALPHA = 0.01
@@ -112,6 +115,7 @@ EFFECT_LAW_WINDOW = 10.0  # effects are also tried on simpler laws whose error i
 #: the progress bar's share of the ranking in a calibrated run: null beats of an effect that
 #: passes the screen take 10–30× the ranking's seconds (bench_calibration_cost.py)
 RANKING_SHARE = 0.05
+BOOT_SHARE = 0.05  # and the significant effects' coefficient bootstrap (n_boot of them each)
 
 
 # ------------------------------------------------------------------ diagnosis
@@ -162,6 +166,7 @@ def diagnose(
     calibration_budget: float = DEFAULT_CALIBRATION_BUDGET,
     detect: bool = False,
     detect_replicates: int = DEFAULT_DETECT_REPLICATES,
+    n_boot: int = DEFAULT_BOOT,
     progress: Callable[[float, str], None] | None = None,
     cancel: threading.Event | None = None,
 ) -> Diagnosis:
@@ -191,6 +196,9 @@ def diagnose(
     significant, and says so. With ``detect`` (calibrated runs only; minutes more) every
     candidate also gets the size this trace would find it at with 80% power
     (:mod:`cilia_core.detect`), from ``detect_replicates`` noise draws per size simulated.
+    In a calibrated run each significant effect's ± comes from ``n_boot`` replicates of a
+    parametric bootstrap of its θ search (:mod:`cilia_core.uncertainty`; 0: the search's
+    Gauss–Newton ±, which understates θ's spread), within ``calibration_budget`` again.
     """
     t_start = time.perf_counter()
     n_rods = trace.n_rods if n_rods is None else n_rods
@@ -216,6 +224,8 @@ def diagnose(
     if calibrate and detect and not (isinstance(detect_replicates, int | np.integer)
                                      and 4 <= detect_replicates <= 1000):
         raise CiliaInputError(f"detect_replicates must be an integer in 4…1000, got {detect_replicates}")
+    if calibrate and not (isinstance(n_boot, int | np.integer) and (n_boot == 0 or 5 <= n_boot <= 1000)):
+        raise CiliaInputError(f"n_boot (coefficient replicates) must be 0 or an integer in 5…1000, got {n_boot}")
     effects_in = tuple(effects)
     included = make_effects(effects_in)
     names_in = {e.name for e in included}
@@ -228,7 +238,7 @@ def diagnose(
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
                    n_jobs=n_jobs, max_nfev=max_nfev, refine=refine, calibrate=calibrate, n_null=n_null,
                    alpha=alpha, seed=seed, calibration_budget=calibration_budget,
-                   detect=detect, detect_replicates=detect_replicates)
+                   detect=detect, detect_replicates=detect_replicates, n_boot=n_boot)
     jobs = os.cpu_count() or 1 if n_jobs is None else max(1, int(n_jobs))
     timings: dict[str, float] = {}
     say = progress or (lambda frac, text: None)
@@ -441,6 +451,7 @@ def diagnose(
     calib: dict[str, Any] = {"calibrated": False, "alpha": float(alpha)}
     if calibrate:
         t0 = time.perf_counter()
+        cal_end = 0.9 if detect else 0.98  # the bar after the null beats and the ± bootstrap
         cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
         fold_chords = [f.chords for f in folds]  # the null beats' refinement Jacobians
         record, made = calibrate_ranking(
@@ -449,11 +460,22 @@ def diagnose(
             jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev,
             common={**common, "chords": fold_chords} if refine else common,
             base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel,
-            cycles=cycles, span=(RANKING_SHARE, 0.9 if detect else 0.98))
+            cycles=cycles, span=(RANKING_SHARE, cal_end - (BOOT_SHARE if n_boot else 0.0)))
         calib.update(record)
         calib["seconds"] = time.perf_counter() - t0
         timings["calibration"] = calib["seconds"]
         whole, clean_of, null_lam = made["whole"], made["clean"], made["null_lam"]
+        if n_boot:
+            t0 = time.perf_counter()
+            ranking, calib["coefficients"] = _bootstrap_ranking(
+                ranking, cand, {e.name: chosen[k][0] for k, e in enumerate(cand)}, phase,
+                phi_frames, bidx, complete, included, inc_theta, damping=damping,
+                sigma=float(calib["noise_rad"]), whole=whole, cycles=cycles,
+                options=dict(smoothing=smoothing, max_nfev=max_nfev,
+                             **({**common, "chords": fold_chords} if refine else common)),
+                n_boot=int(n_boot), seed=int(seed), jobs=jobs, budget=float(calibration_budget),
+                span=(cal_end - BOOT_SHARE, cal_end), say=say, cancel=cancel)
+            timings["coefficient_bootstrap"] = time.perf_counter() - t0
         if detect:
             t0 = time.perf_counter()
             opts = dict(damping=damping, included=tuple(included), inc_theta=inc_theta,
@@ -520,6 +542,9 @@ def diagnose(
         if at_zero.get(sc.effect):
             note = (f"{sc.effect}: no coefficients found that lower the held-out error, so they are "
                     "0 (the effect absent)")
+        boot_msg = calib.get("coefficients", {}).get(sc.effect, {}).get("message")
+        if boot_msg:  # why the ± is not, or not wholly, the bootstrap's
+            note = "; ".join(x for x in (note, f"{sc.effect}: coefficient bootstrap: {boot_msg}") if x)
         out.append(replace(sc, confounded_with=conf, coefficient_note=note))
     # best first: significant effects by their pair's IC (the criterion that chose each
     # pair, so a richer law counts against its effect), then the rest by the same
@@ -572,6 +597,35 @@ def diagnose(
     hist.add(diag)
     say(1.0, "done")
     return diag
+
+
+def _bootstrap_ranking(ranking: list[EffectScore], cand: list[Effect], law_of: dict[str, LawSpec],
+                       phase, phi, bidx, complete, included, inc_theta, *, damping: float,
+                       sigma: float, whole, cycles, options: dict[str, Any], n_boot: int, seed: int,
+                       jobs: int, budget: float, span: tuple[float, float], say, cancel,
+                       ) -> tuple[list[EffectScore], dict[str, Any]]:
+    """Each significant effect's ± from a bootstrap of its θ search, and the JSON record."""
+    cand_of = {e.name: e for e in cand}
+    todo = [i for i, sc in enumerate(ranking) if sc.kind == "effect" and sc.significant
+            and any(sc.coefficients.values())]
+    record: dict[str, Any] = {}
+    out = list(ranking)
+    for j, i in enumerate(todo):
+        sc, e = ranking[i], cand_of[ranking[i].effect]
+
+        def tell(done: int, total: int, j=j, name=sc.effect) -> None:
+            frac = span[0] + (span[1] - span[0]) * (j + done / max(total, 1)) / len(todo)
+            say(frac, f"coefficient ± of {name}: replicate {done}/{total}")
+
+        bt = bootstrap_coefficients(
+            phase, phi, bidx, complete, law_of[sc.effect], e,
+            np.array([sc.coefficients[c] for c in e.coefficients]), damping=damping, sigma=sigma,
+            whole=whole, included=included, inc_theta=inc_theta, cycles=cycles, options=options,
+            n_boot=n_boot, seed=seed + 17 * i, jobs=jobs, budget=budget, say=tell, cancel=cancel)
+        record[sc.effect] = bt.to_json()
+        if bt.ok:
+            out[i] = replace(sc, uncertainty=dict(bt.se), uncertainty_method="bootstrap")
+    return out, record
 
 
 def _detectability(ranking, cand, laws, floor_rss, fold0, phase, phi, bidx, complete, whole, clean_of,

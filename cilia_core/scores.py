@@ -23,7 +23,7 @@ class EffectScore:
     error_before: float
     error_after: float
     coefficients: dict[str, float]
-    uncertainty: dict[str, float]  # Gauss-Newton standard error (white-noise assumption)
+    uncertainty: dict[str, float]  # standard error of each coefficient, by uncertainty_method
     significant: bool
     kind: Literal["effect", "control"] = "effect"
     confounded_with: tuple[str, ...] = ()
@@ -42,6 +42,9 @@ class EffectScore:
     detectable_above: dict[str, float] | None = None  # 80%-power size (calibrated runs)
     detectability: str = ""  # the same, in words
     coefficient_note: str = ""  # why the coefficients may be off by more than their ±
+    #: "gauss-newton": the θ search's, white noise at a fixed control (understates θ's
+    #: spread); "bootstrap": refitted on noise draws of the fitted model (calibrated runs)
+    uncertainty_method: Literal["gauss-newton", "bootstrap"] = "gauss-newton"
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -49,6 +52,7 @@ class EffectScore:
             "error_after": _f(self.error_after), "gain": _f(self.gain),
             "coefficients": {k: _f(v) for k, v in self.coefficients.items()},
             "uncertainty": {k: _f(v) for k, v in self.uncertainty.items()},
+            "uncertainty_method": self.uncertainty_method,
             "significant": bool(self.significant), "confounded_with": list(self.confounded_with),
             "delta_ic": _f(self.delta_ic), "n_params": int(self.n_params), "law": self.law,
             "gain_same_law": _f(self.gain_same_law),
@@ -246,6 +250,16 @@ class Diagnosis:
         return (f"verdicts: calibrated, {c['n_null']} null beats per screened effect, "
                 f"{c['correction']}, alpha {c['alpha']:g}; noise σ̂ = {c['noise_deg']:.3g}°")
 
+    def uncertainty_text(self) -> str:
+        """One line: what the coefficients' ± is (docs/model.md, "Coefficient uncertainty")."""
+        if any(s.uncertainty_method == "bootstrap" for s in self.ranking):
+            return ("coefficient ±: parametric bootstrap of the θ search for the significant effects "
+                    "(the fitted model's beat, fresh noise, θ refitted); the other ± are the search's "
+                    "Gauss–Newton errors, which understate θ's spread")
+        return ("coefficient ±: the θ search's Gauss–Newton error (white noise, control held fixed), "
+                "which understated θ's spread over noise draws 3–18× in the benchmarks; a calibrated run "
+                "bootstraps the significant effects' ±")
+
     def summary(self) -> str:
         """Plain-text table of the ranking, as the CLI prints it."""
         lines = [f"control law: {self.control['label']} ({self.control['reason']})",
@@ -273,6 +287,8 @@ class Diagnosis:
             lines.append("nothing is significant; run with --detectability to learn how large each effect "
                          "would have to be for this diagnosis to find it in this trace")
         notes = [s.coefficient_note for s in self.ranking if s.coefficient_note]
+        if any(s.coefficients for s in self.ranking):
+            lines.append(self.uncertainty_text())
         if notes:
             lines.append("coefficients:")
             lines += [f"  - {n}" for n in notes]

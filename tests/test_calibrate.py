@@ -121,7 +121,10 @@ def test_null_beats_do_not_depend_on_which_worker_finishes_first(hand_null_calib
 @pytest.mark.slow
 def test_the_progress_bar_gives_the_calibration_its_share(hand_null_calibrated):
     """The CLI's and the app's ETA come from the fraction reported: the ranking takes at most
-    RANKING_SHARE of the bar, the null beats the rest up to 0.98, and it never goes back."""
+    RANKING_SHARE of the bar, the null beats the rest up to 0.98 less the coefficient
+    bootstrap's BOOT_SHARE, and it never goes back."""
+    from cilia_core.diagnose import BOOT_SHARE
+
     rep = hand_null_calibrated.reports
     fr = [f for f, _ in rep]
     assert fr == sorted(fr) and fr[-1] == 1.0
@@ -129,7 +132,7 @@ def test_the_progress_bar_gives_the_calibration_its_share(hand_null_calibrated):
     assert null, "the screen passed an effect, so null beats were drawn"
     before = [f for f, t in rep[: next(i for i, (_, t) in enumerate(rep) if t.startswith("null beat"))]]
     assert max(before) <= RANKING_SHARE
-    assert RANKING_SHARE < null[0] and null[-1] == pytest.approx(0.98)
+    assert RANKING_SHARE < null[0] and null[-1] == pytest.approx(0.98 - BOOT_SHARE)
 
 
 # the p-value on an effect beat (hidden_3, p < alpha) is tested with its detectability in
