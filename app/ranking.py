@@ -351,7 +351,7 @@ class RankingPanel:
         rows += [
             f"**Control law:** {control['label']} ({html.escape(str(control['reason']))})",
             "",
-            f"**Model:** {diagnosis.model_label} · held-out error "
+            f"**Model:** {diagnosis.model_label}{_included_text(diagnosis)} · held-out error "
             f"**{diagnosis.base_error:.4g}** ({diagnosis.base_error_deg:.3g}°) · {diagnosis.n_params} parameters · "
             + (f"best explanation: **{best.effect}**" if best is not None
                else "no single best explanation (nothing significant, or the top is confounded)"),
@@ -363,8 +363,8 @@ class RankingPanel:
             _refined_text(diagnosis.params.get("refine", 0)),
             "",
             "| candidate | kind | law | before | after | gain | ΔIC | p (Holm) | significant "
-            "| found (80%) above | confounded with |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| found (80%) above | confounded with | coefficients (±) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for score in diagnosis.ranking:
             pv = "–" if score.p_value is None else f"{score.p_value:.2g} ({score.p_adjusted:.2g})"
@@ -373,8 +373,11 @@ class RankingPanel:
                 f"| {score.effect} | {score.kind} | {score.law} | {score.error_before:.4g} | "
                 f"{score.error_after:.4g} | {score.gain:+.1%} | {score.delta_ic:+.1f} | {pv} | "
                 f"{'**yes**' if score.significant else 'no'} | {det} | "
-                f"{', '.join(score.confounded_with) or '–'} |"
+                f"{', '.join(score.confounded_with) or '–'} | "
+                f"{html.escape(score.coefficient_text()) or '–'} |"
             )
+        if any(score.coefficients for score in diagnosis.ranking):
+            rows += ["", f"<small>{html.escape(diagnosis.uncertainty_text())}</small>"]
         rows += ["", what_it_could_show(diagnosis)]
         notes = [html.escape(sc.coefficient_note) for sc in diagnosis.ranking if sc.coefficient_note]
         if notes:
@@ -447,6 +450,13 @@ class RankingPanel:
             if self._job is not None:
                 self._job.cancel.set()
         self.worker.close()
+
+
+def _included_text(diagnosis: Any) -> str:
+    """The coefficients of the effects already in the model, as fitted in this ranking."""
+    parts = [f"{name} " + ", ".join(f"{k}={v:.4g}" for k, v in coefs.items())
+             for name, coefs in diagnosis.coefficients.items() if coefs]
+    return f" ({html.escape('; '.join(parts))})" if parts else ""
 
 
 def _refined_text(refine: int) -> str:

@@ -46,6 +46,11 @@ class EffectScore:
     #: spread); "bootstrap": refitted on noise draws of the fitted model (calibrated runs)
     uncertainty_method: Literal["gauss-newton", "bootstrap"] = "gauss-newton"
 
+    def coefficient_text(self) -> str:
+        """``name=value±error, …``, without the ± where there is none (θ = 0 kept)."""
+        return ", ".join(_with_error(k, v, self.uncertainty.get(k, np.nan))
+                         for k, v in self.coefficients.items())
+
     def to_json(self) -> dict[str, Any]:
         return {
             "effect": self.effect, "kind": self.kind, "error_before": _f(self.error_before),
@@ -269,8 +274,7 @@ class Diagnosis:
                  f"{'candidate':26s} {'before':>8s} {'after':>8s} {'gain':>7s} {'ΔIC':>8s} "
                  f"{'p':>8s}  sig  {'with law':16s} coefficients"]
         for s in self.ranking:
-            co = ", ".join(_with_error(k, v, s.uncertainty.get(k, np.nan))
-                           for k, v in s.coefficients.items())
+            co = s.coefficient_text()
             name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
             sig = "yes" if s.significant else " no"
             extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""

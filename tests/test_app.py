@@ -526,6 +526,10 @@ def test_rank_add_and_follow_the_trace(session, tmp_path, monkeypatch):
     assert all(s.effect in text and s.effect not in panel.add_buttons for s in controls)
     assert ("Diagnosis ok" in text) == diag.ok
     assert "**Coefficients:**" not in text  # the smooth law: no caveat on them
+    # the size of each candidate, with its ± and what that ± is
+    assert "coefficients (±)" in text and f"| {top.coefficient_text()} |" in text
+    assert f"b2={top.coefficients['b2']:.4g}±" in text
+    assert "Gauss–Newton error" in text  # an uncalibrated ranking: the search's own ±
     noted = replace(diag, ranking=[replace(top, coefficient_note="fitted with a <free> law")]
                     + diag.ranking[1:])
     panel._draw(noted)  # a free-law effect's caveat (tests/test_diagnose.py makes a real one)
@@ -536,6 +540,8 @@ def test_rank_add_and_follow_the_trace(session, tmp_path, monkeypatch):
     settle(session)
     added = panel.diagnosis
     assert added.control["label"] == top.law, "adding an effect keeps the law it was scored with"
+    b2 = added.coefficients[top.effect]["b2"]
+    assert f"{top.effect} b2={b2:.4g})" in panel.ranking_md.content, "the added effect's size is shown"
     entries = added.history.entries
     assert len(entries) == 2 and top.effect in entries[-1].model
     assert entries[-1].error < entries[0].error, "adding the best effect lowers the error"

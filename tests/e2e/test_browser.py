@@ -162,6 +162,7 @@ def test_add_effect_makes_error_fall(app_page: AppPage, tmp_path: Path):
     first = ranking.locator("tbody tr").first.locator("td").all_inner_texts()
     assert first[0] == "quadratic_damping" and first[1] == "effect" and first[8] == "yes", first
     assert first[7] == "–", "an uncalibrated ranking (Calibrate off) shows no p-value"
+    assert re.fullmatch(r"b2=[0-9.]+±[0-9.e+-]+", first[11]), first  # its size, with a ±
     page.get_by_text(re.compile("Verdicts: UNCALIBRATED")).first.wait_for()
     assert add.inner_text().strip() == "Add quadratic_damping", "the first Add button is the best effect's"
     kinds = ranking.locator("tbody tr td:nth-child(2)").all_inner_texts()
