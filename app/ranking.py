@@ -376,8 +376,8 @@ class RankingPanel:
                 f"{', '.join(score.confounded_with) or '–'} | "
                 f"{html.escape(score.coefficient_text()) or '–'} |"
             )
-        if any(score.coefficients for score in diagnosis.ranking):
-            rows += ["", f"<small>{html.escape(diagnosis.uncertainty_text())}</small>"]
+        if said := diagnosis.uncertainty_text():
+            rows += ["", f"<small>{html.escape(said)}</small>"]
         rows += ["", what_it_could_show(diagnosis)]
         notes = [html.escape(sc.coefficient_note) for sc in diagnosis.ranking if sc.coefficient_note]
         if notes:

@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .calibrate import alternative_scores, score_replicate
-from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
+from .calibrate import alternative_scores, score_draw
+from .errors import CiliaCancelled, CiliaSolverError
 from .trajectory import Fold, chord_for, fit_effect, fold_residual, heldout_residual
 
 _WORKER: dict[str, Any] = {}
@@ -31,26 +31,14 @@ def _run_task(task: tuple) -> tuple:
     kind, key, kw = task
     if kind == "null":  # one bootstrap replicate: fresh noise on the null motion, scored anew
         nul = _WORKER["null"]
-        rng = np.random.default_rng(kw["seed"])
-        clean = nul["clean"][kw["law"]]
-        phi = clean + nul["sigma"] * rng.standard_normal(clean.shape)
-        try:
-            rep = score_replicate(nul["phase"], phi, nul["beat"], nul["beats"], kw["spec"],
-                                  kw["effect"], **nul["options"])
-            lam, gain = rep.lam, rep.gain
-        except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
-            lam, gain = np.nan, np.nan
-        return key, (lam, gain)
+        rep = score_draw(nul["clean"][kw["law"]], nul["sigma"], kw["seed"], nul["phase"],
+                         nul["beat"], nul["beats"], kw["spec"], kw["effect"], **nul["options"])
+        return key, (np.nan, np.nan) if rep is None else (rep.lam, rep.gain)
     if kind == "boot":  # one coefficient replicate: fresh noise on the fitted model, θ refitted
         bt = _WORKER["boot"]
-        phi = bt["clean"] + bt["sigma"] * np.random.default_rng(kw["seed"]).standard_normal(
-            bt["clean"].shape)
-        try:
-            rep = score_replicate(bt["phase"], phi, bt["beat"], bt["beats"], bt["spec"],
-                                  bt["effect"], **bt["options"])
-        except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
-            return key, None
-        return key, rep.theta
+        rep = score_draw(bt["clean"], bt["sigma"], kw["seed"], bt["phase"], bt["beat"],
+                         bt["beats"], bt["spec"], bt["effect"], **bt["options"])
+        return key, None if rep is None else rep.theta
     if kind == "alt":  # the model with the effect at θ: its noise-free misfit, or scored draws
         return key, alternative_scores(_WORKER["alt"], kw["spec"], kw["effect"], kw["theta"],
                                        seeds=kw.get("seeds", ()), misfit_only=kw.get("misfit", False))

@@ -215,6 +215,18 @@ def score_replicate(
                           tuple(float(v) for v in ef.theta))
 
 
+def score_draw(clean: np.ndarray, sigma: float, seed: int, phase: np.ndarray, beat: np.ndarray,
+               beats: Sequence[int], spec: LawSpec, effect: Effect, **options: Any,
+               ) -> ReplicateScore | None:
+    """:func:`score_replicate` of ``clean`` plus fresh noise of ``sigma`` (seeded); None when
+    the scoring fails (a replicate that fails counts as such, it does not stop the run)."""
+    phi = clean + sigma * np.random.default_rng(seed).standard_normal(clean.shape)
+    try:
+        return score_replicate(phase, phi, beat, beats, spec, effect, **options)
+    except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
+        return None
+
+
 #: the smallest p reported: a tail beyond double precision is "below this", never exactly 0
 P_FLOOR = 1e-300
 
@@ -304,12 +316,5 @@ def alternative_scores(
         r, failed = heldout_residual(folds, spec, effects=list(inc),
                                      theta=inc_th if inc_th.size else None, **common)
         return float(np.sum(r**2)) if not failed else "a held-out forward run failed"
-    out: list[ReplicateScore | None] = []
-    for sd in seeds:
-        phi = clean + alt["sigma"] * np.random.default_rng(sd).standard_normal(clean.shape)
-        try:
-            out.append(score_replicate(alt["phase"], phi, alt["beat"], alt["beats"], spec, effect,
-                                       **opt))
-        except (CiliaSolverError, CiliaInputError, np.linalg.LinAlgError, ValueError):
-            out.append(None)
-    return out
+    return [score_draw(clean, alt["sigma"], sd, alt["phase"], alt["beat"], alt["beats"], spec,
+                       effect, **opt) for sd in seeds]

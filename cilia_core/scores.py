@@ -256,7 +256,10 @@ class Diagnosis:
                 f"{c['correction']}, alpha {c['alpha']:g}; noise σ̂ = {c['noise_deg']:.3g}°")
 
     def uncertainty_text(self) -> str:
-        """One line: what the coefficients' ± is (docs/model.md, "Coefficient uncertainty")."""
+        """One line: what the coefficients' ± is (docs/model.md, "Coefficient uncertainty");
+        empty when no candidate has coefficients."""
+        if not any(s.coefficients for s in self.ranking):
+            return ""
         if any(s.uncertainty_method == "bootstrap" for s in self.ranking):
             return ("coefficient ±: parametric bootstrap of the θ search for the significant effects "
                     "(the fitted model's beat, fresh noise, θ refitted); the other ± are the search's "
@@ -291,8 +294,8 @@ class Diagnosis:
             lines.append("nothing is significant; run with --detectability to learn how large each effect "
                          "would have to be for this diagnosis to find it in this trace")
         notes = [s.coefficient_note for s in self.ranking if s.coefficient_note]
-        if any(s.coefficients for s in self.ranking):
-            lines.append(self.uncertainty_text())
+        if said := self.uncertainty_text():
+            lines.append(said)
         if notes:
             lines.append("coefficients:")
             lines += [f"  - {n}" for n in notes]

@@ -19,6 +19,25 @@ def _compiled_kernels():
     warm_up()
 
 
+@pytest.fixture
+def diagnose_spy(monkeypatch):
+    """What the CLI passes to ``diagnose``: the keywords of its last call, kept in the dict
+    returned. The call itself runs cheaply and uncalibrated (one candidate, smooth M = 2)."""
+    import importlib
+
+    dg = importlib.import_module("cilia_core.diagnose")  # the module (the package exports the function)
+    seen: dict = {}
+    real = dg.diagnose
+
+    def spy(trace, **kw):
+        seen.update(kw)
+        kw.update(candidates=("quadratic_damping",), control="smooth", law_size=2, calibrate=False)
+        return real(trace, **kw)
+
+    monkeypatch.setattr(dg, "diagnose", spy)
+    return seen
+
+
 @pytest.fixture(scope="session")
 def truth_beat():
     """A periodic base-model beat (N = 5, L = 10, 100 frames per beat, no noise)."""

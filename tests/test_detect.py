@@ -98,23 +98,11 @@ def test_p_value_and_detectability_on_a_beat_of_known_noise_and_effect():
     assert top.detectability in d.summary(), "the CLI's table says it in words"
 
 
-def test_cli_asks_for_the_detectability_and_prints_it(monkeypatch, capsys):
+def test_cli_asks_for_the_detectability_and_prints_it(diagnose_spy, capsys):
     """`cilia diagnose --detectability --detect-draws 6` reaches diagnose(detect=True, ...)."""
-    import importlib
-
     import cilia_core.cli as cli
 
-    dg = importlib.import_module("cilia_core.diagnose")  # the module (the package exports the function)
-
-    seen = {}
-    real = dg.diagnose
-
-    def spy(trace, **kw):
-        seen.update(kw)
-        kw.update(candidates=("quadratic_damping",), control="smooth", law_size=2, calibrate=False)
-        return real(trace, **kw)
-
-    monkeypatch.setattr(dg, "diagnose", spy)
+    seen = diagnose_spy
     rc = cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--detectability", "--detect-draws", "6",
                    "--no-progress"])
     assert rc in (0, 1)

@@ -107,26 +107,16 @@ def test_a_calibrated_diagnosis_reports_the_bootstrap_se(beat):
         diagnose(tr, calibrate=True, n_boot=3)
 
 
-def test_cli_passes_the_coefficient_draws_and_refuses_a_bad_count(monkeypatch, capsys):
-    import importlib
+def test_cli_passes_the_coefficient_draws_and_refuses_a_bad_count(diagnose_spy, monkeypatch, capsys):
 
     import cilia_core.cli as cli
 
-    dg = importlib.import_module("cilia_core.diagnose")
-    seen = {}
-    real = dg.diagnose
-
-    def spy(trace, **kw):
-        seen.update(kw)
-        kw.update(candidates=("quadratic_damping",), control="smooth", law_size=2, calibrate=False)
-        return real(trace, **kw)
-
-    monkeypatch.setattr(dg, "diagnose", spy)
+    seen = diagnose_spy
     sample = str(SAMPLES / "hidden_2.csv")
     assert cli.main(["diagnose", sample, "--coefficient-draws", "7", "--no-progress"]) in (0, 1)
     assert seen["n_boot"] == 7 and seen["calibrate"] is True
     out = capsys.readouterr().out
     assert "coefficient ±: the θ search's Gauss–Newton error" in out  # uncalibrated by the spy
-    monkeypatch.setattr(dg, "diagnose", real)
+    monkeypatch.undo()  # the real diagnose: its own check refuses the count
     assert cli.main(["diagnose", sample, "--coefficient-draws", "2", "--no-progress"]) == 2
     assert "n_boot" in capsys.readouterr().err
