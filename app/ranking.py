@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import viser
 
-from cilia_core.diagnose import ErrorHistory, diagnose
+from cilia_core.diagnose import ControlChoice, ErrorHistory, diagnose
 from cilia_core.errors import CiliaCancelled, CiliaInputError
 from cilia_core.trajectory import MAX_REFINE, REFINE_RUNS, check_refine
 
@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from cilia_core.trace import Trace
 
 Progress = Callable[[float, str], None]
+LADDERS: tuple[ControlChoice, ...] = ("auto", "smooth", "free")  # diagnose's ``control`` choices
 
 
 class RankingCancelled(Exception):
@@ -59,13 +60,15 @@ def run_ranking(
     calibrate: bool = False,
     detect: bool = False,
     refine: int = 0,
+    ladder: ControlChoice = "auto",
 ) -> Any:
     """Rank the effects for ``trace`` under ``settings`` (or add ``add`` to a diagnosis).
 
     ``progress(fraction, text)`` is called by the core as its work ends; setting
     ``cancel`` stops it (its worker processes are terminated) and raises
-    :class:`RankingCancelled`. ``refine`` is ``diagnose``'s (training runs of the
-    output-error refinement, 0 = off); an added effect keeps the diagnosis's own.
+    :class:`RankingCancelled`. ``refine`` (training runs of the output-error refinement,
+    0 = off) and ``ladder`` (the law families the base is chosen from) are ``diagnose``'s
+    ``refine`` and ``control``; an added effect keeps the diagnosis's own.
     """
     if cancel.is_set():
         raise RankingCancelled
@@ -76,7 +79,9 @@ def run_ranking(
             result = diagnosis.add(name, progress=progress, cancel=cancel)
         else:
             how = f", each control refined by output error ({refine} runs)" if refine else ""
-            progress(0.0, f"choosing the control law and scoring each candidate on {trace.n_frames} frames{how}…")
+            among = "" if ladder == "auto" else f" ({ladder} laws only)"
+            progress(0.0, f"choosing the control law{among} and scoring each candidate on "
+                          f"{trace.n_frames} frames{how}…")
             result = diagnose(
                 trace,
                 n_rods=settings.n_rods,
@@ -88,6 +93,7 @@ def run_ranking(
                 calibrate=calibrate,
                 detect=calibrate and detect,
                 refine=refine,
+                control=ladder,
                 progress=progress,
                 cancel=cancel,
             )
@@ -169,6 +175,11 @@ class RankingPanel:
             hint="with Calibrate: the size of each effect this diagnosis would find in this trace with "
                  "80% power, by simulation (minutes more); says what a 'not significant' could and "
                  "could not have found")
+        self.ladder_dd = gui.add_dropdown(
+            "Law ladder", options=LADDERS, initial_value="auto",
+            hint="the laws the ranking chooses its base law from: auto scores the smooth (M = 1…4) "
+                 "and the free (L = 5, 10, 20) ladders; smooth or free scores that family only, "
+                 "faster (the command line's --control)")
         self.refine_box = gui.add_number(
             "Refine runs (0 = off)", initial_value=0, min=0, max=MAX_REFINE, step=1,
             hint="refine every control by output error on the training beats' raw angles, at most "
@@ -189,7 +200,8 @@ class RankingPanel:
             self.diag_md = gui.add_markdown("", order=100)
         gui.add_markdown(
             "<small>The ranking chooses its own control law: a ladder (smooth with M = 1…4 "
-            "harmonics, free with L = 5, 10, 20 intervals on three grid phases) is scored and the "
+            "harmonics, free with L = 5, 10, 20 intervals on three grid phases, or one family of "
+            "them under *Law ladder*) is scored and the "
             "law with the lowest information criterion is the base; richer laws stay in the table "
             "as candidate explanations (no Add button: choose them in *Model*). The held-out error "
             "is a trajectory error: the forward motion of the model identified on the other beats "
@@ -214,6 +226,11 @@ class RankingPanel:
                 self._history, self._history_key = ErrorHistory(), base
             history = self._history
         calibrate, detect = bool(self.calibrate_box.value), bool(self.detect_box.value)
+        ladder = self.ladder_dd.value
+        if ladder not in LADDERS:  # a crafted client can send any string
+            self._notify("Could not rank effects", f"unknown control laws {ladder!r}; choose "
+                         + ", ".join(LADDERS), color="red")
+            return
         runs = self.refine_box.value
         try:  # the core's own check, before a worker starts (viser may send 2.0 for 2)
             refine = check_refine(int(runs) if float(runs).is_integer() else runs)
@@ -223,7 +240,7 @@ class RankingPanel:
         self._start(key, "ranking", lambda job: run_ranking(trace, params, progress=job.report,
                                                           cancel=job.cancel, history=history,
                                                           calibrate=calibrate, detect=detect,
-                                                          refine=refine))
+                                                          refine=refine, ladder=ladder))
 
     def add(self, name: str) -> None:
         """Add an effect: the fit takes it too, and the rest is re-ranked."""

@@ -1,9 +1,10 @@
 """Does a found effect's ± say how far its coefficient is from the truth?
 
-For one cell of the diagnosis matrix (``bench_diagnose.py``: N = 20, 3 beats × 100 frames,
-0.1°, the noise draw seeded 1000 + draw), each draw's θ is fitted as ``cilia diagnose
---fast`` fits it, with the law fixed (smooth M = 2 on the smooth law's beats, free L = 10
-on the diagnosis's ⅓ grid on the paper's) and the true effect the only candidate. Then:
+For one cell of the diagnosis matrix (``bench_diagnose.py``: N = 20, 3 beats × 100 frames
+at 0.1°, or × 13 frames at 1° with ``--frames 13``, the noise draw seeded 1000 + draw),
+each draw's θ is fitted as ``cilia diagnose --fast`` fits it, with the law fixed (smooth
+M = 2 on the smooth law's beats, free L = 10 on the diagnosis's ⅓ grid on the paper's) and
+the true effect the only candidate. Then:
 
 - ``gauss-newton``: the θ search's own ± (white noise, control held fixed);
 - ``bootstrap``: the ± a calibrated diagnosis reports (``cilia_core.uncertainty``),
@@ -15,7 +16,7 @@ bootstrap ±, and neither does the summary here); over the draws: θ̂'s spread,
 against the truth, the median of each ±, and how often θ̂ ± 2·(±) holds the truth.
 
 Run: ``python benchmarks/bench_coefficient_se.py [--family smooth|paper]
-[--truth quadratic_damping|fluid_drag] [--draws 5] [--boot 20] [--refine 0] [--cache DIR]``.
+[--truth quadratic_damping|fluid_drag] [--frames 100|13] [--draws 5] [--boot 20] [--refine 0] [--cache DIR]``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_diagnose import MAIN, cached_clean_beats, coefficients, noisy
+from bench_diagnose import MAIN, QUALITIES, cached_clean_beats, coefficients, noisy
 
 from cilia_core.calibrate import estimate_noise
 from cilia_core.diagnose import beat_index, diagnose
@@ -35,12 +36,13 @@ from cilia_core.trajectory import LawSpec
 from cilia_core.uncertainty import bootstrap_coefficients
 
 N_RODS = 20
-NOISE_DEG = 0.1
+NOISE_DEG = dict(QUALITIES)  # frames per beat -> noise (°)
 LAW = {"smooth": LawSpec("smooth", 2), "paper": LawSpec("free", 10, 1 / 3)}
 
 
-def one_draw(clean, family: str, truth: str, draw: int, *, boot: int, refine: int, jobs: int):
-    tr = noisy(clean, NOISE_DEG, 1000 + draw, f"{family}-{truth}-{draw}")
+def one_draw(clean, family: str, truth: str, draw: int, *, noise_deg: float, boot: int, refine: int,
+             jobs: int):
+    tr = noisy(clean, noise_deg, 1000 + draw, f"{family}-{truth}-{draw}")
     spec = LAW[family]
     t0 = time.perf_counter()
     d = diagnose(tr, control=spec.law, law_size=spec.size, law_offset=spec.offset,
@@ -65,6 +67,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--family", default="smooth", choices=tuple(LAW))
     ap.add_argument("--truth", default="quadratic_damping", choices=("quadratic_damping", "fluid_drag"))
+    ap.add_argument("--frames", type=int, default=100, choices=tuple(NOISE_DEG),
+                    help="frames per beat (the noise is the matrix's for that quality)")
     ap.add_argument("--draws", type=int, default=5)
     ap.add_argument("--first-draw", type=int, default=0)
     ap.add_argument("--boot", type=int, default=20)
@@ -72,16 +76,18 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None)
     args = ap.parse_args()
-    clean = cached_clean_beats(args.family, args.truth, N_RODS, args.cache)[100]
+    clean = cached_clean_beats(args.family, args.truth, N_RODS, args.cache)[args.frames]
     truth = coefficients(args.family, args.truth)
     main_c = MAIN[args.truth]
-    print(f"{args.family} law, {args.truth} {truth}, law {LAW[args.family].label}, "
+    print(f"{args.family} law, {args.truth} {truth}, {args.frames} frames/beat at "
+          f"{NOISE_DEG[args.frames]:g}°, law {LAW[args.family].label}, "
           f"refine {args.refine}, {args.boot} bootstrap draws")
     print(f"{'draw':>4s} {'θ̂':>10s} {'err':>7s} {'± GN':>9s} {'± boot':>9s} {'bias':>9s} "
           f"{'fit s':>6s} {'boot s':>7s} settled")
     est, gn, bs = [], [], []
     for k in range(args.first_draw, args.first_draw + args.draws):
-        sc, bt, fit_s = one_draw(clean, args.family, args.truth, k, boot=args.boot,
+        sc, bt, fit_s = one_draw(clean, args.family, args.truth, k, noise_deg=NOISE_DEG[args.frames],
+                                 boot=args.boot,
                                  refine=args.refine, jobs=args.jobs)
         v = sc.coefficients[main_c]
         est.append(v)
@@ -100,8 +106,9 @@ def main() -> None:
         has = np.isfinite(s)  # a bootstrap of a fitted model that never settled gives no ±
         cover = int(np.sum(np.abs(est_a[has] - t) <= 2 * s[has]))
         med = float(np.median(s[has])) if has.any() else float("nan")
+        why = "the model never settled" if name == "bootstrap" else "no θ beat θ = 0"
         print(f"  {name:12s}: median ± {med:.3g}; truth within θ̂ ± 2·(±) in {cover}/{int(has.sum())}"
-              + ("" if has.all() else f" (no ± on {int((~has).sum())} draw(s): the model never settled)"))
+              + ("" if has.all() else f" (no ± on {int((~has).sum())} draw(s): {why})"))
 
 
 if __name__ == "__main__":

@@ -319,7 +319,8 @@ def diagnose(
     ok_laws = [k for k, sc in enumerate(scores) if sc.failed_runs == 0] or list(range(len(scores)))
     kbest = min(ok_laws, key=lambda k: scores[k].ic)
     spec = law_specs[kbest]
-    reason = (f"lowest IC of {len(scores)} laws scored" if len(scores) > 1
+    family = "" if control == "auto" else f"the {control} "  # the ladder was one family only
+    reason = (f"lowest IC of {family}{len(scores)} laws scored" if len(scores) > 1
               else "given")
     timings["laws"] = time.perf_counter() - t0
 

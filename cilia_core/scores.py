@@ -265,7 +265,8 @@ class Diagnosis:
                     "(the fitted model's beat, fresh noise, θ refitted); the other ± are the search's "
                     "Gauss–Newton errors, which understate θ's spread")
         return ("coefficient ±: the θ search's Gauss–Newton error (white noise, control held fixed), "
-                "which understated θ's spread over noise draws 3–18× in the benchmarks; a calibrated run "
+                "which understated θ's spread over noise draws 3–18× in the benchmarks at 100 frames per "
+                "beat; a calibrated run "
                 "bootstraps the significant effects' ±")
 
     def summary(self) -> str:

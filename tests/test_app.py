@@ -767,3 +767,49 @@ def test_refine_runs_reach_the_core_and_a_bad_value_is_refused(session, monkeypa
     assert seen == [2]
     assert panel.diagnosis.params["refine"] == 2
     assert "**Controls:** refined by output error" in panel.ranking_md.content
+
+
+def test_control_laws_choice_reaches_the_core_and_a_bad_one_is_refused(session, monkeypatch):
+    """*Law ladder* (auto, the default) reaches diagnose as ``control``: "smooth" scores the
+    smooth ladder only, and the table says so; a name that is not a choice (a crafted
+    client) is refused by name and no ranking starts."""
+    import app.ranking as ranking
+
+    seen = []
+    real = ranking.diagnose
+
+    texts = []
+    real_report = ranking._Job.report
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("control"))
+        kwargs.update(candidates=("quadratic_damping",))
+        return real(*args, **kwargs)
+
+    def report(job, fraction, text):
+        texts.append(text)
+        real_report(job, fraction, text)
+
+    monkeypatch.setattr(ranking._Job, "report", report)
+
+    monkeypatch.setattr(ranking, "diagnose", spy)
+    from app.teach import SAMPLE_DIR
+
+    assert session.load_file(SAMPLE_DIR / "hidden_2.csv")
+    settle(session)
+    panel = session.ranking
+    assert panel.ladder_dd.value == "auto" and tuple(panel.ladder_dd.options) == ("auto", "smooth", "free")
+    panel.ladder_dd.value = "stiff"
+    panel.rank()
+    title, body = session.notifications[-1]
+    assert title == "Could not rank effects" and "'stiff'" in body and "auto, smooth, free" in body, body
+    assert not panel.rank_button.disabled and seen == []
+    panel.ladder_dd.value = "smooth"
+    panel.rank()
+    wait_ranking(session)
+    assert seen == ["smooth"]
+    assert texts[0].startswith("choosing the control law (smooth laws only) and scoring"), texts[0]
+    d = panel.diagnosis
+    assert d.params["control"] == "smooth" and {s.law for s in d.laws} == {"smooth"}
+    assert len(d.laws) > 1 and d.control["law"] == "smooth"
+    assert f"lowest IC of the smooth {len(d.laws)} laws scored" in panel.ranking_md.content

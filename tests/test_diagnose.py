@@ -78,7 +78,7 @@ def test_the_hidden_effect_is_first_and_significant(diagnoses, name):
 def test_the_control_law_is_chosen_and_said(diagnoses):
     smooth, paper = diagnoses("hidden_2"), diagnoses("hidden_5")
     assert smooth.control["law"] == "smooth" and paper.control["law"] == "free"
-    assert "lowest IC" in smooth.control["reason"]
+    assert smooth.control["reason"] == f"lowest IC of {len(smooth.laws)} laws scored"  # both families
     # every rung of the ladder is reported, richer laws also as candidates in the ranking
     assert len(smooth.laws) >= 7 and any(s.kind == "control" for s in smooth.ranking)
     for s in smooth.ranking:
