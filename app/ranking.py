@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import viser
 
-from cilia_core.diagnose import ControlChoice, ErrorHistory, diagnose
+from cilia_core.diagnose import CONTROL_CHOICES, ControlChoice, ErrorHistory, diagnose
 from cilia_core.errors import CiliaCancelled, CiliaInputError
 from cilia_core.trajectory import MAX_REFINE, REFINE_RUNS, check_refine
 
@@ -32,7 +32,6 @@ if TYPE_CHECKING:
     from cilia_core.trace import Trace
 
 Progress = Callable[[float, str], None]
-LADDERS: tuple[ControlChoice, ...] = ("auto", "smooth", "free")  # diagnose's ``control`` choices
 
 
 class RankingCancelled(Exception):
@@ -176,7 +175,7 @@ class RankingPanel:
                  "80% power, by simulation (minutes more); says what a 'not significant' could and "
                  "could not have found")
         self.ladder_dd = gui.add_dropdown(
-            "Law ladder", options=LADDERS, initial_value="auto",
+            "Law ladder", options=CONTROL_CHOICES, initial_value="auto",
             hint="the laws the ranking chooses its base law from: auto scores the smooth (M = 1…4) "
                  "and the free (L = 5, 10, 20) ladders; smooth or free scores that family only, "
                  "faster (the command line's --control)")
@@ -227,9 +226,9 @@ class RankingPanel:
             history = self._history
         calibrate, detect = bool(self.calibrate_box.value), bool(self.detect_box.value)
         ladder = self.ladder_dd.value
-        if ladder not in LADDERS:  # a crafted client can send any string
+        if ladder not in CONTROL_CHOICES:  # a crafted client can send any string
             self._notify("Could not rank effects", f"unknown control laws {ladder!r}; choose "
-                         + ", ".join(LADDERS), color="red")
+                         + ", ".join(CONTROL_CHOICES), color="red")
             return
         runs = self.refine_box.value
         try:  # the core's own check, before a worker starts (viser may send 2.0 for 2)

@@ -87,8 +87,7 @@ def main() -> None:
     est, gn, bs = [], [], []
     for k in range(args.first_draw, args.first_draw + args.draws):
         sc, bt, fit_s = one_draw(clean, args.family, args.truth, k, noise_deg=NOISE_DEG[args.frames],
-                                 boot=args.boot,
-                                 refine=args.refine, jobs=args.jobs)
+                                 boot=args.boot, refine=args.refine, jobs=args.jobs)
         v = sc.coefficients[main_c]
         est.append(v)
         gn.append(sc.uncertainty[main_c])

@@ -54,7 +54,6 @@ from .detect import Detectability, detectability
 from .effects import EFFECTS, Effect, make_effect, make_effects
 from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .failures import where_it_fails
-from .laws import LAWS
 from .null_test import calibrate_ranking
 from .pipeline import check_params, input_problems, resolve_period
 from .problems import HELD_OUT_MAX, Problem
@@ -77,7 +76,7 @@ from .uncertainty import DEFAULT_REPLICATES as DEFAULT_BOOT
 from .uncertainty import bootstrap_coefficients
 
 __all__ = [
-    "CONFOUND_RATIO", "DEFAULT_LADDER", "ERROR_METRIC", "HIDDEN_EFFECTS", "Diagnosis", "EffectScore",
+    "CONFOUND_RATIO", "CONTROL_CHOICES", "DEFAULT_LADDER", "ERROR_METRIC", "HIDDEN_EFFECTS", "Diagnosis", "EffectScore",
     "ErrorHistory", "HistoryEntry", "ImplausibleFlag", "LawScore", "beat_index", "diagnose",
     "effect_table", "hidden_effect_beat", "write_json",
 ]
@@ -98,6 +97,8 @@ DEFAULT_LADDER: tuple[LawSpec, ...] = (
     *(LawSpec("free", size, off) for size in (5, 10, 20) for off in GRID_OFFSETS),
 )
 ControlChoice = Literal["auto", "free", "smooth"]
+#: ``control``'s choices, in the order the CLI and the app offer them (auto: both families)
+CONTROL_CHOICES: tuple[ControlChoice, ...] = ("auto", "smooth", "free")
 #: said of a significant effect fitted with a free law (docs/model.md, "Limits under a
 #: piecewise-constant law": on the paper's law the benchmarks' drag and quadratic-damping
 #: coefficients came out up to 170% off, far beyond their standard errors, the bootstrap's
@@ -204,7 +205,7 @@ def diagnose(
     n_rods = trace.n_rods if n_rods is None else n_rods
     check_params(n_rods=n_rods, n_intervals=10, damping=damping,
                  stiffness_max=stiffness_max, smoothing=smoothing)
-    if control not in ("auto", *LAWS):
+    if control not in CONTROL_CHOICES:
         raise CiliaInputError(f"unknown control law {control!r}; choose auto, free or smooth")
     if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
         raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")

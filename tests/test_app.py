@@ -775,11 +775,8 @@ def test_control_laws_choice_reaches_the_core_and_a_bad_one_is_refused(session, 
     client) is refused by name and no ranking starts."""
     import app.ranking as ranking
 
-    seen = []
-    real = ranking.diagnose
-
-    texts = []
-    real_report = ranking._Job.report
+    seen, texts = [], []
+    real, real_report = ranking.diagnose, ranking._Job.report
 
     def spy(*args, **kwargs):
         seen.append(kwargs.get("control"))
@@ -790,9 +787,8 @@ def test_control_laws_choice_reaches_the_core_and_a_bad_one_is_refused(session, 
         texts.append(text)
         real_report(job, fraction, text)
 
-    monkeypatch.setattr(ranking._Job, "report", report)
-
     monkeypatch.setattr(ranking, "diagnose", spy)
+    monkeypatch.setattr(ranking._Job, "report", report)
     from app.teach import SAMPLE_DIR
 
     assert session.load_file(SAMPLE_DIR / "hidden_2.csv")
