@@ -392,6 +392,10 @@ class RankingPanel:
                 f"{', '.join(score.confounded_with) or '–'} | "
                 f"{html.escape(score.coefficient_text()) or '–'} |"
             )
+        why = [f"- **{sc.effect}:** {html.escape(sc.verdict)}" for sc in diagnosis.ranking
+               if sc.kind == "effect" and sc.verdict]
+        if why:
+            rows += ["", "**Why (not) significant:**", "", *why]
         if said := diagnosis.uncertainty_text():
             rows += ["", f"<small>{html.escape(said)}</small>"]
         rows += ["", what_it_could_show(diagnosis)]

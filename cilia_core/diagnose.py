@@ -78,7 +78,7 @@ from .uncertainty import bootstrap_coefficients
 __all__ = [
     "CONFOUND_RATIO", "CONTROL_CHOICES", "DEFAULT_LADDER", "ERROR_METRIC", "HIDDEN_EFFECTS", "Diagnosis", "EffectScore",
     "ErrorHistory", "HistoryEntry", "ImplausibleFlag", "LawScore", "beat_index", "diagnose",
-    "effect_table", "hidden_effect_beat", "write_json",
+    "effect_table", "hidden_effect_beat", "verdict_text", "write_json",
 ]
 
 ERROR_METRIC = (
@@ -536,6 +536,7 @@ def diagnose(
                     confs[sc.effect].append(o.effect)
                 if o.kind == "effect" and sc.kind == "effect" and sc.effect not in confs[o.effect]:
                     confs[o.effect].append(sc.effect)
+    failed = {e.name: chosen[k][1].failed_runs for k, e in enumerate(cand)}
     out = []
     for sc in ranking:
         conf = tuple(confs[sc.effect])
@@ -547,7 +548,11 @@ def diagnose(
         boot_msg = calib.get("coefficients", {}).get(sc.effect, {}).get("message")
         if boot_msg:  # why the ± is not, or not wholly, the bootstrap's
             note = "; ".join(x for x in (note, f"{sc.effect}: coefficient bootstrap: {boot_msg}") if x)
-        out.append(replace(sc, confounded_with=conf, coefficient_note=note))
+        sc = replace(sc, confounded_with=conf, coefficient_note=note)
+        out.append(replace(sc, verdict=verdict_text(
+            sc, min_delta_ic=min_delta_ic, min_gain=min_gain, alpha=float(alpha),
+            calibrated=bool(calib["calibrated"]), failed_runs=failed.get(sc.effect, 0),
+            at_zero=bool(at_zero.get(sc.effect)))))
     # best first: significant effects by their pair's IC (the criterion that chose each
     # pair, so a richer law counts against its effect), then the rest by the same
     ranking = sorted(out, key=lambda x: (not x.significant, x.kind == "control", x.delta_ic))
@@ -599,6 +604,59 @@ def diagnose(
     hist.add(diag)
     say(1.0, "done")
     return diag
+
+
+def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha: float,
+                 calibrated: bool, failed_runs: int = 0, at_zero: bool = False) -> str:
+    """Why ``sc`` is significant or not, in one line: each test of the screen (and the
+    calibration's p) against its threshold, so that a near miss (a strong ΔIC under the
+    gain floor, say) reads as one and not as "no"."""
+    if sc.kind == "control":
+        said = ("the law used, which the criterion preferred" if sc.delta_ic >= 0 else
+                "the law used (given, not chosen: this one has the lower IC)")
+        return (f"more control, not an effect: ΔIC {_signed(sc.delta_ic, '.1f')} against {said}; "
+                "listed so that the effects can be compared with it")
+    if at_zero:
+        return ("not significant: no coefficients lower the held-out error, so they are 0 "
+                "(the effect absent)")
+    passed, failed = [], []
+    (passed if sc.delta_ic <= -min_delta_ic else failed).append(
+        f"ΔIC {_signed(sc.delta_ic, '.1f')} {'≤' if sc.delta_ic <= -min_delta_ic else '>'} "
+        f"−{min_delta_ic:g}")
+    every = sc.folds_improved == sc.n_folds
+    (passed if every else failed).append(
+        f"lower error in {sc.folds_improved} of {sc.n_folds} held-out folds"
+        + ("" if every else " (all are needed)"))
+    high = sc.gain_same_law >= min_gain
+    (passed if high else failed).append(
+        f"gain {_signed(sc.gain_same_law, '.1%')} over its law without it, "
+        + (f"≥ the {min_gain:.0%} floor" if high else f"under the {min_gain:.0%} floor"))
+    if failed_runs:
+        failed.append(f"{failed_runs} forward run(s) failed")
+    p_text = ""
+    if sc.p_adjusted is not None:
+        if "not judged significant" in sc.p_method or "not testable" in sc.p_method:
+            p_text = sc.p_method
+        else:
+            p_text = (f"Holm-adjusted p {sc.p_adjusted:.2g} "
+                      f"{'<' if sc.p_adjusted < alpha else '≥'} alpha {alpha:g}")
+    if sc.significant:
+        head = "significant: " if calibrated else "passes the screen (uncalibrated: no p-value): "
+        text = head + "; ".join([*passed, p_text] if p_text else passed)
+    elif not failed and p_text:
+        text = f"not significant: {p_text} (passed the screen: {'; '.join(passed)})"
+    else:
+        text = "not significant: " + "; ".join(failed)
+        if passed:
+            text += f" (passed: {'; '.join(passed)})"
+    if sc.confounded_with:
+        text += f"; not told apart from {', '.join(sc.confounded_with)}"
+    return text
+
+
+def _signed(x: float, fmt: str) -> str:
+    """``x`` with its sign, the minus typeset as in the docs (−10, not -10)."""
+    return format(x, "+" + fmt).replace("-", "−")
 
 
 def _bootstrap_ranking(ranking: list[EffectScore], cand: list[Effect], law_of: dict[str, LawSpec],

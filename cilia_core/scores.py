@@ -42,6 +42,8 @@ class EffectScore:
     detectable_above: dict[str, float] | None = None  # 80%-power size (calibrated runs)
     detectability: str = ""  # the same, in words
     coefficient_note: str = ""  # why the coefficients may be off by more than their ±
+    #: why it is significant or not, naming each test it passed or failed against its threshold
+    verdict: str = ""
     #: "gauss-newton": the θ search's, white noise at a fixed control (understates θ's
     #: spread); "bootstrap": refitted on noise draws of the fitted model (calibrated runs)
     uncertainty_method: Literal["gauss-newton", "bootstrap"] = "gauss-newton"
@@ -65,7 +67,8 @@ class EffectScore:
             "screened": bool(self.screened), "p_value": self.p_value, "p_adjusted": self.p_adjusted,
             "p_method": self.p_method,
             "detectable_above": self.detectable_above, "detectability": self.detectability,
-            "coefficient_note": self.coefficient_note, "explanation": self.explanation,
+            "coefficient_note": self.coefficient_note, "verdict": self.verdict,
+            "explanation": self.explanation,
         }
 
 
@@ -294,6 +297,9 @@ class Diagnosis:
         elif not sig and self.calibration.get("calibrated"):
             lines.append("nothing is significant; run with --detectability to learn how large each effect "
                          "would have to be for this diagnosis to find it in this trace")
+        why = [f"  - {s.effect}: {s.verdict}" for s in self.ranking if s.kind == "effect" and s.verdict]
+        if why:
+            lines += ["why:", *why]
         notes = [s.coefficient_note for s in self.ranking if s.coefficient_note]
         if said := self.uncertainty_text():
             lines.append(said)

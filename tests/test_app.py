@@ -8,6 +8,7 @@ so each takes well under a second.
 
 from __future__ import annotations
 
+import html
 import json
 import threading
 import time
@@ -530,6 +531,11 @@ def test_rank_add_and_follow_the_trace(session, tmp_path, monkeypatch):
     assert "coefficients (±)" in text and f"| {top.coefficient_text()} |" in text
     assert f"b2={top.coefficients['b2']:.4g}±" in text
     assert "Gauss–Newton error" in text  # an uncalibrated ranking: the search's own ±
+    # why each effect is (not) significant, in words that name the test it failed
+    assert "**Why (not) significant:**" in text
+    assert f"- **{top.effect}:** passes the screen (uncalibrated: no p-value): ΔIC" in text
+    other = next(s for s in diag.ranking if s.kind == "effect" and s.effect != top.effect)
+    assert f"- **{other.effect}:** {html.escape(other.verdict)}" in text and other.verdict
     noted = replace(diag, ranking=[replace(top, coefficient_note="fitted with a <free> law")]
                     + diag.ranking[1:])
     panel._draw(noted)  # a free-law effect's caveat (tests/test_diagnose.py makes a real one)

@@ -20,6 +20,7 @@ import pytest
 from cilia_core.diagnose import Diagnosis, ErrorHistory, diagnose
 from cilia_core.errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from cilia_core.formats import load_trace
+from cilia_core.scores import EffectScore
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_data"
 NULLS = ("hidden_2", "hidden_5")
@@ -96,6 +97,11 @@ def test_json_contract(diagnoses):
                 "confounded_with"):
         assert key in first
     assert isinstance(first["confounded_with"], list)
+    for s in js["ranking"]:  # an uncalibrated run: significant is the screen's verdict
+        if s["kind"] == "control":
+            assert s["verdict"].startswith("more control, not an effect: ΔIC +")
+        else:
+            assert s["verdict"].startswith("passes the screen" if s["significant"] else "not significant")
     order = [(not s["significant"], s["kind"] == "control", s["delta_ic"]) for s in js["ranking"]]
     assert order == sorted(order)
 
@@ -248,3 +254,50 @@ def test_an_effect_just_under_the_gain_floor_is_still_a_rival():
     assert "fluid_drag" in wall.confounded_with and "wall_drag" in fluid.confounded_with
     assert d.best is None, "never a confident wrong pick"
     assert "quadratic_damping" not in wall.confounded_with
+
+
+def _score(**kw) -> EffectScore:
+    base = dict(effect="quadratic_damping", error_before=0.2, error_after=0.15, coefficients={"b2": 1.0},
+                uncertainty={}, significant=False, delta_ic=-1409.0, gain_same_law=0.111,
+                folds_improved=3, n_folds=3, screened=False)
+    return EffectScore(**{**base, **kw})
+
+
+def test_the_verdict_names_the_test_that_failed():
+    """Each test of the screen against its threshold, and the calibration's p: a strong ΔIC
+    under the gain floor (the paper-law damping, refined) reads as a near miss, not as "no"."""
+    from cilia_core.diagnose import verdict_text
+
+    kw = dict(min_delta_ic=10.0, min_gain=0.25, alpha=0.01, calibrated=True)
+    near = verdict_text(_score(), **kw)
+    assert near == ("not significant: gain +11.1% over its law without it, under the 25% floor "
+                    "(passed: ΔIC −1409.0 ≤ −10; lower error in 3 of 3 held-out folds)"), near
+    folds = verdict_text(_score(folds_improved=2, delta_ic=-4.0, gain_same_law=0.3), **kw)
+    assert folds.startswith("not significant: ΔIC −4.0 > −10; lower error in 2 of 3 held-out folds "
+                            "(all are needed) (passed: gain +30.0%"), folds
+    assert "2 forward run(s) failed" in verdict_text(_score(gain_same_law=0.3), failed_runs=2, **kw)
+    assert verdict_text(_score(), at_zero=True, **kw).startswith(
+        "not significant: no coefficients lower the held-out error")
+    # screened, then judged by the calibration
+    screened = dict(gain_same_law=0.4, screened=True, p_value=0.02, p_method="bootstrap")
+    rejected = verdict_text(_score(p_adjusted=0.046, **screened), **kw)
+    assert rejected.startswith("not significant: Holm-adjusted p 0.046 ≥ alpha 0.01 (passed the "
+                               "screen: ΔIC −1409.0 ≤ −10; lower error in 3 of 3"), rejected
+    found = verdict_text(_score(significant=True, p_adjusted=0.0099, confounded_with=("wall_drag",),
+                                **screened), **kw)
+    assert found.startswith("significant: ΔIC −1409.0 ≤ −10; lower error in 3 of 3 held-out folds; "
+                            "gain +40.0% over its law without it, ≥ the 25% floor; Holm-adjusted p "
+                            "0.0099 < alpha 0.01"), found
+    assert found.endswith("; not told apart from wall_drag")
+    budget = "calibration incomplete: 3 of 100 null beats within the 60 s budget, so not judged significant"
+    late = verdict_text(_score(p_adjusted=1.0, **{**screened, "p_method": budget}), **kw)
+    assert late == f"not significant: {budget} (passed the screen: ΔIC −1409.0 ≤ −10; lower error in 3 " \
+                   "of 3 held-out folds; gain +40.0% over its law without it, ≥ the 25% floor)", late
+    fast = verdict_text(_score(significant=True, gain_same_law=0.4, screened=True),
+                        **{**kw, "calibrated": False})
+    assert fast.startswith("passes the screen (uncalibrated: no p-value): ΔIC −1409.0")
+    control = verdict_text(_score(kind="control", delta_ic=42.0), **kw)
+    assert control.startswith("more control, not an effect: ΔIC +42.0 against the law used, which "
+                              "the criterion preferred"), control
+    given = verdict_text(_score(kind="control", delta_ic=-3.0), **kw)  # law_size fixed the base
+    assert "ΔIC −3.0 against the law used (given, not chosen" in given, given

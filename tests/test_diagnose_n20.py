@@ -52,6 +52,11 @@ def test_no_false_discovery_on_n20_nulls(family, fpb, noise_deg, draws):
         assert len(effects) == 6  # every effect of the library was tried
         assert not any(s.significant for s in effects), (family, fpb, draw, d.summary())
         assert d.best is None
+        for s in effects:  # each says which test it failed; a screened one, its p
+            assert s.verdict.startswith("not significant: "), s.verdict
+            if s.screened:
+                assert "Holm-adjusted p" in s.verdict or s.p_method in s.verdict, s.verdict
+            assert f"  - {s.effect}: {s.verdict}" in d.summary()
         if fpb == 100:  # the law family is chosen from the data (at 13 frames the paper's
             # law is not resolved: the matrix's choice there is smooth M = 3)
             assert d.control["law"] == ("free" if family == "paper" else "smooth"), d.control

@@ -164,6 +164,10 @@ def test_add_effect_makes_error_fall(app_page: AppPage, tmp_path: Path):
     assert first[7] == "–", "an uncalibrated ranking (Calibrate off) shows no p-value"
     assert re.fullmatch(r"b2=[0-9.]+±[0-9.e+-]+", first[11]), first  # its size, with a ±
     page.get_by_text(re.compile("Verdicts: UNCALIBRATED")).first.wait_for()
+    # why each effect is (or is not) significant, below the table, the best one first
+    page.get_by_text("Why (not) significant:").first.wait_for()
+    page.get_by_text(re.compile(r"quadratic_damping: passes the screen \(uncalibrated: no p-value\): "
+                                r"ΔIC −[0-9.]+ ≤ −10")).first.wait_for()
     assert add.inner_text().strip() == "Add quadratic_damping", "the first Add button is the best effect's"
     kinds = ranking.locator("tbody tr td:nth-child(2)").all_inner_texts()
     n_effects = sum(k == "effect" for k in kinds)
