@@ -37,7 +37,7 @@ import numpy as np
 from ._workers import map_tasks
 from .calibrate import ReplicateScore, bootstrap_p_value
 from .effects import Effect
-from .scores import EffectScore
+from .scores import EffectScore, screen_tests
 from .trajectory import Fold, LawSpec, coefficient_scale
 
 POWER = 0.8
@@ -149,7 +149,9 @@ def is_found(rep: ReplicateScore | None, null: Sequence[float], *, n_coef: int, 
     if rep is None or not np.isfinite(rep.lam):
         return False
     d_ic = -rep.lam + n_coef * np.log(rep.n_obs)  # same law: ΔIC = −Λ + k·log n
-    if not (rep.gain >= min_gain and rep.folds_improved == rep.n_folds and d_ic <= -min_delta_ic):
+    if not all(ok for ok, _ in screen_tests(
+            delta_ic=d_ic, folds_improved=rep.folds_improved, n_folds=rep.n_folds,
+            gain_same_law=rep.gain, failed_runs=0, min_delta_ic=min_delta_ic, min_gain=min_gain)):
         return False
     p, _ = bootstrap_p_value(rep.lam, null, df=n_coef, inflation=inflation)
     return bool(np.isfinite(p) and min(1.0, n_tests * p) < alpha)

@@ -54,10 +54,19 @@ from .detect import Detectability, detectability
 from .effects import EFFECTS, Effect, make_effect, make_effects
 from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .failures import where_it_fails
-from .null_test import calibrate_ranking
+from .null_test import NOT_JUDGED, NOT_TESTABLE, calibrate_ranking
 from .pipeline import check_params, input_problems, resolve_period
 from .problems import HELD_OUT_MAX, Problem
-from .scores import Diagnosis, EffectScore, ErrorHistory, HistoryEntry, ImplausibleFlag, LawScore
+from .scores import (
+    Diagnosis,
+    EffectScore,
+    ErrorHistory,
+    HistoryEntry,
+    ImplausibleFlag,
+    LawScore,
+    screen_tests,
+    signed,
+)
 from .smoothing import fold_phase
 from .synthetic import HIDDEN_EFFECTS, hidden_effect_beat
 from .trace import Trace
@@ -421,8 +430,10 @@ def diagnose(
             own_folds = np.array([float(np.sum(x**2)) for x in split_folds(folds, r_own)])
         gain_own = float(1.0 - np.sqrt(rss / own_rss)) if own_rss > 0 else 0.0
         improved = int(np.sum(ef.fold_rss < own_folds * (1 - 1e-9)))
-        sig = bool(ic_e - base_ic <= -min_delta_ic and improved == len(folds)
-                   and ef.failed_runs == 0 and gain_own >= min_gain)
+        sig = all(ok for ok, _ in screen_tests(
+            delta_ic=float(ic_e - base_ic), folds_improved=improved, n_folds=len(folds),
+            gain_same_law=gain_own, failed_runs=ef.failed_runs, min_delta_ic=min_delta_ic,
+            min_gain=min_gain))
         ranking.append(EffectScore(
             effect=e.name, kind="effect", error_before=rel(base_rss), error_after=rel(rss),
             coefficients={c: float(v) for c, v in zip(e.coefficients, ef.theta, strict=True)},
@@ -614,28 +625,19 @@ def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha
     if sc.kind == "control":
         said = ("the law used, which the criterion preferred" if sc.delta_ic >= 0 else
                 "the law used (given, not chosen: this one has the lower IC)")
-        return (f"more control, not an effect: ΔIC {_signed(sc.delta_ic, '.1f')} against {said}; "
+        return (f"more control, not an effect: ΔIC {signed(sc.delta_ic, '.1f')} against {said}; "
                 "listed so that the effects can be compared with it")
     if at_zero:
         return ("not significant: no coefficients lower the held-out error, so they are 0 "
                 "(the effect absent)")
-    passed, failed = [], []
-    (passed if sc.delta_ic <= -min_delta_ic else failed).append(
-        f"ΔIC {_signed(sc.delta_ic, '.1f')} {'≤' if sc.delta_ic <= -min_delta_ic else '>'} "
-        f"−{min_delta_ic:g}")
-    every = sc.folds_improved == sc.n_folds
-    (passed if every else failed).append(
-        f"lower error in {sc.folds_improved} of {sc.n_folds} held-out folds"
-        + ("" if every else " (all are needed)"))
-    high = sc.gain_same_law >= min_gain
-    (passed if high else failed).append(
-        f"gain {_signed(sc.gain_same_law, '.1%')} over its law without it, "
-        + (f"≥ the {min_gain:.0%} floor" if high else f"under the {min_gain:.0%} floor"))
-    if failed_runs:
-        failed.append(f"{failed_runs} forward run(s) failed")
+    tests = screen_tests(delta_ic=sc.delta_ic, folds_improved=sc.folds_improved,
+                         n_folds=sc.n_folds, gain_same_law=sc.gain_same_law,
+                         failed_runs=failed_runs, min_delta_ic=min_delta_ic, min_gain=min_gain)
+    passed = [text for ok, text in tests if ok and text]
+    failed = [text for ok, text in tests if not ok]
     p_text = ""
     if sc.p_adjusted is not None:
-        if "not judged significant" in sc.p_method or "not testable" in sc.p_method:
+        if NOT_JUDGED in sc.p_method or NOT_TESTABLE in sc.p_method:
             p_text = sc.p_method
         else:
             p_text = (f"Holm-adjusted p {sc.p_adjusted:.2g} "
@@ -652,11 +654,6 @@ def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha
     if sc.confounded_with:
         text += f"; not told apart from {', '.join(sc.confounded_with)}"
     return text
-
-
-def _signed(x: float, fmt: str) -> str:
-    """``x`` with its sign, the minus typeset as in the docs (−10, not -10)."""
-    return format(x, "+" + fmt).replace("-", "−")
 
 
 def _bootstrap_ranking(ranking: list[EffectScore], cand: list[Effect], law_of: dict[str, LawSpec],

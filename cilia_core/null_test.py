@@ -16,6 +16,11 @@ from .scores import EffectScore, _f
 from .smoothing import smooth_periodic
 from .trajectory import LawSpec
 
+#: how ``p_method`` ends when an effect was not really tested (its p is then set to 1), so
+#: that a verdict can give that reason instead of the p
+NOT_TESTABLE = "not testable"
+NOT_JUDGED = "not judged significant"
+
 
 def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs: list[LawSpec], law_res,
                phase, phi_frames, bidx, complete, included, inc_theta, *, n_obs: int, n_null: int,
@@ -133,7 +138,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
             pvals.append(None)
         elif clean[gen_of[i]] is None:
             pvals.append(1.0)
-            how[i] = "the null model could not be simulated: not testable"
+            how[i] = f"the null model could not be simulated: {NOT_TESTABLE}"
         else:
             x = null_lam[i]
             pv, how[i] = bootstrap_p_value(
@@ -142,7 +147,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
             if i in active:  # the budget ran out before its replicates were all drawn
                 pv = 1.0
                 how[i] = (f"calibration incomplete: {len(x)} of {n_null} null beats within the "
-                          f"{budget:g} s budget, so not judged significant")
+                          f"{budget:g} s budget, so {NOT_JUDGED}")
             elif len(x) < n_null:
                 how[i] += f" (stopped after {len(x)} of {n_null}: cannot reach alpha)"
             pvals.append(pv)

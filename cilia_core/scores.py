@@ -312,6 +312,29 @@ class Diagnosis:
         return "\n".join(lines)
 
 
+def screen_tests(*, delta_ic: float, folds_improved: int, n_folds: int, gain_same_law: float,
+                 failed_runs: int, min_delta_ic: float, min_gain: float) -> list[tuple[bool, str]]:
+    """The screen (docs/model.md §5 item 5) as (passed, words) per test: an effect passes it
+    when every test does. Both the significance flag and its verdict read this one list.
+    The words of a passed "no run failed" are empty: a verdict does not list it."""
+    low = delta_ic <= -min_delta_ic
+    every = folds_improved == n_folds
+    high = gain_same_law >= min_gain
+    return [
+        (low, f"ΔIC {signed(delta_ic, '.1f')} {'≤' if low else '>'} −{min_delta_ic:g}"),
+        (every, f"lower error in {folds_improved} of {n_folds} held-out folds"
+                + ("" if every else " (all are needed)")),
+        (high, f"gain {signed(gain_same_law, '.1%')} over its law without it, "
+               + (f"≥ the {min_gain:.0%} floor" if high else f"under the {min_gain:.0%} floor")),
+        (failed_runs == 0, f"{failed_runs} forward run(s) failed" if failed_runs else ""),
+    ]
+
+
+def signed(x: float, fmt: str) -> str:
+    """``x`` with its sign, the minus typeset as in the docs (−10, not -10)."""
+    return format(x, "+" + fmt).replace("-", "−")
+
+
 def _with_error(name: str, value: float, error: float) -> str:
     """``name=value±error``; without the ± where there is no error (θ = 0 kept)."""
     return f"{name}={value:.4g}" + (f"±{error:.2g}" if np.isfinite(error) else "")
