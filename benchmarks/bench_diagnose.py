@@ -13,9 +13,12 @@ Cells: control-law family × hidden truth × quality.
 Each (family, truth, quality) is simulated once until periodic; every draw adds fresh
 Gaussian angle noise; ``diagnose`` runs as ``cilia diagnose`` does by default: the control
 law chosen by the criterion, calibrated (``--null-beats`` null beats per screened effect,
-Holm over the effects tried, alpha 0.01). What ``--fast`` (the screen alone) would have
-said is read from the same run (each entry's ``screened``); its time is the total minus
-the calibration's. Reported per cell: *found* (the true effect is the top effect and
+Holm over the effects tried, alpha 0.01), with the stepwise test (an effect the best one
+explains is not significant; ``--marginal`` turns it off). What the screen alone would have
+said is read from the same run (each entry's ``screened``, each effect judged alone); its
+time is the total minus the calibration's. With ``--fast`` the run is ``cilia diagnose
+--fast`` itself, and its verdict (the screen, then the stepwise test) is the fast column.
+Reported per cell: *found* (the true effect is the top effect and
 significant), *false* (a significant effect other than the truth, or any on a null),
 *wrong pick* (the top effect is significant, unconfounded and not the truth), the median
 coefficient error of the true effect's own row, and the median runtime.
@@ -165,12 +168,14 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                 d = diagnose(tr, n_jobs=args.jobs, simulate_angles=False,
                              calibrate=not args.fast, n_null=args.null_beats, seed=draw,
                              candidates=args.candidates, detect=args.detect and not args.fast,
-                             control=args.control, refine=args.refine)
+                             control=args.control, refine=args.refine,
+                             stepwise=not args.marginal)
                 secs = time.perf_counter() - t1
                 effs = [s for s in d.ranking if s.kind == "effect"]
                 row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
                            law=d.control["label"], top=effs[0].effect)
-                for mode, flag in (("fast", "screened"), ("calibrated", "significant")):
+                for mode, flag in (("fast", "significant" if args.fast else "screened"),
+                                   ("calibrated", "significant")):
                     if mode == "calibrated" and args.fast:
                         found, false, wrong = False, [], False
                     else:
@@ -185,6 +190,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                     err_main = float(errs[MAIN[truth]])
                     detectable = (own.detectable_above or {}).get(MAIN[truth], np.nan)
                 cal = d.calibration.get("seconds", 0.0) if d.calibration else 0.0
+                row["explained"] = ";".join(s.effect for s in effs if s.explained_by)
                 row |= dict(coef_err=err, coef_err_main=err_main, fast_seconds=round(secs - cal, 1),
                             seconds=round(secs, 1), base_error=d.base_error, p_values=p_values(effs))
                 if args.detect:  # the truth's main coefficient at 80% power, beside its value
@@ -242,6 +248,8 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--null-beats", type=int, default=100)
     ap.add_argument("--fast", action="store_true", help="the screen alone, as `cilia diagnose --fast`")
+    ap.add_argument("--marginal", action="store_true",
+                    help="no stepwise test: each effect judged alone, as `cilia diagnose --marginal`")
     ap.add_argument("--families", default="smooth,paper")
     ap.add_argument("--frames", default="100,13", type=lambda v: {int(x) for x in v.split(",")},
                     help="the qualities to run, by frames per beat")

@@ -147,6 +147,10 @@ def _parser() -> argparse.ArgumentParser:
                    "found (minutes more)")
     d.add_argument("--detect-draws", type=int, default=8,
                    help="noise draws per effect size simulated for the detectability (default: %(default)d)")
+    d.add_argument("--marginal", action="store_true",
+                   help="judge each effect alone against the law; by default every other significant "
+                   "effect is judged again with the best one in the model, and one it explains "
+                   "is not significant (explained by it)")
     d.add_argument("--jobs", type=int, default=None,
                    help="worker processes for the candidates (default: every core)")
     d.add_argument("--functional", choices=["weak", "strong"], default="weak",
@@ -274,7 +278,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
                       functional=args.functional, refine=args.refine, calibrate=not args.fast, n_null=args.null_beats,
                       alpha=args.alpha, seed=args.seed, calibration_budget=args.calibration_budget,
                       detect=args.detectability, detect_replicates=args.detect_draws,
-                      n_boot=args.coefficient_draws, progress=progress)
+                      n_boot=args.coefficient_draws, stepwise=not args.marginal, progress=progress)
     finally:
         if bar is not None:
             bar.close()

@@ -177,6 +177,7 @@ def diagnose(
     detect: bool = False,
     detect_replicates: int = DEFAULT_DETECT_REPLICATES,
     n_boot: int = DEFAULT_BOOT,
+    stepwise: bool = True,
     progress: Callable[[float, str], None] | None = None,
     cancel: threading.Event | None = None,
 ) -> Diagnosis:
@@ -209,6 +210,14 @@ def diagnose(
     In a calibrated run each significant effect's ± comes from ``n_boot`` replicates of a
     parametric bootstrap of its θ search (:mod:`cilia_core.uncertainty`; 0: the search's
     Gauss–Newton ±, which understates θ's spread), within ``calibration_budget`` again.
+
+    ``stepwise`` (the default) judges every other significant effect that the best one is
+    told apart from (or that needs a richer law for about its error) *beyond* it: the
+    diagnosis is rerun with the best effect in the model and those effects as the only
+    candidates, and an effect that is not significant there is not significant here either
+    (``explained_by``). Two effects that explain parts of the same missing force (quadratic
+    damping beside a drag) are then one discovery, not two; a second effect that is really
+    there stays significant. ``stepwise=False`` judges each effect alone against the law.
     """
     t_start = time.perf_counter()
     n_rods = trace.n_rods if n_rods is None else n_rods
@@ -248,7 +257,8 @@ def diagnose(
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
                    n_jobs=n_jobs, max_nfev=max_nfev, refine=refine, calibrate=calibrate, n_null=n_null,
                    alpha=alpha, seed=seed, calibration_budget=calibration_budget,
-                   detect=detect, detect_replicates=detect_replicates, n_boot=n_boot)
+                   detect=detect, detect_replicates=detect_replicates, n_boot=n_boot,
+                   stepwise=stepwise)
     jobs = os.cpu_count() or 1 if n_jobs is None else max(1, int(n_jobs))
     timings: dict[str, float] = {}
     say = progress or (lambda frac, text: None)
@@ -460,13 +470,29 @@ def diagnose(
                 gain=float(1.0 - np.sqrt(rss / base_rss)) if base_rss > 0 else 0.0,
                 law=sp.label, folds_improved=improved, n_folds=len(folds),
                 explanation=f"More control instead of a new effect: the {sp.label} law."))
+    fold_rss: dict[str, np.ndarray | None] = {k.effect: None for k in ranking}
+    for k, e in enumerate(cand):
+        fold_rss[e.name] = chosen[k][1].fold_rss
+    for k, sp in enumerate(law_specs):
+        if sp.label in fold_rss:
+            fold_rss[sp.label] = np.array([float(np.sum(x**2))
+                                           for x in split_folds(folds, law_res[k][0])])
+    at_zero = {e.name: chosen[k][1].at_zero for k, e in enumerate(cand)}
+
+    def told_apart(a: EffectScore, b: EffectScore) -> bool:
+        """a beats b decisively: by more than the ratio, and in every held-out fold."""
+        fa, fb = fold_rss[a.effect], fold_rss[b.effect]
+        return bool(a.error_after * CONFOUND_RATIO < b.error_after
+                    and fa is not None and fb is not None and np.all(fa < fb))
+
     # calibration: the screened effects' gains against null beats of the model without them
     calib: dict[str, Any] = {"calibrated": False, "alpha": float(alpha)}
+    whole = clean_of = null_lam = None
+    cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
+    fold_chords = [f.chords for f in folds]  # the null beats' refinement Jacobians
+    cal_end = 0.9 if detect else 0.98  # the bar after the null beats and the ± bootstrap
     if calibrate:
         t0 = time.perf_counter()
-        cal_end = 0.9 if detect else 0.98  # the bar after the null beats and the ± bootstrap
-        cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
-        fold_chords = [f.chords for f in folds]  # the null beats' refinement Jacobians
         record, made = calibrate_ranking(
             ranking, cand, law_specs, law_res, phase, phi_frames, bidx, complete, included,
             inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
@@ -478,6 +504,17 @@ def diagnose(
         calib["seconds"] = time.perf_counter() - t0
         timings["calibration"] = calib["seconds"]
         whole, clean_of, null_lam = made["whole"], made["clean"], made["null_lam"]
+    # the stepwise test: each other significant effect, beyond the best one
+    beyond: dict[str, Any] = {}
+    if stepwise:
+        t0 = time.perf_counter()
+        ranking, beyond = _beyond_best(ranking, cand, told_apart, trace, options, say=say,
+                                       at=shown[0] if not calibrate else cal_end - BOOT_SHARE,
+                                       cancel=cancel)
+        if beyond:
+            beyond["seconds"] = time.perf_counter() - t0
+            timings["beyond_best"] = beyond["seconds"]
+    if calibrate:
         if n_boot:
             t0 = time.perf_counter()
             ranking, calib["coefficients"] = _bootstrap_ranking(
@@ -511,22 +548,6 @@ def diagnose(
             timings["detectability"] = time.perf_counter() - t0
     # confounding: what explains the held-out motion about as well as a significant
     # candidate (another significant effect, or more control) is listed beside it
-    fold_rss = {k.effect: None for k in ranking}
-    for k, e in enumerate(cand):
-        fold_rss[e.name] = chosen[k][1].fold_rss
-    for k, sp in enumerate(law_specs):
-        if sp.label in fold_rss:
-            fold_rss[sp.label] = np.array([float(np.sum(x**2))
-                                           for x in split_folds(folds, law_res[k][0])])
-
-    at_zero = {e.name: chosen[k][1].at_zero for k, e in enumerate(cand)}
-
-    def told_apart(a: EffectScore, b: EffectScore) -> bool:
-        """a beats b decisively: by more than the ratio, and in every held-out fold."""
-        fa, fb = fold_rss[a.effect], fold_rss[b.effect]
-        return bool(a.error_after * CONFOUND_RATIO < b.error_after
-                    and fa is not None and fb is not None and np.all(fa < fb))
-
     # every candidate a significant one is not told apart from is listed beside it, if it
     # is an explanation by the IC itself (ΔIC ≤ −min_delta_ic), whether or not it passed
     # the rest of the screen: an effect that misses the gain floor by a hair explains the
@@ -608,13 +629,65 @@ def diagnose(
                 "period_method": per_info.get("method"), "cv": cv_text,
                 "n_observations": n_obs, "n_effective": float(n_eff), "residual_lag1": rho,
                 "n_jobs": jobs, "source": trace.source},
-        calibration=calib,
+        calibration=calib, beyond_best=beyond,
         problems=problems, timings=timings, _trace=trace, _options=options, _rerun=diagnose,
         _pair_laws={e.name: chosen[k][0] for k, e in enumerate(cand)},
     )
     hist.add(diag)
     say(1.0, "done")
     return diag
+
+
+def _beyond_best(ranking: list[EffectScore], cand: list[Effect], told_apart, trace: Trace,
+                 options: dict[str, Any], *, say, at: float, cancel) -> tuple[list[EffectScore], dict]:
+    """The stepwise test: the other significant effects, judged with the best one in the model.
+
+    The best is the significant effect with the lowest pair IC (the ranking's order). Those
+    it is not told apart from, with a pair no richer than its own, are its rivals
+    (``confounded_with``) and keep their verdict; the rest are candidates of a diagnosis
+    with the best in the model, under the same options (the law chosen again, calibrated if
+    this one is), and keep significance only if they earn it there. That diagnosis does the
+    same with its own best, so the test is a forward selection. Only effects already
+    significant alone are tested: a discovery must pass both tests, so the stepwise step
+    adds no false discovery to the first.
+    """
+    sig = sorted((sc for sc in ranking if sc.kind == "effect" and sc.significant),
+                 key=lambda s: s.delta_ic)
+    if len(sig) < 2:
+        return ranking, {}
+    best = sig[0]
+    # a rival that needs a richer law for about the same error is no alternative (item 6)
+    rest = [sc for sc in sig[1:] if told_apart(best, sc) or sc.n_params > best.n_params]
+    if not rest:
+        return ranking, {}
+    cand_of = {e.name: e for e in cand}
+    names = [sc.effect for sc in rest]
+    say(at, f"beyond {best.effect}: {', '.join(names)} with {best.effect} in the model")
+    opts = {**options, "effects": (*options.get("effects", ()), cand_of[best.effect]),
+            "candidates": [cand_of[n] for n in names], "detect": False, "n_boot": 0,
+            "simulate_angles": False}
+    cond = diagnose(trace, history=ErrorHistory(), cancel=cancel,
+                    progress=lambda frac, text: say(at, f"beyond {best.effect}: {text}"), **opts)
+    got = {sc.effect: sc for sc in cond.ranking if sc.kind == "effect"}
+    explained = []
+    out = []
+    for sc in ranking:
+        c = got.get(sc.effect) if sc.effect in names else None
+        if c is None:
+            out.append(sc)
+            continue
+        rec = {"given": list(cond.effects), "law": c.law, "coefficients": c.coefficients,
+               "gain": c.gain, "gain_same_law": c.gain_same_law,
+               "delta_ic": c.delta_ic, "p_adjusted": c.p_adjusted,
+               "significant": bool(c.significant), "verdict": c.verdict}
+        if c.significant:
+            out.append(replace(sc, beyond=rec))
+        else:
+            explained.append(sc.effect)
+            out.append(replace(sc, significant=False, beyond=rec,
+                               explained_by=(best.effect, *c.explained_by)))
+    return out, {"given": list(cond.effects), "tested": names, "explained": explained,
+                 "law": cond.control["label"]}
 
 
 def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha: float,
@@ -642,9 +715,20 @@ def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha
         else:
             p_text = (f"Holm-adjusted p {sc.p_adjusted:.2g} "
                       f"{'<' if sc.p_adjusted < alpha else '≥'} alpha {alpha:g}")
-    if sc.significant:
+    if sc.explained_by:  # significant alone, not beyond the better effects
+        given = " and ".join(sc.explained_by)
+        why = (sc.beyond or {}).get("verdict", "") or "not significant"
+        alone = "was significant" if calibrated else "passed the screen"
+        text = (f"not significant beyond {given}: with {sc.explained_by[0]} in the model, "
+                f"{why.removeprefix('not significant: ')}; alone it {alone} "
+                f"({'; '.join([*passed, p_text] if p_text else passed)})")
+    elif sc.significant:
         head = "significant: " if calibrated else "passes the screen (uncalibrated: no p-value): "
         text = head + "; ".join([*passed, p_text] if p_text else passed)
+        if sc.beyond:
+            co = ", ".join(f"{k}={v:.4g}" for k, v in sc.beyond.get("coefficients", {}).items())
+            text += (f"; and beyond {' and '.join(sc.beyond['given'])}"
+                     + (f" (then {co})" if co else "") + f": {sc.beyond['verdict']}")
     elif not failed and p_text:
         text = f"not significant: {p_text} (passed the screen: {'; '.join(passed)})"
     else:

@@ -47,6 +47,13 @@ class EffectScore:
     #: "gauss-newton": the θ search's, white noise at a fixed control (understates θ's
     #: spread); "bootstrap": refitted on noise draws of the fitted model (calibrated runs)
     uncertainty_method: Literal["gauss-newton", "bootstrap"] = "gauss-newton"
+    #: significant alone but not once these better-ranked effects are in the model (the
+    #: stepwise test, docs/model.md §5 item 10); empty otherwise
+    explained_by: tuple[str, ...] = ()
+    #: that test's record, for an effect tested beyond the best: ``given`` (the effects put
+    #: in the model first), ``law``, ``coefficients``, ``gain``, ``gain_same_law``, ``delta_ic``,
+    #: ``p_adjusted``, ``significant`` and ``verdict``, as the diagnosis with them in said
+    beyond: dict[str, Any] | None = None
 
     def coefficient_text(self) -> str:
         """``name=value±error, …``, without the ± where there is none (θ = 0 kept)."""
@@ -68,6 +75,7 @@ class EffectScore:
             "p_method": self.p_method,
             "detectable_above": self.detectable_above, "detectability": self.detectability,
             "coefficient_note": self.coefficient_note, "verdict": self.verdict,
+            "explained_by": list(self.explained_by), "beyond": self.beyond,
             "explanation": self.explanation,
         }
 
@@ -166,6 +174,9 @@ class Diagnosis:
     history: ErrorHistory
     params: dict[str, Any]
     calibration: dict[str, Any] = field(default_factory=dict)
+    #: the stepwise test (docs/model.md §5 item 10): ``given``, ``tested``, ``law``,
+    #: ``explained`` and ``seconds``; empty when no second effect needed it
+    beyond_best: dict[str, Any] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     _trace: Trace | None = field(default=None, repr=False)
@@ -246,6 +257,7 @@ class Diagnosis:
             "params": self.params,
             "timings_s": {k: float(v) for k, v in self.timings.items()},
             "calibration": self.calibration,
+            "beyond_best": self.beyond_best,
             "noise_rad": self.calibration.get("noise_rad"),
         }
 
@@ -285,6 +297,8 @@ class Diagnosis:
             name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
             sig = "yes" if s.significant else " no"
             extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""
+            if s.explained_by:
+                extra += f"  (explained by {', '.join(s.explained_by)})"
             pv = "–" if s.p_value is None else f"{s.p_value:.2g}"
             lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
                          f"{s.delta_ic:8.1f} {pv:>8s}  {sig}  {s.law:16s} {co}{extra}")

@@ -540,6 +540,10 @@ def test_rank_add_and_follow_the_trace(session, tmp_path, monkeypatch):
                     + diag.ranking[1:])
     panel._draw(noted)  # a free-law effect's caveat (tests/test_diagnose.py makes a real one)
     assert "**Coefficients:**\n\n- fitted with a &lt;free&gt; law" in panel.ranking_md.content
+    # an effect the best one explains (the stepwise test): the table says so
+    panel._draw(replace(diag, ranking=[replace(s, explained_by=(top.effect,)) if s is other else s
+                                       for s in diag.ranking]))
+    assert f"| no (explained by {top.effect}) |" in panel.ranking_md.content
     panel._draw(diag)
     panel.add(top.effect)
     wait_ranking(session)

@@ -124,6 +124,64 @@ def test_confounded_effects_are_listed(diagnoses):
             assert d.best is None  # never a confident wrong pick
 
 
+def test_what_the_best_explains_is_not_a_second_discovery(diagnoses):
+    """hidden_6 (the paper's law + fluid drag): quadratic damping and viscoelastic memory
+    each take a share of the missing drag force (+48% and +27% alone), but with the best
+    effect in the model neither adds anything. The stepwise test says so; it is the
+    user's own second step (add the best, re-rank the rest), and judged alone both pass."""
+    d = diagnoses("hidden_6")
+    by = {s.effect: s for s in d.ranking}
+    top = d.ranking[0]
+    assert top.effect in ("wall_drag", "fluid_drag") and top.significant
+    rival = by["fluid_drag" if top.effect == "wall_drag" else "wall_drag"]
+    assert rival.significant and not rival.explained_by and rival.beyond is None  # an alternative
+    names = ["quadratic_damping", "viscoelastic_memory"]
+    assert d.beyond_best["given"] == [top.effect] and d.beyond_best["explained"] == names
+    for name in names:
+        s = by[name]
+        assert s.screened and not s.significant and s.explained_by == (top.effect,), d.summary()
+        assert s.beyond["given"] == [top.effect] and s.beyond["significant"] is False
+        assert s.verdict.startswith(f"not significant beyond {top.effect}: with {top.effect} in the model")
+        assert s.gain_same_law >= 0.25 and s.beyond["gain_same_law"] < 0.05
+    assert f"(explained by {top.effect})" in d.summary()
+    js = json.loads(json.dumps(d.to_json()))
+    assert js["beyond_best"]["tested"] == names
+    assert [r["explained_by"] for r in js["ranking"] if r["effect"] in names] == [[top.effect]] * 2
+    trace = load_trace(SAMPLES / "hidden_6.csv")
+    again = diagnose(trace, effects=[top.effect], candidates=names, n_jobs=2, simulate_angles=False)
+    for s in again.ranking:
+        if s.kind == "effect":
+            assert not s.significant
+            assert s.gain_same_law == pytest.approx(by[s.effect].beyond["gain_same_law"], rel=1e-9)
+    alone = diagnose(trace, stepwise=False, n_jobs=2, simulate_angles=False)
+    assert all(s.significant and not s.explained_by for s in alone.ranking if s.effect in names)
+    assert alone.beyond_best == {}
+
+
+def test_a_second_effect_that_is_there_stays_significant():
+    """A smooth-law beat with fluid drag *and* cubic stiffness (k3 = 6e4), the law fixed
+    at its own M = 2 so that only the stepwise step is tested: cubic stiffness is kept, and
+    beyond the drag its k3 comes out right, where alone (the drag missing) it is twice too
+    large."""
+    from cilia_core.effects import make_effect
+    from cilia_core.synthetic import generate_beat, travelling_wave_control
+
+    n = 8
+    extras = [make_effect("fluid_drag").bind({"xi_t": 10.0, "xi_n": 20.0}, n_rods=n),
+              make_effect("cubic_stiffness").bind({"k3": 6e4}, n_rods=n)]
+    beat = generate_beat(travelling_wave_control(n), extras=extras, frames_per_beat=100, n_beats=3,
+                         period_s=0.04, noise_deg=0.15, seed=3)
+    d = diagnose(beat.trace, control="smooth", law_size=2, n_jobs=2, simulate_angles=False)
+    top = d.ranking[0]
+    assert top.effect in ("fluid_drag", "wall_drag") and top.significant, d.summary()
+    cubic = next(s for s in d.ranking if s.effect == "cubic_stiffness")
+    assert cubic.significant and not cubic.explained_by, d.summary()
+    assert cubic.beyond["significant"] and cubic.beyond["given"] == [top.effect]
+    assert cubic.beyond["coefficients"]["k3"] == pytest.approx(6e4, rel=0.05)
+    assert cubic.coefficients["k3"] > 1.5 * 6e4
+    assert "; and beyond " in cubic.verdict and d.beyond_best["explained"] == []
+
+
 def test_free_law_coefficients_carry_a_caveat(diagnoses):
     """hidden_7 (the paper's law + quadratic damping): the effect is found with a free law,
     whose coefficients the benchmarks found off far beyond their ± (b2 −30% here, ±39);
@@ -215,8 +273,10 @@ def test_a_richer_law_counts_against_its_effect():
     """N = 20, the smooth law (M = 2) + fluid drag, 3 beats × 100 frames at 0.1° (the issue
     10 matrix's first draw): wall drag leaves a slightly lower held-out error, but only
     with one more harmonic (smooth M = 3: 40 more parameters) where fluid drag keeps the
-    true M = 2. The ranking counts those parameters (the pairs' IC), so fluid drag is first,
-    with wall drag listed as confounded and no single best effect named."""
+    true M = 2. The ranking counts those parameters (the pairs' IC), so fluid drag is first.
+    Wall drag passes the test alone, but needs the richer law for about fluid drag's error,
+    so it is no rival: judged beyond fluid drag (the stepwise test) it adds nothing, and
+    fluid drag is the single best effect."""
     from cilia_core.effects import make_effect
     from cilia_core.laws import travelling_wave_control
     from cilia_core.synthetic import generate_beat
@@ -231,12 +291,14 @@ def test_a_richer_law_counts_against_its_effect():
     d = diagnose(make_trace(clean.trace.time, phi, period=clean.trace.period), n_jobs=2)
     effects = {s.effect: s for s in d.ranking if s.kind == "effect"}
     fd, wd = effects["fluid_drag"], effects["wall_drag"]
-    assert fd.significant and wd.significant
+    assert fd.significant and wd.screened  # both pass the screen alone
     assert (fd.law, wd.law) == ("smooth M=2", "smooth M=3")
     assert wd.error_after < fd.error_after  # by the error alone, wall drag would be first
     assert fd.delta_ic < wd.delta_ic
-    assert d.ranking[0].effect == "fluid_drag" and "wall_drag" in d.ranking[0].confounded_with
-    assert d.best is None
+    assert not wd.significant and wd.explained_by == ("fluid_drag",), d.summary()
+    assert wd.beyond["given"] == ["fluid_drag"] and wd.beyond["gain_same_law"] < 0.25
+    assert d.ranking[0].effect == "fluid_drag" and "wall_drag" not in d.ranking[0].confounded_with
+    assert d.best is not None and d.best.effect == "fluid_drag"
     assert fd.coefficients["xi_n"] == pytest.approx(20.0, rel=0.15)
 
 
@@ -296,8 +358,84 @@ def test_the_verdict_names_the_test_that_failed():
     fast = verdict_text(_score(significant=True, gain_same_law=0.4, screened=True),
                         **{**kw, "calibrated": False})
     assert fast.startswith("passes the screen (uncalibrated: no p-value): ΔIC −1409.0")
+    # the stepwise test: significant alone, not with the best effect in the model
+    beyond = dict(given=["wall_drag"], coefficients={"b2": 58.7}, significant=False,
+                  verdict="not significant: ΔIC −3.4 > −10; gain +0.2% over its law without it, "
+                          "under the 25% floor")
+    explained = verdict_text(_score(p_adjusted=1e-9, explained_by=("wall_drag",), beyond=beyond,
+                                    **screened), **kw)
+    assert explained == ("not significant beyond wall_drag: with wall_drag in the model, ΔIC −3.4 > "
+                         "−10; gain +0.2% over its law without it, under the 25% floor; alone it was "
+                         "significant (ΔIC −1409.0 ≤ −10; lower error in 3 of 3 held-out folds; gain "
+                         "+40.0% over its law without it, ≥ the 25% floor; Holm-adjusted p 1e-09 < "
+                         "alpha 0.01)"), explained
+    kept = verdict_text(_score(significant=True, p_adjusted=1e-9, **screened, beyond={
+        **beyond, "significant": True, "verdict": "significant: ΔIC −99.0 ≤ −10"}), **kw)
+    assert kept.endswith("< alpha 0.01; and beyond wall_drag (then b2=58.7): significant: ΔIC −99.0 "
+                         "≤ −10"), kept
     control = verdict_text(_score(kind="control", delta_ic=42.0), **kw)
     assert control.startswith("more control, not an effect: ΔIC +42.0 against the law used, which "
                               "the criterion preferred"), control
     given = verdict_text(_score(kind="control", delta_ic=-3.0), **kw)  # law_size fixed the base
     assert "ΔIC −3.0 against the law used (given, not chosen" in given, given
+
+
+def test_cli_marginal_turns_the_stepwise_test_off(diagnose_spy, capsys):
+    """`cilia diagnose` judges beyond the best by default; `--marginal` judges each alone."""
+    import cilia_core.cli as cli
+
+    seen = diagnose_spy
+    assert cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", "--no-progress"]) in (0, 1)
+    assert seen["stepwise"] is True
+    seen.clear()
+    assert cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", "--marginal",
+                     "--no-progress"]) in (0, 1)
+    assert seen["stepwise"] is False
+    capsys.readouterr()
+
+
+def test_which_effects_the_stepwise_test_judges_again(monkeypatch):
+    """Those the best is told apart from, and a rival that needs a richer law for about the
+    same error; not a rival with a pair no richer than the best's (an alternative), nor an
+    effect that is not significant alone."""
+    import importlib
+    import types
+
+    dg = importlib.import_module("cilia_core.diagnose")  # the module (the package exports the function)
+    seen = {}
+
+    def fake(trace, **kw):
+        seen.update(kw)
+        ranking = [_score(effect=e.name, significant=e.name == "cubic_stiffness",
+                          verdict=f"verdict of {e.name}") for e in kw["candidates"]]
+        return types.SimpleNamespace(ranking=ranking, effects=("fluid_drag",),
+                                     control={"label": "smooth M=2"})
+
+    monkeypatch.setattr(dg, "diagnose", fake)
+    cand = dg.make_effects(["fluid_drag", "wall_drag", "quadratic_damping", "cubic_stiffness",
+                            "viscoelastic_memory"])
+    ranking = [
+        _score(effect="fluid_drag", significant=True, delta_ic=-900.0, n_params=-79, error_after=0.10),
+        _score(effect="wall_drag", significant=True, delta_ic=-880.0, n_params=-79, error_after=0.101),
+        _score(effect="viscoelastic_memory", significant=True, delta_ic=-500.0, n_params=1,
+               error_after=0.102),  # about the same error, 80 more parameters
+        _score(effect="cubic_stiffness", significant=True, delta_ic=-400.0, n_params=-79, error_after=0.2),
+        _score(effect="quadratic_damping", significant=False, delta_ic=-300.0, n_params=-79,
+               error_after=0.3),
+    ]
+
+    def told_apart(a, b):
+        return a.error_after * 1.1 < b.error_after
+
+    out, rec = dg._beyond_best(ranking, cand, told_apart, None, {"effects": ()}, say=lambda *a: None,
+                               at=0.5, cancel=None)
+    assert [e.name for e in seen["candidates"]] == ["viscoelastic_memory", "cubic_stiffness"]
+    assert [e.name for e in seen["effects"]] == ["fluid_drag"]
+    assert rec["tested"] == ["viscoelastic_memory", "cubic_stiffness"]
+    assert rec["explained"] == ["viscoelastic_memory"]
+    by = {s.effect: s for s in out}
+    assert by["wall_drag"].significant and by["wall_drag"].beyond is None  # an alternative
+    assert not by["viscoelastic_memory"].significant
+    assert by["viscoelastic_memory"].explained_by == ("fluid_drag",)
+    assert by["cubic_stiffness"].significant and by["cubic_stiffness"].beyond["significant"]
+    assert by["quadratic_damping"] == ranking[4]  # not significant alone: not judged again
