@@ -508,9 +508,10 @@ def diagnose(
     beyond: dict[str, Any] = {}
     if stepwise:
         t0 = time.perf_counter()
+        left = float(calibration_budget) - float(calib.get("seconds", 0.0))
         ranking, beyond = _beyond_best(ranking, cand, told_apart, trace, options, say=say,
                                        at=shown[0] if not calibrate else cal_end - BOOT_SHARE,
-                                       cancel=cancel)
+                                       cancel=cancel, budget=left)
         if beyond:
             beyond["seconds"] = time.perf_counter() - t0
             timings["beyond_best"] = beyond["seconds"]
@@ -639,7 +640,8 @@ def diagnose(
 
 
 def _beyond_best(ranking: list[EffectScore], cand: list[Effect], told_apart, trace: Trace,
-                 options: dict[str, Any], *, say, at: float, cancel) -> tuple[list[EffectScore], dict]:
+                 options: dict[str, Any], *, say, at: float, cancel,
+                 budget: float | None = None) -> tuple[list[EffectScore], dict]:
     """The stepwise test: the other significant effects, judged with the best one in the model.
 
     The best is the significant effect with the lowest pair IC (the ranking's order). Those
@@ -666,6 +668,8 @@ def _beyond_best(ranking: list[EffectScore], cand: list[Effect], told_apart, tra
     opts = {**options, "effects": (*options.get("effects", ()), cand_of[best.effect]),
             "candidates": [cand_of[n] for n in names], "detect": False, "n_boot": 0,
             "simulate_angles": False}
+    if budget is not None:  # what the first calibration left of the budget (an effect whose
+        opts["calibration_budget"] = max(budget, 1.0)  # null beats run out is not judged)
     cond = diagnose(trace, history=ErrorHistory(), cancel=cancel,
                     progress=lambda frac, text: say(at, f"beyond {best.effect}: {text}"), **opts)
     got = {sc.effect: sc for sc in cond.ranking if sc.kind == "effect"}

@@ -427,8 +427,10 @@ def test_which_effects_the_stepwise_test_judges_again(monkeypatch):
     def told_apart(a, b):
         return a.error_after * 1.1 < b.error_after
 
-    out, rec = dg._beyond_best(ranking, cand, told_apart, None, {"effects": ()}, say=lambda *a: None,
-                               at=0.5, cancel=None)
+    out, rec = dg._beyond_best(ranking, cand, told_apart, None,
+                               {"effects": (), "calibration_budget": 1800.0},
+                               say=lambda *a: None, at=0.5, cancel=None, budget=1200.0)
+    assert seen["calibration_budget"] == 1200.0  # what the first calibration left
     assert [e.name for e in seen["candidates"]] == ["viscoelastic_memory", "cubic_stiffness"]
     assert [e.name for e in seen["effects"]] == ["fluid_drag"]
     assert rec["tested"] == ["viscoelastic_memory", "cubic_stiffness"]

@@ -32,6 +32,7 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 FIT_TIMEOUT_MS = 60_000
+RANK_TIMEOUT_MS = 240_000  # a trajectory-space diagnosis of 8 rods: 20-120 s on 2 loaded cores
 
 
 
@@ -127,6 +128,17 @@ class AppPage:
                 return status
             self.page.wait_for_timeout(150)
         raise AssertionError(f"fit did not finish; status: {status!r}")
+
+    def rank(self, trace: Path):
+        """Load ``trace``, wait for its fit, rank the effects; returns the first Add button."""
+        self.tab("Data")
+        self.page.locator("input[type=file]").first.set_input_files(str(trace))
+        self.wait_fit(contains=trace.name)
+        self.tab("Effects")
+        self.page.get_by_role("button", name="Rank effects").click()
+        add = self.page.get_by_role("button", name=re.compile("^Add ")).first
+        add.wait_for(timeout=RANK_TIMEOUT_MS)
+        return add
 
     def tab(self, name: str) -> None:
         self.page.get_by_role("tab", name=name).click()

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from make_traces import write_frames
 
-from .conftest import AppPage, artifacts_dir
+from .conftest import RANK_TIMEOUT_MS, AppPage, artifacts_dir
 
 pytestmark = pytest.mark.e2e
 
@@ -143,20 +143,13 @@ def test_two_tabs_are_isolated(browser, app_url, tmp_path: Path):
         ctx_b.close()
 
 
-RANK_TIMEOUT_MS = 240_000  # a trajectory-space diagnosis of 8 rods: 20-120 s on 2 loaded cores
 
 
 def test_add_effect_makes_error_fall(app_page: AppPage, tmp_path: Path):
     """On hidden_3, quadratic damping ranks first and significant; adding it lowers the held-out
     error (issue 4); a new trace then clears the ranking and its Add buttons (issue 14)."""
     page = app_page.page
-    app_page.tab("Data")
-    page.locator("input[type=file]").first.set_input_files(str(ROOT / "sample_data" / "hidden_3.csv"))
-    app_page.wait_fit(contains="hidden_3.csv")
-    app_page.tab("Effects")
-    page.get_by_role("button", name="Rank effects").click()
-    add = page.get_by_role("button", name=re.compile("^Add ")).first
-    add.wait_for(timeout=RANK_TIMEOUT_MS)
+    add = app_page.rank(ROOT / "sample_data" / "hidden_3.csv")
     page.get_by_text(re.compile(r"Control law: .+ \(lowest IC of \d+ laws scored\)")).first.wait_for()
     ranking = page.locator("table", has=page.locator("th", has_text="confounded with"))
     first = ranking.locator("tbody tr").first.locator("td").all_inner_texts()
@@ -194,6 +187,20 @@ def test_add_effect_makes_error_fall(app_page: AppPage, tmp_path: Path):
     assert page.get_by_role("button", name=re.compile("^Add ")).count() == 0, "no Add button of the old trace"
     page.get_by_text("previous ranking was for another trace").first.wait_for(timeout=10_000)
     app_page.shot("11-ranking-cleared")
+
+
+def test_what_the_best_explains_reads_explained_by(app_page: AppPage):
+    """On hidden_6 (the paper's law + fluid drag) quadratic damping passes the test alone,
+    but not with the best drag in the model: the table and its *why* say so (the stepwise
+    test, docs/model.md §5 item 10)."""
+    page = app_page.page
+    app_page.rank(ROOT / "sample_data" / "hidden_6.csv")
+    ranking = page.locator("table", has=page.locator("th", has_text="confounded with"))
+    row = ranking.locator("tbody tr", has=page.locator("td", has_text="quadratic_damping")).first
+    cells = row.locator("td").all_inner_texts()
+    assert re.fullmatch(r"no \(explained by (wall|fluid)_drag\)", cells[8]), cells
+    page.get_by_text(re.compile(r"quadratic_damping: not significant beyond (wall|fluid)_drag: with "
+                                r"(wall|fluid)_drag in the model")).first.wait_for()
 
 
 def test_refined_ranking_says_so_and_add_keeps_it(app_page: AppPage, tmp_path: Path):
