@@ -487,12 +487,11 @@ def diagnose(
 
     # calibration: the screened effects' gains against null beats of the model without them
     calib: dict[str, Any] = {"calibrated": False, "alpha": float(alpha)}
-    whole = clean_of = null_lam = None
-    cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
-    fold_chords = [f.chords for f in folds]  # the null beats' refinement Jacobians
-    cal_end = 0.9 if detect else 0.98  # the bar after the null beats and the ± bootstrap
     if calibrate:
         t0 = time.perf_counter()
+        cal_end = 0.9 if detect else 0.98  # the bar after the null beats and the ± bootstrap
+        cycles = (trace.time - trace.time[0]) / per  # each frame's time in cycles
+        fold_chords = [f.chords for f in folds]  # the null beats' refinement Jacobians
         record, made = calibrate_ranking(
             ranking, cand, law_specs, law_res, phase, phi_frames, bidx, complete, included,
             inc_theta, n_obs=n_obs, n_null=int(n_null), alpha=float(alpha), seed=int(seed),
