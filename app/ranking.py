@@ -388,7 +388,7 @@ class RankingPanel:
             rows.append(
                 f"| {score.effect} | {score.kind} | {score.law} | {score.error_before:.4g} | "
                 f"{score.error_after:.4g} | {score.gain:+.1%} | {score.delta_ic:+.1f} | {pv} | "
-                f"{'**yes**' if score.significant else explained_by(score)} | {det} | "
+                f"{'**yes**' if score.significant else why_not_significant(score)} | {det} | "
                 f"{', '.join(score.confounded_with) or '–'} | "
                 f"{html.escape(score.coefficient_text()) or '–'} |"
             )
@@ -472,9 +472,9 @@ class RankingPanel:
         self.worker.close()
 
 
-def explained_by(score: Any) -> str:
-    """The significant column of an effect that is not: why, when the best one explains it."""
-    return f"no (explained by {', '.join(score.explained_by)})" if score.explained_by else "no"
+def why_not_significant(score: Any) -> str:
+    """The significant column of an effect that is not: why, when the stepwise test says."""
+    return f"no ({score.step_note()})" if score.step_note() else "no"
 
 
 def _included_text(diagnosis: Any) -> str:

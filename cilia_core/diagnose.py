@@ -56,7 +56,7 @@ from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .failures import where_it_fails
 from .null_test import NOT_JUDGED, NOT_TESTABLE, calibrate_ranking
 from .pipeline import check_params, input_problems, resolve_period
-from .problems import HELD_OUT_MAX, Problem
+from .problems import HELD_OUT_MAX, Problem, problems_json
 from .scores import (
     Diagnosis,
     EffectScore,
@@ -117,6 +117,8 @@ FREE_LAW_NOTE = (
     "at 3 beats, such coefficients came out up to 170% off in the benchmarks, far beyond their "
     "± (a bootstrap ± resamples only the noise, not the free law's own error): read them as an "
     "order of magnitude (docs/model.md, 'Limits under a piecewise-constant law')")
+#: a stepwise rerun with one of these problems judges nothing (docs/model.md §5 item 10)
+RERUN_FAILS = ("forward_failed", "heldout_error_high")
 CONFOUND_RATIO = 1.10  # a candidate is told apart only if its error is 10% lower, in every fold
 DEFAULT_NULL_REPLICATES = 100
 DEFAULT_ALPHA = 0.01
@@ -609,6 +611,11 @@ def diagnose(
         problems.append(Problem("forward_failed", (
             f"the forward simulation failed in {scores[kbest].failed_runs} held-out fold(s) "
             f"under every law tried")))
+    if beyond.get("problems"):
+        problems.append(Problem("stepwise_failed", (
+            f"{', '.join(beyond['not_judged'])} (significant alone) could not be judged beyond "
+            f"{beyond['given'][-1]}, so not significant: the diagnosis with it in the model "
+            "had " + "; ".join(f"{p['kind']}: {p['message']}" for p in beyond["problems"]))))
     if len(complete) < 2:
         problems.append(Problem("single_beat", (
             "one complete beat only: the folds are even and odd frames of the same beat, "
@@ -672,24 +679,40 @@ def _beyond_best(ranking: list[EffectScore], cand: list[Effect], told_apart, tra
     cond = diagnose(trace, history=ErrorHistory(), cancel=cancel,
                     progress=lambda frac, text: say(at, f"beyond {best.effect}: {text}"), **opts)
     got = {sc.effect: sc for sc in cond.ranking if sc.kind == "effect"}
-    explained = []
+    # a rerun that failed (no law it could simulate, or one worse than the mean shape)
+    # judges nothing: its "not significant" would say nothing about the effect
+    fails = [p for p in cond.problems if p.kind in RERUN_FAILS]
+    explained, not_judged = [], []
     out = []
     for sc in ranking:
-        c = got.get(sc.effect) if sc.effect in names else None
-        if c is None:
+        if sc.effect not in names:
             out.append(sc)
             continue
-        rec = {"given": list(cond.effects), "law": c.law, "coefficients": c.coefficients,
-               "gain": c.gain, "gain_same_law": c.gain_same_law,
-               "delta_ic": c.delta_ic, "p_adjusted": c.p_adjusted,
-               "significant": bool(c.significant), "verdict": c.verdict}
-        if c.significant:
+        c = got.get(sc.effect)
+        rec = {"given": list(cond.effects), "judged": True}
+        if c is not None:
+            rec.update(law=c.law, coefficients=c.coefficients, gain=c.gain,
+                       gain_same_law=c.gain_same_law, delta_ic=c.delta_ic,
+                       p_adjusted=c.p_adjusted, significant=bool(c.significant), verdict=c.verdict)
+        why = (f"the diagnosis with {best.effect} in the model failed ("
+               + "; ".join(p.message for p in fails) + ")" if fails
+               else "the diagnosis with it in the model did not rank it" if c is None
+               else c.p_method if NOT_JUDGED in c.p_method or NOT_TESTABLE in c.p_method
+               else c.beyond["why_not_judged"] if c.beyond and c.beyond.get("judged") is False
+               else "")  # the last: that diagnosis's own stepwise step could not judge it
+        if why:  # a discovery must pass both tests: one not judged by the second is none
+            not_judged.append(sc.effect)
+            out.append(replace(sc, significant=False,
+                               beyond={**rec, "judged": False, "why_not_judged": why}))
+        elif c.significant:
             out.append(replace(sc, beyond=rec))
         else:
             explained.append(sc.effect)
             out.append(replace(sc, significant=False, beyond=rec,
                                explained_by=(best.effect, *c.explained_by)))
+    nested = [p for p in cond.problems if p.kind == "stepwise_failed"]  # its own step's
     return out, {"given": list(cond.effects), "tested": names, "explained": explained,
+                 "not_judged": not_judged, "problems": problems_json([*fails, *nested]),
                  "law": cond.control["label"]}
 
 
@@ -718,7 +741,12 @@ def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha
         else:
             p_text = (f"Holm-adjusted p {sc.p_adjusted:.2g} "
                       f"{'<' if sc.p_adjusted < alpha else '≥'} alpha {alpha:g}")
-    if sc.explained_by:  # significant alone, not beyond the better effects
+    if sc.beyond and sc.beyond.get("judged") is False:  # the stepwise test could not judge it
+        alone = "was significant" if calibrated else "passed the screen"
+        text = (f"not significant: not judged beyond {' and '.join(sc.beyond['given'])}: "
+                f"{sc.beyond['why_not_judged']}; alone it {alone} "
+                f"({'; '.join([*passed, p_text] if p_text else passed)})")
+    elif sc.explained_by:  # significant alone, not beyond the better effects
         given = " and ".join(sc.explained_by)
         why = (sc.beyond or {}).get("verdict", "") or "not significant"
         alone = "was significant" if calibrated else "passed the screen"

@@ -52,6 +52,8 @@ KINDS: dict[str, str] = {
     "model predicts the motion worse than the mean shape does)",
     "forward_failed": "diagnosis: the forward simulation failed in a held-out fold of the "
     "chosen law",
+    "stepwise_failed": "diagnosis: the rerun with the best effect in the model failed, so the "
+    "effects it was to judge again are not judged, and not significant",
     "single_beat": "diagnosis: one complete beat only, so the folds are its even and odd "
     "frames and cannot show beat-to-beat differences",
 }

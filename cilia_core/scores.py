@@ -52,8 +52,17 @@ class EffectScore:
     explained_by: tuple[str, ...] = ()
     #: that test's record, for an effect tested beyond the best: ``given`` (the effects put
     #: in the model first), ``law``, ``coefficients``, ``gain``, ``gain_same_law``, ``delta_ic``,
-    #: ``p_adjusted``, ``significant`` and ``verdict``, as the diagnosis with them in said
+    #: ``p_adjusted``, ``significant`` and ``verdict``, as the diagnosis with them in said;
+    #: ``judged`` false (and ``why_not_judged``) when that diagnosis could not judge it
     beyond: dict[str, Any] | None = None
+
+    def step_note(self) -> str:
+        """What the stepwise test made of it, in a few words ("" when it did not judge it)."""
+        if self.explained_by:
+            return f"explained by {', '.join(self.explained_by)}"
+        if self.beyond and self.beyond.get("judged") is False:
+            return f"not judged beyond {' and '.join(self.beyond['given'])}"
+        return ""
 
     def coefficient_text(self) -> str:
         """``name=value±error, …``, without the ± where there is none (θ = 0 kept)."""
@@ -175,7 +184,8 @@ class Diagnosis:
     params: dict[str, Any]
     calibration: dict[str, Any] = field(default_factory=dict)
     #: the stepwise test (docs/model.md §5 item 10): ``given``, ``tested``, ``law``,
-    #: ``explained`` and ``seconds``; empty when no second effect needed it
+    #: ``explained``, ``not_judged``, ``problems`` (the rerun's failures) and ``seconds``;
+    #: empty when no second effect needed it
     beyond_best: dict[str, Any] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
@@ -297,8 +307,8 @@ class Diagnosis:
             name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
             sig = "yes" if s.significant else " no"
             extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""
-            if s.explained_by:
-                extra += f"  (explained by {', '.join(s.explained_by)})"
+            if s.step_note():
+                extra += f"  ({s.step_note()})"
             pv = "–" if s.p_value is None else f"{s.p_value:.2g}"
             lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
                          f"{s.delta_ic:8.1f} {pv:>8s}  {sig}  {s.law:16s} {co}{extra}")

@@ -373,6 +373,12 @@ def test_the_verdict_names_the_test_that_failed():
         **beyond, "significant": True, "verdict": "significant: ΔIC −99.0 ≤ −10"}), **kw)
     assert kept.endswith("< alpha 0.01; and beyond wall_drag (then b2=58.7): significant: ΔIC −99.0 "
                          "≤ −10"), kept
+    unjudged = verdict_text(_score(p_adjusted=1e-9, **screened, beyond={
+        "given": ["wall_drag"], "judged": False,
+        "why_not_judged": "the diagnosis with wall_drag in the model failed (x)"}), **kw)
+    assert unjudged.startswith("not significant: not judged beyond wall_drag: the diagnosis with "
+                               "wall_drag in the model failed (x); alone it was significant (ΔIC "
+                               "−1409.0 ≤ −10;"), unjudged
     control = verdict_text(_score(kind="control", delta_ic=42.0), **kw)
     assert control.startswith("more control, not an effect: ΔIC +42.0 against the law used, which "
                               "the criterion preferred"), control
@@ -409,7 +415,7 @@ def test_which_effects_the_stepwise_test_judges_again(monkeypatch):
         ranking = [_score(effect=e.name, significant=e.name == "cubic_stiffness",
                           verdict=f"verdict of {e.name}") for e in kw["candidates"]]
         return types.SimpleNamespace(ranking=ranking, effects=("fluid_drag",),
-                                     control={"label": "smooth M=2"})
+                                     control={"label": "smooth M=2"}, problems=[])
 
     monkeypatch.setattr(dg, "diagnose", fake)
     cand = dg.make_effects(["fluid_drag", "wall_drag", "quadratic_damping", "cubic_stiffness",
@@ -441,3 +447,112 @@ def test_which_effects_the_stepwise_test_judges_again(monkeypatch):
     assert by["viscoelastic_memory"].explained_by == ("fluid_drag",)
     assert by["cubic_stiffness"].significant and by["cubic_stiffness"].beyond["significant"]
     assert by["quadratic_damping"] == ranking[4]  # not significant alone: not judged again
+
+
+def test_an_effect_the_rerun_cannot_judge_is_not_said_to_be_explained(monkeypatch):
+    """A rerun that failed (forward_failed under every law) or whose null beats ran out
+    judges nothing: the effect is not significant (a discovery must pass both tests), but
+    neither is it "explained by" the best, and it says why."""
+    import importlib
+    import types
+
+    from app.ranking import why_not_significant
+    from cilia_core.null_test import NOT_JUDGED
+    from cilia_core.problems import Problem
+
+    dg = importlib.import_module("cilia_core.diagnose")
+    cand = dg.make_effects(["fluid_drag", "quadratic_damping", "viscoelastic_memory"])
+    ranking = [
+        _score(effect="fluid_drag", significant=True, delta_ic=-900.0, error_after=0.1),
+        _score(effect="quadratic_damping", significant=True, delta_ic=-500.0, error_after=0.2),
+        _score(effect="viscoelastic_memory", significant=True, delta_ic=-400.0, error_after=0.3),
+    ]
+    late = f"calibration incomplete: 3 of 100 null beats within the 1 s budget, so {NOT_JUDGED}"
+    failed = Problem("forward_failed", "the forward simulation failed in 3 held-out fold(s) "
+                                       "under every law tried")
+
+    def run(problems, p_method):
+        def fake(trace, **kw):
+            rk = [_score(effect="quadratic_damping", p_method=p_method),
+                  _score(effect="viscoelastic_memory")]
+            return types.SimpleNamespace(ranking=rk, effects=("fluid_drag",), problems=problems,
+                                         control={"label": "free L=10"})
+
+        monkeypatch.setattr(dg, "diagnose", fake)
+        out, rec = dg._beyond_best(ranking, cand, lambda a, b: True, None, {"effects": ()},
+                                   say=lambda *a: None, at=0.5, cancel=None)
+        return {s.effect: s for s in out}, rec
+
+    by, rec = run([failed, Problem("single_beat", "one beat")], "")
+    assert rec["not_judged"] == ["quadratic_damping", "viscoelastic_memory"]
+    assert rec["explained"] == [] and rec["problems"] == [failed.to_json()]  # only the failure
+    for name in rec["not_judged"]:
+        s = by[name]
+        assert not s.significant and s.explained_by == () and s.beyond["judged"] is False
+        assert s.beyond["why_not_judged"] == f"the diagnosis with fluid_drag in the model failed ({failed.message})"
+        assert s.step_note() == "not judged beyond fluid_drag"
+        assert why_not_significant(s) == "no (not judged beyond fluid_drag)"
+    assert by["fluid_drag"] == ranking[0]
+    # no failure, but the damping's null beats ran out: it alone is not judged
+    by, rec = run([], late)
+    assert rec["not_judged"] == ["quadratic_damping"] and rec["explained"] == ["viscoelastic_memory"]
+    assert by["quadratic_damping"].beyond["why_not_judged"] == late
+    assert by["quadratic_damping"].explained_by == () and not by["quadratic_damping"].significant
+    assert by["viscoelastic_memory"].explained_by == ("fluid_drag",)
+    assert by["viscoelastic_memory"].beyond["judged"] is True
+    assert why_not_significant(by["viscoelastic_memory"]) == "no (explained by fluid_drag)"
+    assert rec["problems"] == []
+    # the rerun's own stepwise step could not judge the memory beyond its best (the damping)
+    nested = {"given": ["fluid_drag", "quadratic_damping"], "judged": False, "why_not_judged": "y"}
+
+    inner = Problem("stepwise_failed", "viscoelastic_memory (significant alone) could not be judged")
+
+    def fake(trace, **kw):
+        rk = [_score(effect="quadratic_damping", significant=True),
+              _score(effect="viscoelastic_memory", beyond=nested)]
+        return types.SimpleNamespace(ranking=rk, effects=("fluid_drag",), problems=[inner],
+                                     control={"label": "free L=10"})
+
+    monkeypatch.setattr(dg, "diagnose", fake)
+    out, rec = dg._beyond_best(ranking, cand, lambda a, b: True, None, {"effects": ()},
+                               say=lambda *a: None, at=0.5, cancel=None)
+    assert rec["not_judged"] == ["viscoelastic_memory"] and rec["explained"] == []
+    assert out[2].beyond["why_not_judged"] == "y" and out[2].explained_by == ()
+    assert rec["problems"] == [inner.to_json()]  # so this diagnosis is flagged too
+    assert out[1].significant and out[1].beyond["judged"] is True
+
+
+def test_a_failed_rerun_is_a_problem_of_the_diagnosis(monkeypatch):
+    """The real rerun on hidden_6, with a failure put into what it returns: the diagnosis
+    is not ok (stepwise_failed), the summary and the JSON say "not judged", not "explained"."""
+    import dataclasses
+    import importlib
+
+    from cilia_core.problems import Problem
+
+    dg = importlib.import_module("cilia_core.diagnose")
+    real = dg.diagnose
+    message = "held-out trajectory error 1.2 > 1: injected"
+
+    def failing(trace, **kw):
+        d = real(trace, **kw)
+        return dataclasses.replace(d, problems=[*d.problems, Problem("heldout_error_high", message)])
+
+    monkeypatch.setattr(dg, "diagnose", failing)  # what the stepwise step calls
+    names = ["wall_drag", "quadratic_damping", "viscoelastic_memory"]
+    d = real(load_trace(SAMPLES / "hidden_6.csv"), candidates=names, n_jobs=2, simulate_angles=False)
+    assert d.ranking[0].effect == "wall_drag" and d.ranking[0].significant, d.summary()
+    assert d.beyond_best["not_judged"] == names[1:] and d.beyond_best["explained"] == []
+    assert [p.kind for p in d.problems] == ["stepwise_failed"] and not d.ok
+    assert d.problems[0].message == (
+        "quadratic_damping, viscoelastic_memory (significant alone) could not be judged beyond "
+        f"wall_drag, so not significant: the diagnosis with it in the model had heldout_error_high: {message}")
+    by = {s.effect: s for s in d.ranking}
+    for name in names[1:]:
+        assert not by[name].significant and by[name].explained_by == ()
+        assert by[name].verdict.startswith("not significant: not judged beyond wall_drag: the "
+                                           f"diagnosis with wall_drag in the model failed ({message})")
+    assert "(not judged beyond wall_drag)" in d.summary() and "explained by" not in d.summary()
+    js = json.loads(json.dumps(d.to_json()))
+    assert js["beyond_best"]["problems"] == [{"kind": "heldout_error_high", "message": message}]
+    assert js["problems"][0]["kind"] == "stepwise_failed"
