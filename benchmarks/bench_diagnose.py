@@ -191,6 +191,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                     detectable = (own.detectable_above or {}).get(MAIN[truth], np.nan)
                 cal = d.calibration.get("seconds", 0.0) if d.calibration else 0.0
                 row["explained"] = ";".join(s.effect for s in effs if s.explained_by)
+                row["not_judged"] = ";".join(d.beyond_best.get("not_judged", []))
                 row |= dict(coef_err=err, coef_err_main=err_main, fast_seconds=round(secs - cal, 1),
                             seconds=round(secs, 1), base_error=d.base_error, p_values=p_values(effs))
                 if args.detect:  # the truth's main coefficient at 80% power, beside its value
