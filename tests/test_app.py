@@ -29,6 +29,7 @@ from app.fitting import FitParams, FitService, LatestOnlyWorker  # noqa: E402
 from app.loading import load_trace_file  # noqa: E402
 from app.server import CiliaApp, is_loopback  # noqa: E402
 from app.session import Session  # noqa: E402
+from cilia_core.problems import Problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_data" / "ciliary_beat.csv"
@@ -544,6 +545,14 @@ def test_rank_add_and_follow_the_trace(session, tmp_path, monkeypatch):
     panel._draw(replace(diag, ranking=[replace(s, explained_by=(top.effect,)) if s is other else s
                                        for s in diag.ranking]))
     assert f"| no (explained by {top.effect}) |" in panel.ranking_md.content
+    # one the stepwise rerun could not judge, and the failed rerun's problem
+    unjudged = {"given": [top.effect], "judged": False, "why_not_judged": "the diagnosis failed"}
+    panel._draw(replace(diag, ranking=[replace(s, beyond=unjudged) if s is other else s
+                                       for s in diag.ranking],
+                        problems=[Problem("stepwise_failed", f"{other.effect} could not be judged")]))
+    assert f"| no (not judged beyond {top.effect}) |" in panel.ranking_md.content
+    assert "Diagnosis not ok: 1 problem" in panel.ranking_md.content
+    assert f"`stepwise_failed`: {other.effect} could not be judged" in panel.ranking_md.content
     panel._draw(diag)
     panel.add(top.effect)
     wait_ranking(session)
