@@ -474,7 +474,8 @@ class RankingPanel:
 
 def why_not_significant(score: Any) -> str:
     """The significant column of an effect that is not: why, when the stepwise test says."""
-    return f"no ({score.step_note()})" if score.step_note() else "no"
+    note = score.step_note()
+    return f"no ({note})" if note else "no"
 
 
 def _included_text(diagnosis: Any) -> str:

@@ -54,7 +54,7 @@ from .detect import Detectability, detectability
 from .effects import EFFECTS, Effect, make_effect, make_effects
 from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .failures import where_it_fails
-from .null_test import NOT_JUDGED, NOT_TESTABLE, calibrate_ranking
+from .null_test import calibrate_ranking, was_judged
 from .pipeline import check_params, input_problems, resolve_period
 from .problems import HELD_OUT_MAX, Problem, problems_json
 from .scores import (
@@ -694,12 +694,7 @@ def _beyond_best(ranking: list[EffectScore], cand: list[Effect], told_apart, tra
             rec.update(law=c.law, coefficients=c.coefficients, gain=c.gain,
                        gain_same_law=c.gain_same_law, delta_ic=c.delta_ic,
                        p_adjusted=c.p_adjusted, significant=bool(c.significant), verdict=c.verdict)
-        why = (f"the diagnosis with {best.effect} in the model failed ("
-               + "; ".join(p.message for p in fails) + ")" if fails
-               else "the diagnosis with it in the model did not rank it" if c is None
-               else c.p_method if NOT_JUDGED in c.p_method or NOT_TESTABLE in c.p_method
-               else c.beyond["why_not_judged"] if c.beyond and c.beyond.get("judged") is False
-               else "")  # the last: that diagnosis's own stepwise step could not judge it
+        why = _why_not_judged(c, fails, best.effect)
         if why:  # a discovery must pass both tests: one not judged by the second is none
             not_judged.append(sc.effect)
             out.append(replace(sc, significant=False,
@@ -714,6 +709,20 @@ def _beyond_best(ranking: list[EffectScore], cand: list[Effect], told_apart, tra
     return out, {"given": list(cond.effects), "tested": names, "explained": explained,
                  "not_judged": not_judged, "problems": problems_json([*fails, *nested]),
                  "law": cond.control["label"]}
+
+
+def _why_not_judged(c: EffectScore | None, fails: list[Problem], best: str) -> str:
+    """Why the stepwise rerun could not judge an effect (its entry there ``c``); "" if it did."""
+    if fails:
+        return (f"the diagnosis with {best} in the model failed ("
+                + "; ".join(p.message for p in fails) + ")")
+    if c is None:
+        return "the diagnosis with it in the model did not rank it"
+    if not was_judged(c.p_method):  # its null beats ran out, or its null model failed
+        return c.p_method
+    if c.beyond and c.beyond.get("judged") is False:  # that diagnosis's own stepwise step
+        return c.beyond["why_not_judged"]
+    return ""
 
 
 def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha: float,
@@ -736,26 +745,24 @@ def verdict_text(sc: EffectScore, *, min_delta_ic: float, min_gain: float, alpha
     failed = [text for ok, text in tests if not ok]
     p_text = ""
     if sc.p_adjusted is not None:
-        if NOT_JUDGED in sc.p_method or NOT_TESTABLE in sc.p_method:
+        if not was_judged(sc.p_method):
             p_text = sc.p_method
         else:
             p_text = (f"Holm-adjusted p {sc.p_adjusted:.2g} "
                       f"{'<' if sc.p_adjusted < alpha else '≥'} alpha {alpha:g}")
+    screen = "; ".join([*passed, p_text] if p_text else passed)  # what it passed alone
+    alone = f"alone it {'was significant' if calibrated else 'passed the screen'} ({screen})"
     if sc.beyond and sc.beyond.get("judged") is False:  # the stepwise test could not judge it
-        alone = "was significant" if calibrated else "passed the screen"
         text = (f"not significant: not judged beyond {' and '.join(sc.beyond['given'])}: "
-                f"{sc.beyond['why_not_judged']}; alone it {alone} "
-                f"({'; '.join([*passed, p_text] if p_text else passed)})")
+                f"{sc.beyond['why_not_judged']}; {alone}")
     elif sc.explained_by:  # significant alone, not beyond the better effects
         given = " and ".join(sc.explained_by)
         why = (sc.beyond or {}).get("verdict", "") or "not significant"
-        alone = "was significant" if calibrated else "passed the screen"
         text = (f"not significant beyond {given}: with {sc.explained_by[0]} in the model, "
-                f"{why.removeprefix('not significant: ')}; alone it {alone} "
-                f"({'; '.join([*passed, p_text] if p_text else passed)})")
+                f"{why.removeprefix('not significant: ')}; {alone}")
     elif sc.significant:
         head = "significant: " if calibrated else "passes the screen (uncalibrated: no p-value): "
-        text = head + "; ".join([*passed, p_text] if p_text else passed)
+        text = head + screen
         if sc.beyond:
             co = ", ".join(f"{k}={v:.4g}" for k, v in sc.beyond.get("coefficients", {}).items())
             text += (f"; and beyond {' and '.join(sc.beyond['given'])}"

@@ -22,6 +22,11 @@ NOT_TESTABLE = "not testable"
 NOT_JUDGED = "not judged significant"
 
 
+def was_judged(p_method: str) -> bool:
+    """Whether the calibration really tested the effect (its p is not the placeholder 1)."""
+    return NOT_JUDGED not in p_method and NOT_TESTABLE not in p_method
+
+
 def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs: list[LawSpec], law_res,
                phase, phi_frames, bidx, complete, included, inc_theta, *, n_obs: int, n_null: int,
                alpha: float, seed: int, jobs: int, damping: float, smoothing, max_nfev: int,

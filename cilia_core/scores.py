@@ -307,8 +307,8 @@ class Diagnosis:
             name = s.effect if s.kind == "effect" else f"[control] {s.effect}"
             sig = "yes" if s.significant else " no"
             extra = f"  (confounded with {', '.join(s.confounded_with)})" if s.confounded_with else ""
-            if s.step_note():
-                extra += f"  ({s.step_note()})"
+            if note := s.step_note():
+                extra += f"  ({note})"
             pv = "–" if s.p_value is None else f"{s.p_value:.2g}"
             lines.append(f"{name:26s} {s.error_before:8.4g} {s.error_after:8.4g} {s.gain:+7.1%} "
                          f"{s.delta_ic:8.1f} {pv:>8s}  {sig}  {s.law:16s} {co}{extra}")

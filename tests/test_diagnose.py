@@ -471,19 +471,19 @@ def test_an_effect_the_rerun_cannot_judge_is_not_said_to_be_explained(monkeypatc
     failed = Problem("forward_failed", "the forward simulation failed in 3 held-out fold(s) "
                                        "under every law tried")
 
-    def run(problems, p_method):
+    def run(problems, damping, memory):
+        """_beyond_best with a rerun that returns these problems and these two entries."""
         def fake(trace, **kw):
-            rk = [_score(effect="quadratic_damping", p_method=p_method),
-                  _score(effect="viscoelastic_memory")]
-            return types.SimpleNamespace(ranking=rk, effects=("fluid_drag",), problems=problems,
-                                         control={"label": "free L=10"})
+            return types.SimpleNamespace(ranking=[damping, memory], effects=("fluid_drag",),
+                                         problems=problems, control={"label": "free L=10"})
 
         monkeypatch.setattr(dg, "diagnose", fake)
         out, rec = dg._beyond_best(ranking, cand, lambda a, b: True, None, {"effects": ()},
                                    say=lambda *a: None, at=0.5, cancel=None)
         return {s.effect: s for s in out}, rec
 
-    by, rec = run([failed, Problem("single_beat", "one beat")], "")
+    plain = _score(effect="quadratic_damping"), _score(effect="viscoelastic_memory")
+    by, rec = run([failed, Problem("single_beat", "one beat")], *plain)
     assert rec["not_judged"] == ["quadratic_damping", "viscoelastic_memory"]
     assert rec["explained"] == [] and rec["problems"] == [failed.to_json()]  # only the failure
     for name in rec["not_judged"]:
@@ -494,7 +494,7 @@ def test_an_effect_the_rerun_cannot_judge_is_not_said_to_be_explained(monkeypatc
         assert why_not_significant(s) == "no (not judged beyond fluid_drag)"
     assert by["fluid_drag"] == ranking[0]
     # no failure, but the damping's null beats ran out: it alone is not judged
-    by, rec = run([], late)
+    by, rec = run([], _score(effect="quadratic_damping", p_method=late), plain[1])
     assert rec["not_judged"] == ["quadratic_damping"] and rec["explained"] == ["viscoelastic_memory"]
     assert by["quadratic_damping"].beyond["why_not_judged"] == late
     assert by["quadratic_damping"].explained_by == () and not by["quadratic_damping"].significant
@@ -504,22 +504,14 @@ def test_an_effect_the_rerun_cannot_judge_is_not_said_to_be_explained(monkeypatc
     assert rec["problems"] == []
     # the rerun's own stepwise step could not judge the memory beyond its best (the damping)
     nested = {"given": ["fluid_drag", "quadratic_damping"], "judged": False, "why_not_judged": "y"}
-
     inner = Problem("stepwise_failed", "viscoelastic_memory (significant alone) could not be judged")
-
-    def fake(trace, **kw):
-        rk = [_score(effect="quadratic_damping", significant=True),
-              _score(effect="viscoelastic_memory", beyond=nested)]
-        return types.SimpleNamespace(ranking=rk, effects=("fluid_drag",), problems=[inner],
-                                     control={"label": "free L=10"})
-
-    monkeypatch.setattr(dg, "diagnose", fake)
-    out, rec = dg._beyond_best(ranking, cand, lambda a, b: True, None, {"effects": ()},
-                               say=lambda *a: None, at=0.5, cancel=None)
+    by, rec = run([inner], _score(effect="quadratic_damping", significant=True),
+                  _score(effect="viscoelastic_memory", beyond=nested))
     assert rec["not_judged"] == ["viscoelastic_memory"] and rec["explained"] == []
-    assert out[2].beyond["why_not_judged"] == "y" and out[2].explained_by == ()
+    memory = by["viscoelastic_memory"]
+    assert memory.beyond["why_not_judged"] == "y" and memory.explained_by == ()
     assert rec["problems"] == [inner.to_json()]  # so this diagnosis is flagged too
-    assert out[1].significant and out[1].beyond["judged"] is True
+    assert by["quadratic_damping"].significant and by["quadratic_damping"].beyond["judged"] is True
 
 
 def test_a_failed_rerun_is_a_problem_of_the_diagnosis(monkeypatch):
