@@ -23,7 +23,14 @@ import viser
 
 from cilia_core.diagnose import CONTROL_CHOICES, ControlChoice, ErrorHistory, diagnose
 from cilia_core.errors import CiliaCancelled, CiliaInputError
-from cilia_core.trajectory import MAX_REFINE, REFINE_RUNS, check_refine
+from cilia_core.trajectory import (
+    CHORD_RUNS,
+    MAX_REFINE,
+    REFINE_METHODS,
+    REFINE_RUNS,
+    check_refine,
+    check_refine_method,
+)
 
 from . import figures, problems_view
 from .fitting import FitParams, FitService, LatestOnlyWorker, trace_key
@@ -59,6 +66,7 @@ def run_ranking(
     calibrate: bool = False,
     detect: bool = False,
     refine: int = 0,
+    refine_method: str = "lm",
     ladder: ControlChoice = "auto",
 ) -> Any:
     """Rank the effects for ``trace`` under ``settings`` (or add ``add`` to a diagnosis).
@@ -66,8 +74,9 @@ def run_ranking(
     ``progress(fraction, text)`` is called by the core as its work ends; setting
     ``cancel`` stops it (its worker processes are terminated) and raises
     :class:`RankingCancelled`. ``refine`` (training runs of the output-error refinement,
-    0 = off) and ``ladder`` (the law families the base is chosen from) are ``diagnose``'s
-    ``refine`` and ``control``; an added effect keeps the diagnosis's own.
+    0 = off), ``refine_method`` and ``ladder`` (the law families the base is chosen from)
+    are ``diagnose``'s ``refine``, ``refine_method`` and ``control``; an added effect keeps
+    the diagnosis's own.
     """
     if cancel.is_set():
         raise RankingCancelled
@@ -77,7 +86,8 @@ def run_ranking(
             progress(0.0, f"adding {name} (law {diagnosis.control['label']} kept) and re-ranking the rest…")
             result = diagnosis.add(name, progress=progress, cancel=cancel)
         else:
-            how = f", each control refined by output error ({refine} runs)" if refine else ""
+            how = (f", each control refined by output error ({refine_method}, {refine} runs)"
+                   if refine else "")
             among = "" if ladder == "auto" else f" ({ladder} laws only)"
             progress(0.0, f"choosing the control law{among} and scoring each candidate on "
                           f"{trace.n_frames} frames{how}…")
@@ -92,6 +102,7 @@ def run_ranking(
                 calibrate=calibrate,
                 detect=calibrate and detect,
                 refine=refine,
+                refine_method=refine_method,
                 control=ladder,
                 progress=progress,
                 cancel=cancel,
@@ -185,6 +196,11 @@ class RankingPanel:
                  f"this many forward runs each ({REFINE_RUNS} is the command line's --refine): the "
                  "inverse method's control is biased on noisy beats, and refining it gives the test "
                  "more power; several times slower")
+        self.refine_dd = gui.add_dropdown(
+            "Refine method", options=REFINE_METHODS, initial_value="lm",
+            hint="lm: Levenberg–Marquardt until converged; chord: a few steps at a fixed damping "
+                 f"({CHORD_RUNS} runs are enough), several times faster, with the smooth *Law "
+                 "ladder* only (the command line's --refine-method)")
         self.rank_button = gui.add_button("Rank effects", icon=viser.Icon.LIST_NUMBERS)
         self.cancel_button = gui.add_button("Cancel ranking", icon=viser.Icon.X, color="red", visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
@@ -231,15 +247,17 @@ class RankingPanel:
                          + ", ".join(CONTROL_CHOICES), color="red")
             return
         runs = self.refine_box.value
-        try:  # the core's own check, before a worker starts (viser may send 2.0 for 2)
+        try:  # the core's own checks, before a worker starts (viser may send 2.0 for 2)
             refine = check_refine(int(runs) if float(runs).is_integer() else runs)
+            method = check_refine_method(self.refine_dd.value, ladder if refine else "smooth")
         except CiliaInputError as exc:
             self._notify("Could not rank effects", str(exc), color="red")
             return
         self._start(key, "ranking", lambda job: run_ranking(trace, params, progress=job.report,
                                                           cancel=job.cancel, history=history,
                                                           calibrate=calibrate, detect=detect,
-                                                          refine=refine, ladder=ladder))
+                                                          refine=refine, refine_method=method,
+                                                          ladder=ladder))
 
     def add(self, name: str) -> None:
         """Add an effect: the fit takes it too, and the rest is re-ranked."""
@@ -376,7 +394,7 @@ class RankingPanel:
             "",
             f"**Verdicts:** {html.escape(diagnosis.calibration_text().removeprefix('verdicts: '))}",
             "",
-            _refined_text(diagnosis.params.get("refine", 0)),
+            _refined_text(diagnosis.params.get("refine", 0), diagnosis.params.get("refine_method", "lm")),
             "",
             "| candidate | kind | law | before | after | gain | ΔIC | p (Holm) | significant "
             "| found (80%) above | confounded with | coefficients (±) |",
@@ -485,10 +503,10 @@ def _included_text(diagnosis: Any) -> str:
     return f" ({html.escape('; '.join(parts))})" if parts else ""
 
 
-def _refined_text(refine: int) -> str:
+def _refined_text(refine: int, method: str = "lm") -> str:
     if refine:
-        return (f"**Controls:** refined by output error on the training beats' raw angles (at most "
-                f"{refine} runs each)")
+        return (f"**Controls:** refined by output error on the training beats' raw angles ({method}, "
+                f"at most {refine} runs each)")
     return "**Controls:** the inverse method's, not refined (set *Refine runs* for more power on noisy beats)"
 
 

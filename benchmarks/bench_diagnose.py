@@ -30,7 +30,8 @@ CSV's table. ``--families``, ``--truths``, ``--frames`` (100, 13) and ``--candid
 narrow the run; ``--detect`` adds the truth's 80%-power size (``detect.py``) to each row,
 to tell a miss below the trace's power from one above it; ``--qd-b2 500`` sets the smooth
 law's quadratic-damping truth (default 250), to try the effect at a size the traces can show.
-``--refine 60`` refines every control by output error (``cilia diagnose --refine``), and
+``--refine 60`` refines every control by output error (``cilia diagnose --refine``;
+``--refine 4 --refine-method chord --control smooth`` by the chord form), and
 ``--control smooth|free`` keeps the ladder to one family; ``--scores FILE`` appends each
 diagnosis's candidates (gain against their own law, ΔIC, folds improved) and its timings
 as a JSON line;
@@ -169,6 +170,7 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                              calibrate=not args.fast, n_null=args.null_beats, seed=draw,
                              candidates=args.candidates, detect=args.detect and not args.fast,
                              control=args.control, refine=args.refine,
+                             refine_method=args.refine_method,
                              stepwise=not args.marginal)
                 secs = time.perf_counter() - t1
                 effs = [s for s in d.ranking if s.kind == "effect"]
@@ -201,7 +203,8 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                 append_row(path, row)
                 if args.scores:  # every candidate's screen numbers, to set floors from
                     with args.scores.open("a") as fh:
-                        fh.write(json.dumps(dict(row, refine=args.refine, timings=d.timings, scores=[
+                        fh.write(json.dumps(dict(row, refine=args.refine, method=args.refine_method,
+                                             timings=d.timings, scores=[
                             dict(effect=s.effect, kind=s.kind, law=s.law, gain=s.gain,
                                  gain_same_law=s.gain_same_law, delta_ic=s.delta_ic,
                                  folds_improved=s.folds_improved, n_folds=s.n_folds,
@@ -261,6 +264,8 @@ def main() -> None:
     ap.add_argument("--refine", type=int, default=0, metavar="RUNS",
                     help="refine every control by output error, at most RUNS training runs "
                          "(`cilia diagnose --refine`; 0: off)")
+    ap.add_argument("--refine-method", default="lm", choices=("lm", "chord"),
+                    help="how (`cilia diagnose --refine-method`)")
     ap.add_argument("--control", default="auto", choices=("auto", "free", "smooth"),
                     help="the control-law family of the ladder")
     ap.add_argument("--truths", default=",".join(TRUTHS))

@@ -36,6 +36,7 @@ from .smoothing import SmoothBeat, smooth_periodic
 from .trajectory import (
     Fold,
     LawSpec,
+    RefineMethod,
     bound_effects,
     fit_effect,
     force_space_start,
@@ -190,6 +191,7 @@ def score_replicate(
     smoothing: float | None = None,
     max_nfev: int = 12,
     refine: int = 0,
+    refine_method: RefineMethod = "lm",
     chords: Sequence[dict] | None = None,
 ) -> ReplicateScore:
     """Λ, the gain and the folds improved by ``effect`` over ``spec``, scored as diagnose does.
@@ -200,7 +202,8 @@ def score_replicate(
     folds = replicate_folds(phase, phi, beat, beats, damping=damping, smoothing=smoothing,
                             chords=chords)
     th = np.zeros(0) if inc_theta is None else np.asarray(inc_theta, dtype=float)
-    common = dict(stiffness_max=stiffness_max, functional=functional, refine=refine)
+    common = dict(stiffness_max=stiffness_max, functional=functional, refine=refine,
+                  refine_method=refine_method)
     r0, _ = heldout_residual(folds, spec, effects=list(included), theta=th if th.size else None,
                              **common)
     start = force_space_start(folds[0], spec, effect, fixed=included, fixed_theta=th,
@@ -294,7 +297,7 @@ def alternative_scores(
     opt = alt["options"]
     inc, inc_th = tuple(opt["included"]), np.asarray(opt["inc_theta"], dtype=float)
     common = dict(stiffness_max=opt["stiffness_max"], functional=opt["functional"],
-                  refine=opt.get("refine", 0))
+                  refine=opt.get("refine", 0), refine_method=opt.get("refine_method", "lm"))
     known = alt.get("clean0", {}).get(spec.label)
     try:
         if not np.any(theta) and known is not None:  # no effect: the law's null motion, already run

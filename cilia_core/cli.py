@@ -120,11 +120,14 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--min-gain", type=_number, default=0.25,
                    help="least share of the held-out error an effect must remove to be significant "
                    "(default: %(default)g)")
-    d.add_argument("--refine", type=int, nargs="?", const=60, default=0, metavar="RUNS",
+    d.add_argument("--refine", type=int, nargs="?", const=None, default=0, metavar="RUNS",
                    help="refine every control by output error on the training beats' raw angles "
-                   "(at most RUNS training runs each; 60 without a number) before it predicts the "
-                   "held-out beat: more power on noisy beats, several times slower "
-                   "(default: off)")
+                   "(at most RUNS training runs each; without a number 60 for lm, 4 for chord) "
+                   "before it predicts the held-out beat: more power on noisy beats, several "
+                   "times slower (default: off)")
+    d.add_argument("--refine-method", choices=("lm", "chord"), default="lm",
+                   help="lm: Levenberg–Marquardt until converged; chord: three steps at a fixed "
+                   "damping, several times faster, with --control smooth only (default: %(default)s)")
     d.add_argument("--fast", action="store_true",
                    help="skip the calibration (no null beats, no p-values): quicker, and the verdicts "
                    "are uncalibrated")
@@ -194,6 +197,15 @@ def _load(args: argparse.Namespace):
     for msg in trace.warnings:
         print(f"warning: {msg}", file=sys.stderr)
     return trace
+
+
+def _refine_runs(args: argparse.Namespace) -> int:
+    """--refine's runs: as given, or (no number) the method's usual count."""
+    if args.refine is not None:
+        return args.refine
+    from .trajectory import CHORD_RUNS, REFINE_RUNS
+
+    return CHORD_RUNS if args.refine_method == "chord" else REFINE_RUNS
 
 
 def _effects(text: str) -> tuple[str, ...]:
@@ -275,7 +287,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
                       law_size=args.law_size, effects=_effects(args.effects),
                       min_delta_ic=args.min_delta_ic, min_gain=args.min_gain, n_jobs=args.jobs,
-                      functional=args.functional, refine=args.refine, calibrate=not args.fast, n_null=args.null_beats,
+                      functional=args.functional, refine=_refine_runs(args), refine_method=args.refine_method,
+                      calibrate=not args.fast, n_null=args.null_beats,
                       alpha=args.alpha, seed=args.seed, calibration_budget=args.calibration_budget,
                       detect=args.detectability, detect_replicates=args.detect_draws,
                       n_boot=args.coefficient_draws, stepwise=not args.marginal, progress=progress)

@@ -73,7 +73,9 @@ from .trace import Trace
 from .trajectory import (
     EffectFit,
     LawSpec,
+    RefineMethod,
     check_refine,
+    check_refine_method,
     effective_count,
     fit_effect,
     force_space_start,
@@ -99,7 +101,8 @@ ERROR_METRIC = (
     "lower error in every fold against its own law without it"
 )
 REFINE_METRIC = ("; each control refined by output error on the training beats' raw angles "
-                 "(at most {k} training runs)")
+                 "({how}, at most {k} training runs)")
+REFINE_HOW = {"lm": "Levenberg–Marquardt", "chord": "chord steps at a fixed damping"}
 GRID_OFFSETS = (0.0, 1 / 3, 2 / 3)  # a free law's switch grid need not start at frame 0
 DEFAULT_LADDER: tuple[LawSpec, ...] = (
     LawSpec("smooth", 1), LawSpec("smooth", 2), LawSpec("smooth", 3), LawSpec("smooth", 4),
@@ -171,6 +174,7 @@ def diagnose(
     n_jobs: int | None = None,
     max_nfev: int = 12,
     refine: int = 0,
+    refine_method: RefineMethod = "lm",
     calibrate: bool = False,
     n_null: int = DEFAULT_NULL_REPLICATES,
     alpha: float = DEFAULT_ALPHA,
@@ -199,6 +203,9 @@ def diagnose(
     identifies from a noisy spline costs the test most of its power (docs/model.md,
     "Refinement"). The null beats are refined the same way, starting from the trace's
     Jacobians of the laws' own controls (a free law makes its own at every θ).
+    ``refine_method`` "lm" refines until converged; "chord" (with ``control="smooth"``
+    only) takes a few steps at a fixed damping (:data:`~cilia_core.trajectory.CHORD_RUNS`
+    runs), several times faster.
 
     ``calibrate`` tests every effect that passes the screen (ΔIC, every fold, ``min_gain``)
     by a parametric bootstrap of ``n_null`` null beats (:mod:`cilia_core.calibrate`): it is
@@ -230,6 +237,7 @@ def diagnose(
     if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
         raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")
     refine = check_refine(refine)
+    refine_method = check_refine_method(refine_method, control if refine else "smooth")
     if functional not in ("weak", "strong"):
         raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
     if not 0 <= min_gain < 1:
@@ -257,7 +265,8 @@ def diagnose(
                    effects=effects_in, candidates=candidates, stiffness_max=stiffness_max,
                    smoothing=smoothing, period=period, functional=functional,
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
-                   n_jobs=n_jobs, max_nfev=max_nfev, refine=refine, calibrate=calibrate, n_null=n_null,
+                   n_jobs=n_jobs, max_nfev=max_nfev, refine=refine, refine_method=refine_method,
+                   calibrate=calibrate, n_null=n_null,
                    alpha=alpha, seed=seed, calibration_budget=calibration_budget,
                    detect=detect, detect_replicates=detect_replicates, n_boot=n_boot,
                    stepwise=stepwise)
@@ -277,7 +286,8 @@ def diagnose(
     timings["prepare"] = time.perf_counter() - t_start
     say(0.02, f"smoothed {len(folds)} folds ({cv_text})")
 
-    common = dict(stiffness_max=stiffness_max, functional=functional, refine=refine)
+    common = dict(stiffness_max=stiffness_max, functional=functional, refine=refine,
+                  refine_method=refine_method)
     ladder = _ladder(control, law_size)
     if law_offset is not None and law_size is not None:
         ladder = [LawSpec(control, int(law_size), float(law_offset))]
@@ -623,7 +633,8 @@ def diagnose(
     hist = ErrorHistory() if history is None else history
     diag = Diagnosis(
         ranking=ranking, law=spec.law,
-        error_metric=ERROR_METRIC.format(cv=cv_text) + (REFINE_METRIC.format(k=refine) if refine else ""),
+        error_metric=ERROR_METRIC.format(cv=cv_text) + (
+            REFINE_METRIC.format(k=refine, how=REFINE_HOW[refine_method]) if refine else ""),
         control={"label": spec.label, "law": spec.law, "size": spec.size,
                  "offset": spec.offset, "n_params": spec.n_params(n_rods), "reason": reason},
         laws=scores, effects=tuple(e.name for e in included), coefficients=coefs_in,
@@ -632,6 +643,7 @@ def diagnose(
         force_residual=force_map, angle_error=angle_map, flags=flags, history=hist,
         params={"n_rods": int(n_rods), "damping": float(damping), "control": control,
                 "law_size": law_size, "functional": functional, "refine": int(refine),
+                "refine_method": refine_method,
                 "min_delta_ic": float(min_delta_ic), "period": float(per), "time_unit": time_unit,
                 "period_method": per_info.get("method"), "cv": cv_text,
                 "n_observations": n_obs, "n_effective": float(n_eff), "residual_lag1": rho,

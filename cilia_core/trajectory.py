@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.lapack import dgesv
 from scipy.optimize import least_squares
 
@@ -289,6 +290,15 @@ def run_control(
 #: N = 20 folds (smooth M = 2): 20–60 runs from the inverse method's control
 REFINE_RUNS = 60
 MAX_REFINE = 1000
+#: how a control is refined: "lm", Levenberg–Marquardt with an adaptive damping and Broyden
+#: updates until converged or out of runs; "chord", a few steps at one fixed damping on the
+#: chord, each kept only while the training cost falls (docs/model.md, "Refinement")
+RefineMethod = Literal["lm", "chord"]
+REFINE_METHODS: tuple[str, ...] = ("lm", "chord")
+#: the chord form's training runs (its start run and three steps) and its damping, relative
+#: to the largest diagonal of JᵀJ
+CHORD_RUNS = 4
+CHORD_DAMPING = 0.1
 
 
 def check_refine(refine: object) -> int:
@@ -298,6 +308,26 @@ def check_refine(refine: object) -> int:
         raise CiliaInputError(f"refine (training runs of the output-error refinement) must be an "
                               f"integer in 0…{MAX_REFINE}, got {refine}")
     return int(refine)
+
+
+def check_refine_method(method: object, control: str = "smooth") -> str:
+    """``method`` if it is one of :data:`REFINE_METHODS` and may refine the laws of
+    ``control`` (the ladder's families), else :class:`CiliaInputError` naming why.
+
+    The chord form is for the smooth ladder only: under a free law its guarded fixed steps
+    made the held-out error too rough for the θ search (a paper-law drag beat at N = 20:
+    fluid drag's search ended at θ = 0 and wall drag was a confident wrong pick,
+    docs/model.md, "Refinement")."""
+    if method not in REFINE_METHODS:
+        raise CiliaInputError(f"unknown refinement method {method!r}; choose "
+                              + " or ".join(repr(m) for m in REFINE_METHODS))
+    if method == "chord" and control != "smooth":
+        raise CiliaInputError(f"the chord refinement refines smooth laws only, but the control "
+                              f"ladder is {control!r}: choose the smooth ladder (--control "
+                              "smooth) or the lm refinement")
+    return str(method)
+
+
 REFINE_TOL = 1e-6  # done once a kept step lowers the training cost by less than this fraction
 REFINE_MU0 = 1e-6  # the first step's damping, relative to the largest diagonal of JᵀJ
 REFINE_STEP = 1e-4  # finite-difference step of the Jacobian, in each parameter's unit
@@ -579,6 +609,7 @@ def refine_control(
     extras: Sequence,
     *,
     runs: int = REFINE_RUNS,
+    method: RefineMethod = "lm",
     stiffness_max: float = np.inf,
     functional: Literal["weak", "strong"] = "weak",
 ) -> tuple[Control, Refined]:
@@ -609,6 +640,11 @@ def refine_control(
     SciPy's converged least squares (33 runs against its 859: 49 evaluations, 27
     Jacobians of 30 runs); where a law misses an effect, SciPy's optimum was a far-off
     control (stiffness 10² on three rods, 10⁵ on two) that this does not go to.
+
+    ``method="chord"`` is the cheap form: ``runs`` − 1 steps at the fixed damping
+    :data:`CHORD_DAMPING` on the chord as made (no Broyden update), each run and kept only
+    if it lowers the training cost, the first that does not ending it. With no rejected
+    step the result is a smooth function of θ, which the θ search's differences follow.
     """
     n = fold.test_phi.shape[1]
     p_start, unit, n_c = law_vector(ctl, spec)
@@ -635,6 +671,10 @@ def refine_control(
     p, jac, scale = p_start.copy(), chord.jac.astype(float), chord.scale
     ata = jac.T @ jac
     top = float(np.max(np.diag(ata), initial=1.0))
+    if method == "chord":
+        return _chord_steps(p, r, cost, used, jac, ata + CHORD_DAMPING * top * np.eye(p.size),
+                            scale, unit, n_c, runs=runs, stiffness_max=stiffness_max, run=run,
+                            to_control=lambda q: law_control(q, spec, n), start=p_start)
     mu, mu_max = REFINE_MU0 * top, 1e12 * top
     eye = np.eye(p.size)
     while used < runs and mu < mu_max:
@@ -670,6 +710,28 @@ def refine_control(
     return law_control(p, spec, n), Refined(p_start, p, cost, used)
 
 
+def _chord_steps(p: np.ndarray, r: np.ndarray, cost: float, used: int, jac: np.ndarray,
+                 normal: np.ndarray, scale: np.ndarray, unit: np.ndarray, n_c: int, *, runs: int,
+                 stiffness_max: float, run: Callable, to_control: Callable,
+                 start: np.ndarray) -> tuple[Control, Refined]:
+    """:func:`refine_control`'s chord form: damped Gauss–Newton steps on one Jacobian."""
+    try:
+        factor = cho_factor(normal)
+    except np.linalg.LinAlgError as exc:
+        raise CiliaSolverError("the chord refinement's normal matrix is not positive "
+                               "definite") from exc
+    while used < runs:
+        q = p + cho_solve(factor, -(jac.T @ r)) / scale * unit
+        q[:n_c] = np.clip(q[:n_c], 0.0, stiffness_max)
+        rq = run(q)
+        used += 1
+        cq = float(rq @ rq) if rq is not None else np.inf
+        if not cq < cost:  # a step that does not help ends it: the last kept one stands
+            break
+        p, r, cost = q, rq, cq
+    return to_control(p), Refined(start, p, cost, used)
+
+
 def fold_residual(
     fold: Fold,
     spec: LawSpec,
@@ -680,6 +742,7 @@ def fold_residual(
     functional: Literal["weak", "strong"] = "weak",
     segments: int = SEGMENTS,
     refine: int = 0,
+    refine_method: RefineMethod = "lm",
 ) -> tuple[np.ndarray, bool]:
     """Forward motion minus the held-out raw angles, (F, N), and whether the run succeeded.
 
@@ -694,11 +757,12 @@ def fold_residual(
     if refine:
         try:
             if extras:
-                ctl = refine_control(fold, spec, ctl, extras, runs=refine,
+                ctl = refine_control(fold, spec, ctl, extras, runs=refine, method=refine_method,
                                      stiffness_max=stiffness_max, functional=functional)[0]
             else:  # the law's own refinement: made once per fold and kept
                 if spec not in fold.refined:
                     fold.refined[spec] = refine_control(fold, spec, ctl, extras, runs=refine,
+                                                        method=refine_method,
                                                         stiffness_max=stiffness_max,
                                                         functional=functional)[1]
                 ctl = law_control(fold.refined[spec].p, spec, fold.test_phi.shape[1])
@@ -786,6 +850,7 @@ def fit_effect(
     functional: Literal["weak", "strong"] = "weak",
     max_nfev: int = 12,
     refine: int = 0,
+    refine_method: RefineMethod = "lm",
     zero_residual: np.ndarray | None = None,
     cancel: Callable[[], None] | None = None,
 ) -> EffectFit:
@@ -818,7 +883,7 @@ def fit_effect(
         r, _ = heldout_residual(on, spec, effects=effs,
                                 theta=np.concatenate([th_fixed, u * scale]),
                                 stiffness_max=stiffness_max, functional=functional,
-                                refine=refine)
+                                refine=refine, refine_method=refine_method)
         return r
 
     u_lo, u_hi = lo / scale, hi / scale

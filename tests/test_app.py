@@ -753,16 +753,18 @@ def test_problems_time_unit_and_fourier_download(session, tmp_path):
 
 
 def test_refine_runs_reach_the_core_and_a_bad_value_is_refused(session, monkeypatch):
-    """Refine runs (0 = off, the default) reach diagnose as ``refine``; a value that is not a
-    whole number in 0…1000 (a crafted client can send one; viser itself rounds a fraction to
-    the step) is refused by name and no ranking starts."""
+    """Refine runs (0 = off, the default) and *Refine method* (lm, the default) reach
+    diagnose as ``refine`` and ``refine_method``; a value that is not a whole number in
+    0…1000, or a method that is not a choice (a crafted client can send either; viser itself
+    rounds a fraction to the step), is refused by name and no ranking starts."""
     import app.ranking as ranking
 
     seen = []
     real = ranking.diagnose
 
     def spy(*args, **kwargs):
-        seen.append(kwargs.get("refine"))
+        seen.append(kwargs.get("refine") if kwargs.get("refine_method") == "lm"
+                    else (kwargs.get("refine"), kwargs.get("refine_method")))
         kwargs.update(candidates=("quadratic_damping",), control="smooth", law_size=2)
         return real(*args, **kwargs)
 
@@ -786,6 +788,25 @@ def test_refine_runs_reach_the_core_and_a_bad_value_is_refused(session, monkeypa
     assert seen == [2]
     assert panel.diagnosis.params["refine"] == 2
     assert "**Controls:** refined by output error" in panel.ranking_md.content
+    assert "(lm, at most 2 runs each)" in panel.ranking_md.content
+    panel.refine_dd.value = "newton"
+    panel.rank()
+    title, body = session.notifications[-1]
+    assert title == "Could not rank effects" and "'newton'" in body and "'chord'" in body, body
+    assert seen == [2], "nothing started"
+    panel.refine_dd.value = "chord"
+    panel.refine_box.value = 4
+    panel.rank()  # the chord form refines smooth laws only, and the ladder is "auto"
+    title, body = session.notifications[-1]
+    assert title == "Could not rank effects" and "smooth laws only" in body, body
+    assert seen == [2], "nothing started"
+    panel.ladder_dd.value = "smooth"
+    panel.rank()
+    wait_ranking(session)
+    assert seen == [2, (4, "chord")]
+    assert panel.diagnosis.params["refine_method"] == "chord"
+    assert "(chord, at most 4 runs each)" in panel.ranking_md.content
+    assert "chord steps at a fixed damping, at most 4 training runs" in panel.diagnosis.error_metric
 
 
 def test_control_laws_choice_reaches_the_core_and_a_bad_one_is_refused(session, monkeypatch):

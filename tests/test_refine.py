@@ -24,6 +24,8 @@ from cilia_core.laws import travelling_wave_control
 from cilia_core.smoothing import fold_phase
 from cilia_core.synthetic import generate_beat, paper_law_beat
 from cilia_core.trajectory import (
+    CHORD_DAMPING,
+    CHORD_RUNS,
     REFINE_RUNS,
     LawSpec,
     fit_effect,
@@ -142,15 +144,21 @@ def test_auto_jacobian_takes_differences_below_12_rods_and_a_bad_name_is_refused
         make_chord(fold, spec, jacobian="adjoint")  # type: ignore[arg-type]
 
 
-def test_refinement_moves_towards_the_least_squares_optimum():
-    """Against SciPy's trust-region least squares (finite-difference Jacobians, converged)
-    on the same training residual of a well-posed fold: a beat of the fitted law itself
-    (smooth M = 2, N = 5, 30 parameters) with 0.1° noise."""
+@pytest.fixture(scope="module")
+def well_posed():
+    """A fold of a beat of the fitted law itself (smooth M = 2, N = 5, 30 parameters, 0.1°
+    noise), its law and the inverse method's control."""
     beat = generate_beat(travelling_wave_control(5), frames_per_beat=100, n_beats=3,
                          noise_deg=0.1, seed=2, phase_offset=0.21)
     fold = _folds(beat)[0]
     spec = LawSpec("smooth", 2)
-    ctl = identify_control(fold, spec)
+    return fold, spec, identify_control(fold, spec)
+
+
+def test_refinement_moves_towards_the_least_squares_optimum(well_posed):
+    """Against SciPy's trust-region least squares (finite-difference Jacobians, converged)
+    on the same training residual of a well-posed fold."""
+    fold, spec, ctl = well_posed
     p0, unit, n_c = law_vector(ctl, spec)
 
     def residual(x: np.ndarray) -> np.ndarray:
@@ -176,6 +184,58 @@ def test_refinement_moves_towards_the_least_squares_optimum():
     # measured: 3.12e-3 after 33 runs against SciPy's 3.00e-3, 75% of the way
     assert (start - costs[2]) > 0.6 * (start - best)
     assert done.runs < 200  # it stopped by its tolerance
+
+
+def test_chord_refinement_takes_damped_gauss_newton_steps_and_never_raises_the_cost(
+        well_posed, paper_beat, monkeypatch):
+    """The chord form's first step against the damped Gauss–Newton step written out as an
+    augmented least squares ([J; √μ I] x = [−r; 0], by NumPy's lstsq, the chord's columns
+    scaled as it scales them), and its training cost, checked by a run of its own; more
+    runs never cost more. With the damping made far too small a step overshoots (a free law
+    of 100 parameters on 2 beats): the cost still never rises above the start's, where it
+    ended is a step that lowered it, and it says how many runs it took."""
+    fold, spec, ctl = well_posed
+    p0, unit, n_c = law_vector(ctl, spec)
+
+    def cost_of(p: np.ndarray) -> float:
+        r, ok = run_control(fold, spec, law_control(p, spec, 5), [], fold.train_phase,
+                            fold.train_phi)
+        assert ok
+        return float(np.sum(r**2))
+
+    chord = trajectory.chord_for(fold, spec)
+    jac = chord.jac.astype(float)
+    r0, _ = run_control(fold, spec, ctl, [], fold.train_phase, fold.train_phi)
+    mu = CHORD_DAMPING * float(np.max(np.sum(jac**2, axis=0)))
+    aug = np.vstack([jac, np.sqrt(mu) * np.eye(p0.size)])
+    x = np.linalg.lstsq(aug, np.concatenate([-r0.ravel(), np.zeros(p0.size)]), rcond=None)[0]
+    expect = p0 + x / chord.scale * unit
+    assert np.all(expect[:n_c] >= 0)  # no bound is met, so no clipping to mirror
+    one, done1 = refine_control(fold, spec, ctl, [], runs=2, method="chord")
+    np.testing.assert_allclose(law_vector(one, spec)[0], expect, rtol=1e-7, atol=1e-10)
+    start = cost_of(p0)
+    assert done1.runs == 2 and done1.cost == pytest.approx(cost_of(expect), rel=1e-9)
+    assert done1.cost < start
+    costs = []
+    for runs in (2, CHORD_RUNS, 8):
+        out, done = refine_control(fold, spec, ctl, [], runs=runs, method="chord")
+        assert done.runs <= runs and done.cost == pytest.approx(cost_of(law_vector(out, spec)[0]),
+                                                                rel=1e-9)
+        costs.append(done.cost)
+    assert costs[0] >= costs[1] >= costs[2]
+    # measured: 3.49e-3 at the start, 3.21e-3 after the chord's four runs
+    assert costs[1] < 0.95 * start
+
+    fold = _folds(paper_beat)[0]
+    spec = LawSpec("free", 10, 1 / 3)
+    ctl = identify_control(fold, spec)
+    r0, _ = run_control(fold, spec, ctl, [], fold.train_phase, fold.train_phi)
+    start = float(np.sum(r0**2))
+    monkeypatch.setattr(trajectory, "CHORD_DAMPING", 1e-14)
+    out, done = refine_control(fold, spec, ctl, [], runs=CHORD_RUNS, method="chord")
+    assert done.cost <= start and 1 <= done.runs <= CHORD_RUNS
+    r, ok = run_control(fold, spec, out, [], fold.train_phase, fold.train_phi)
+    assert ok and float(np.sum(r**2)) == pytest.approx(done.cost, rel=1e-9)
 
 
 def test_a_refinement_of_one_run_makes_no_jacobian(paper_beat, monkeypatch):
@@ -218,6 +278,22 @@ def test_refined_theta_search_recovers_a_hidden_coefficient(damped_beat):
     np.testing.assert_array_equal(fit.theta, fit2.theta)
 
 
+def test_chord_refined_theta_search_recovers_a_hidden_coefficient(damped_beat):
+    """The chord form in the θ search (fixed steps, so the held-out error is smooth in θ):
+    the hidden b2 of a beat made by ``generate_beat`` again, and the same θ on a rerun."""
+    folds = _folds(damped_beat)
+    spec = LawSpec("smooth", 2)
+    e = make_effect("quadratic_damping")
+    fit = fit_effect(folds, spec, e, start=np.array([500.0]), refine=CHORD_RUNS,
+                     refine_method="chord")
+    assert fit.theta[0] == pytest.approx(2000.0, rel=0.05)
+    base, failed = heldout_residual(folds, spec, refine=CHORD_RUNS, refine_method="chord")
+    assert failed == 0 and np.sum(fit.residual**2) < 0.5 * np.sum(base**2)
+    again = fit_effect(folds, spec, e, start=np.array([500.0]), refine=CHORD_RUNS,
+                       refine_method="chord")
+    np.testing.assert_array_equal(fit.theta, again.theta)
+
+
 def test_diagnose_refuses_a_bad_refine():
     from cilia_core.diagnose import diagnose
     from cilia_core.trace import make_trace
@@ -227,6 +303,11 @@ def test_diagnose_refuses_a_bad_refine():
     for bad in (-1, 2.5, 10_000):
         with pytest.raises(CiliaInputError, match="refine"):
             diagnose(tr, refine=bad)
+    with pytest.raises(CiliaInputError, match="unknown refinement method 'newton'; choose 'lm' or 'chord'"):
+        diagnose(tr, refine=4, refine_method="newton")
+    for control in ("auto", "free"):  # the chord form is for the smooth ladder only
+        with pytest.raises(CiliaInputError, match=f"smooth laws only, but the control ladder is '{control}'"):
+            diagnose(tr, refine=4, refine_method="chord", control=control)
 
 
 def test_cli_refine_is_recorded_in_the_json(tmp_path, capsys):
@@ -245,7 +326,18 @@ def test_cli_refine_is_recorded_in_the_json(tmp_path, capsys):
     assert rc in (0, 1), capsys.readouterr()
     js = json.loads(out.read_text())
     assert js["params"]["refine"] == REFINE_RUNS  # a bare --refine
+    assert js["params"]["refine_method"] == "lm"
     assert "refined by output error" in js["error_metric"]
+    rc = main(["diagnose", str(path), "--fast", "--control", "smooth", "--law-size", "2",
+               "--refine", "--refine-method", "chord", "--no-progress", "--json", str(out),
+               "--period", str(beat.trace.period)])
+    assert rc in (0, 1), capsys.readouterr()
+    js = json.loads(out.read_text())
+    assert js["params"]["refine"] == CHORD_RUNS and js["params"]["refine_method"] == "chord"
+    assert f"chord steps at a fixed damping, at most {CHORD_RUNS} training runs" in js["error_metric"]
+    with pytest.raises(SystemExit) as bad:  # argparse refuses a method that is not a choice
+        main(["diagnose", str(path), "--fast", "--refine", "--refine-method", "newton"])
+    assert bad.value.code == 2 and "invalid choice: 'newton'" in capsys.readouterr().err
     rc = main(["diagnose", str(path), "--fast", "--refine", "-3", "--no-progress"])
     assert rc == 2 and "refine" in capsys.readouterr().err
 
