@@ -249,7 +249,7 @@ class RankingPanel:
         runs = self.refine_box.value
         try:  # the core's own checks, before a worker starts (viser may send 2.0 for 2)
             refine = check_refine(int(runs) if float(runs).is_integer() else runs)
-            method = check_refine_method(self.refine_dd.value, ladder if refine else "smooth")
+            method = check_refine_method(self.refine_dd.value, control=ladder, refine=refine)
         except CiliaInputError as exc:
             self._notify("Could not rank effects", str(exc), color="red")
             return

@@ -55,6 +55,7 @@ from cilia_core.effects import make_effect
 from cilia_core.laws import travelling_wave_control
 from cilia_core.synthetic import generate_beat, paper_law_control
 from cilia_core.trace import make_trace
+from cilia_core.trajectory import REFINE_METHODS
 
 OUT = Path(__file__).resolve().parent / "out"
 TRUTHS = {
@@ -264,7 +265,7 @@ def main() -> None:
     ap.add_argument("--refine", type=int, default=0, metavar="RUNS",
                     help="refine every control by output error, at most RUNS training runs "
                          "(`cilia diagnose --refine`; 0: off)")
-    ap.add_argument("--refine-method", default="lm", choices=("lm", "chord"),
+    ap.add_argument("--refine-method", default="lm", choices=REFINE_METHODS,
                     help="how (`cilia diagnose --refine-method`)")
     ap.add_argument("--control", default="auto", choices=("auto", "free", "smooth"),
                     help="the control-law family of the ladder")

@@ -125,6 +125,8 @@ def _parser() -> argparse.ArgumentParser:
                    "(at most RUNS training runs each; without a number 60 for lm, 4 for chord) "
                    "before it predicts the held-out beat: more power on noisy beats, several "
                    "times slower (default: off)")
+    # trajectory.REFINE_METHODS, written out: importing it here would add scipy.optimize to
+    # every command's start (0.25 s)
     d.add_argument("--refine-method", choices=("lm", "chord"), default="lm",
                    help="lm: Levenberg–Marquardt until converged; chord: three steps at a fixed "
                    "damping, several times faster, with --control smooth only (default: %(default)s)")

@@ -237,7 +237,7 @@ def diagnose(
     if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
         raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")
     refine = check_refine(refine)
-    refine_method = check_refine_method(refine_method, control if refine else "smooth")
+    refine_method = check_refine_method(refine_method, control=control, refine=refine)
     if functional not in ("weak", "strong"):
         raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
     if not 0 <= min_gain < 1:

@@ -310,9 +310,10 @@ def check_refine(refine: object) -> int:
     return int(refine)
 
 
-def check_refine_method(method: object, control: str = "smooth") -> str:
-    """``method`` if it is one of :data:`REFINE_METHODS` and may refine the laws of
-    ``control`` (the ladder's families), else :class:`CiliaInputError` naming why.
+def check_refine_method(method: object, *, control: str = "smooth", refine: int = 1) -> str:
+    """``method`` if it is one of :data:`REFINE_METHODS` and, when it refines at all
+    (``refine`` runs > 0), may refine the laws of ``control`` (the ladder's families); else
+    :class:`CiliaInputError` naming why.
 
     The chord form is for the smooth ladder only: under a free law its guarded fixed steps
     made the held-out error too rough for the θ search (a paper-law drag beat at N = 20:
@@ -321,7 +322,7 @@ def check_refine_method(method: object, control: str = "smooth") -> str:
     if method not in REFINE_METHODS:
         raise CiliaInputError(f"unknown refinement method {method!r}; choose "
                               + " or ".join(repr(m) for m in REFINE_METHODS))
-    if method == "chord" and control != "smooth":
+    if refine and method == "chord" and control != "smooth":
         raise CiliaInputError(f"the chord refinement refines smooth laws only, but the control "
                               f"ladder is {control!r}: choose the smooth ladder (--control "
                               "smooth) or the lm refinement")
@@ -672,9 +673,10 @@ def refine_control(
     ata = jac.T @ jac
     top = float(np.max(np.diag(ata), initial=1.0))
     if method == "chord":
-        return _chord_steps(p, r, cost, used, jac, ata + CHORD_DAMPING * top * np.eye(p.size),
-                            scale, unit, n_c, runs=runs, stiffness_max=stiffness_max, run=run,
-                            to_control=lambda q: law_control(q, spec, n), start=p_start)
+        p, cost, used = _chord_steps(p, r, cost, used, jac,
+                                     ata + CHORD_DAMPING * top * np.eye(p.size), scale, unit, n_c,
+                                     runs=runs, stiffness_max=stiffness_max, run=run)
+        return law_control(p, spec, n), Refined(p_start, p, cost, used)
     mu, mu_max = REFINE_MU0 * top, 1e12 * top
     eye = np.eye(p.size)
     while used < runs and mu < mu_max:
@@ -712,9 +714,9 @@ def refine_control(
 
 def _chord_steps(p: np.ndarray, r: np.ndarray, cost: float, used: int, jac: np.ndarray,
                  normal: np.ndarray, scale: np.ndarray, unit: np.ndarray, n_c: int, *, runs: int,
-                 stiffness_max: float, run: Callable, to_control: Callable,
-                 start: np.ndarray) -> tuple[Control, Refined]:
-    """:func:`refine_control`'s chord form: damped Gauss–Newton steps on one Jacobian."""
+                 stiffness_max: float, run: Callable) -> tuple[np.ndarray, float, int]:
+    """:func:`refine_control`'s chord form: damped Gauss–Newton steps on one Jacobian. Where
+    it ended: the law vector, its training cost and the runs used in all."""
     try:
         factor = cho_factor(normal)
     except np.linalg.LinAlgError as exc:
@@ -729,7 +731,7 @@ def _chord_steps(p: np.ndarray, r: np.ndarray, cost: float, used: int, jac: np.n
         if not cq < cost:  # a step that does not help ends it: the last kept one stands
             break
         p, r, cost = q, rq, cq
-    return to_control(p), Refined(start, p, cost, used)
+    return p, cost, used
 
 
 def fold_residual(
