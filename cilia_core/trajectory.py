@@ -226,7 +226,8 @@ def segment_index(phase: np.ndarray, spec: LawSpec,
 
 
 def _run_segment(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequence,
-                 span: tuple[float, float], t_eval: np.ndarray, grid: dict | None):
+                 span: tuple[float, float], t_eval: np.ndarray, grid: dict | None,
+                 fallback: Literal["Radau", "none"] = "Radau"):
     """One quarter cycle's motion from the training spline's state at its start (and the
     memory effects' states there, from ``grid``), or why it failed (a str)."""
     a, b = span
@@ -240,7 +241,7 @@ def _run_segment(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequence,
     try:
         fw = simulate(ctl, damping=fold.damping, phi0=phi0, dphi0=dphi0, t_span=(a, b),
                       t_eval=t_eval, extras=extras, method="BDF3", rtol=RTOL, atol=ATOL,
-                      atol_rate=ATOL_RATE, aux0=aux0, max_rhs=MAX_RHS)
+                      atol_rate=ATOL_RATE, aux0=aux0, max_rhs=MAX_RHS, fallback=fallback)
     except (np.linalg.LinAlgError, FloatingPointError, ValueError, RuntimeError) as exc:
         return str(exc) or type(exc).__name__
     if not fw.success or not np.all(np.isfinite(fw.phi)):
@@ -258,6 +259,7 @@ def run_control(
     *,
     segments: int = SEGMENTS,
     only: Sequence[int] | None = None,
+    fallback: Literal["Radau", "none"] = "Radau",
 ) -> tuple[np.ndarray, bool]:
     """Forward motion of ``ctl`` minus the angles ``phi`` at ``phase``, (F, N), and success.
 
@@ -267,6 +269,8 @@ def run_control(
     dissipative effect would then "explain" the drift; a shorter horizon scores the
     dynamics, not the drift. ``only`` runs just those segments (the other rows are 0): a
     free law's parameter acts in the segments its interval overlaps and nowhere else.
+    With ``fallback="none"`` a segment over the BDF3 kernel's step budget fails at once
+    instead of being redone by SciPy's Radau (see :func:`refine_control`).
     """
     s_test, seg = segment_index(phase, spec, segments)
     out = np.zeros_like(phi)
@@ -278,7 +282,7 @@ def run_control(
             continue
         a, b = j / segments, (j + 1) / segments
         uniq, inv = np.unique(s_test[sel], return_inverse=True)
-        fw = _run_segment(fold, spec, ctl, extras, (a, b), uniq, grid)
+        fw = _run_segment(fold, spec, ctl, extras, (a, b), uniq, grid, fallback)
         if isinstance(fw, str):
             return np.full(phi.shape, FAILED_RESIDUAL), False
         out[sel] = fw.phi[inv] - phi[sel]
@@ -646,13 +650,18 @@ def refine_control(
     :data:`CHORD_DAMPING` on the chord as made (no Broyden update), each run and kept only
     if it lowers the training cost, the first that does not ending it. With no rejected
     step the result is a smooth function of θ, which the θ search's differences follow.
+    A chord step whose run the BDF3 kernel cannot finish within its step budget (the step
+    made the chain stiff) is refused like one that raises the cost, with no Radau redo:
+    on three null beats of a calibrated smooth-law drag diagnosis (N = 20, one core) such
+    redos, every one of which ran out of its own budget, took 766 s of the calibration's
+    777 s; refused at once, the calibration took 11 s and gave the same null statistics.
     """
     n = fold.test_phi.shape[1]
     p_start, unit, n_c = law_vector(ctl, spec)
 
-    def run(q: np.ndarray) -> np.ndarray | None:
+    def run(q: np.ndarray, fallback: Literal["Radau", "none"] = "Radau") -> np.ndarray | None:
         r, ok = run_control(fold, spec, law_control(q, spec, n), extras, fold.train_phase,
-                            fold.train_phi)  # type: ignore[arg-type]
+                            fold.train_phi, fallback=fallback)  # type: ignore[arg-type]
         return r.ravel() if ok else None
 
     r = None
@@ -675,7 +684,8 @@ def refine_control(
     if method == "chord":
         p, cost, used = _chord_steps(p, r, cost, used, jac,
                                      ata + CHORD_DAMPING * top * np.eye(p.size), scale, unit, n_c,
-                                     runs=runs, stiffness_max=stiffness_max, run=run)
+                                     runs=runs, stiffness_max=stiffness_max,
+                                     run=lambda q: run(q, "none"))
         return law_control(p, spec, n), Refined(p_start, p, cost, used)
     mu, mu_max = REFINE_MU0 * top, 1e12 * top
     eye = np.eye(p.size)

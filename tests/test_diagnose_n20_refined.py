@@ -1,6 +1,6 @@
-"""Issue 10 at N = 20, refined by output error (``diagnose(refine=...)``, by either
-method): the smooth-law damping the plain diagnosis misses is found, and a null stays
-empty.
+"""Issue 10 at N = 20, refined by output error (``diagnose(refine=...)``): the smooth-law
+damping the plain diagnosis misses is found by the chord form, and a null stays empty
+under either method.
 
 The beats are the benchmark matrix's (``benchmarks/bench_diagnose.py``), as in
 ``test_diagnose_n20.py``; this file is kept apart from that one so that pytest-xdist's
@@ -50,11 +50,12 @@ def test_plain_diagnosis_misses_the_damping_of_draw_3(draw3):
                 and top.coefficients["b2"] == pytest.approx(250.0, rel=0.15)), plain.summary()
 
 
-# measured b2: 254.3 (lm, 60 runs); 247.9 (chord, 4 runs, in bench_diagnose.py)
-@pytest.mark.parametrize(("method", "runs"), [("lm", REFINE_RUNS), ("chord", CHORD_RUNS)])
-def test_refined_diagnosis_finds_the_damping_the_plain_one_misses(draw3, method, runs):
-    """Refined by output error, by either method, the damping of draw 3 is first."""
-    d = diagnose(draw3, n_jobs=2, control="smooth", refine=runs, refine_method=method)
+# measured b2: 247.9 (chord, 4 runs, in bench_diagnose.py); the Levenberg-Marquardt form
+# (60 runs) finds it too, b2 254.3, but took 216 s of CI here, so that case is left to the
+# benchmark; its steps are tested on small chains in test_refine.py, and its null below
+def test_refined_diagnosis_finds_the_damping_the_plain_one_misses(draw3):
+    """Refined by output error with the chord form, the damping of draw 3 is first."""
+    d = diagnose(draw3, n_jobs=2, control="smooth", refine=CHORD_RUNS, refine_method="chord")
     effects = [s for s in d.ranking if s.kind == "effect"]
     assert d.best is not None and d.best.effect == "quadratic_damping", d.summary()
     assert effects[0].significant and not effects[0].confounded_with, d.summary()
@@ -64,7 +65,7 @@ def test_refined_diagnosis_finds_the_damping_the_plain_one_misses(draw3, method,
     # error, or explained by the damping in the stepwise test
     for s in effects[1:]:
         assert not s.significant or s.error_after > 1.1 * effects[0].error_after, d.summary()
-    assert d.params["refine"] == runs and d.params["refine_method"] == method
+    assert d.params["refine"] == CHORD_RUNS and d.params["refine_method"] == "chord"
     assert "refined" in d.error_metric
 
 

@@ -238,6 +238,43 @@ def test_chord_refinement_takes_damped_gauss_newton_steps_and_never_raises_the_c
     assert ok and float(np.sum(r**2)) == pytest.approx(done.cost, rel=1e-9)
 
 
+def test_a_chord_step_over_the_bdf3_step_budget_is_refused_without_a_radau_redo(
+        well_posed, monkeypatch):
+    """A chord step that stiffens the chain past the BDF3 kernel's step budget is refused,
+    as one that raises the cost is, and is not redone by SciPy's Radau (which, on the null
+    beats of a calibrated N = 20 drag diagnosis, only ever ran out of its own budget); the
+    start run keeps the fallback. The stiff step: every stiffness at 10¹¹, as in
+    test_forward's BDF3-to-Radau handover."""
+    import scipy.integrate
+
+    fold, spec, ctl = well_posed
+    p0, unit, n_c = law_vector(ctl, spec)
+    stiff = p0.copy()
+    stiff[:n_c] = 1e11
+    redos = []
+    real_ivp = scipy.integrate.solve_ivp
+
+    def counted(*args, **kwargs):
+        redos.append(kwargs.get("method"))
+        return real_ivp(*args, **kwargs)
+
+    monkeypatch.setattr(scipy.integrate, "solve_ivp", counted)
+    r, ok = run_control(fold, spec, law_control(stiff, spec, 5), [], fold.train_phase,
+                        fold.train_phi, fallback="none")
+    assert not ok and redos == []  # over the step budget: failed at once
+    r0, ok0 = run_control(fold, spec, ctl, [], fold.train_phase, fold.train_phi)
+    assert ok0 and redos == []  # the inverse method's control needs no redo either
+
+    scale = trajectory.chord_for(fold, spec).scale
+    monkeypatch.setattr(trajectory, "cho_solve", lambda factor, b: (stiff - p0) / unit * scale)
+    out, done = refine_control(fold, spec, ctl, [], runs=CHORD_RUNS, method="chord")
+    assert redos == []  # the step's run was not redone by Radau
+    assert done.runs == 2  # the start run and the refused step, which ended it
+    np.testing.assert_array_equal(done.p, done.p_start)
+    assert done.cost == pytest.approx(float(np.sum(r0**2)), rel=1e-12)
+    np.testing.assert_allclose(law_vector(out, spec)[0], p0, rtol=1e-12)
+
+
 def test_a_refinement_of_one_run_makes_no_jacobian(paper_beat, monkeypatch):
     """refine = 1 is the start run alone: no step can be taken, so no Jacobian is made (one
     would cost 100 runs at N = 20), and the control comes back as it went in."""
