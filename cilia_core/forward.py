@@ -279,6 +279,9 @@ Method = Literal["BDF3", "Radau", "BDF", "LSODA"]
 FALLBACK_METHOD = "Radau"
 """What runs where the BDF3 kernel cannot: scipy's Radau (L-stable, order 5) with ``jac``."""
 
+Fallback = Literal["Radau", "none"]
+"""Whether a BDF3 run may hand over to :data:`FALLBACK_METHOD` ("none": it fails instead)."""
+
 
 def _kernel_gap(dyn: ChainDynamics, ex: np.ndarray | None, harm: np.ndarray, use_kernel: bool) -> str:
     """Why the BDF3 kernel cannot run this model ("" when it can)."""
@@ -304,7 +307,7 @@ def simulate(
     t_eval: np.ndarray | None = None,
     extras: Sequence[ExtraForce] = (),
     method: Method = "BDF3",
-    fallback: Literal["Radau", "none"] = "Radau",
+    fallback: Fallback = "Radau",
     rtol: float = 1e-5,
     atol: float = 1e-7,
     atol_rate: float | None = None,

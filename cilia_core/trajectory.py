@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 from .chain import to_relative
 from .effects import Effect
 from .errors import CiliaInputError, CiliaSolverError
-from .forward import ChainDynamics, Control, simulate
+from .forward import ChainDynamics, Control, Fallback, simulate
 from .identify import identify_free, weak_interval_stats, weak_parts
 from .inverse import inverse_dynamics
 from .laws import SmoothControl, harmonic_basis, identify_smooth, positional_target
@@ -227,7 +227,7 @@ def segment_index(phase: np.ndarray, spec: LawSpec,
 
 def _run_segment(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequence,
                  span: tuple[float, float], t_eval: np.ndarray, grid: dict | None,
-                 fallback: Literal["Radau", "none"] = "Radau"):
+                 fallback: Fallback = "Radau"):
     """One quarter cycle's motion from the training spline's state at its start (and the
     memory effects' states there, from ``grid``), or why it failed (a str)."""
     a, b = span
@@ -259,7 +259,7 @@ def run_control(
     *,
     segments: int = SEGMENTS,
     only: Sequence[int] | None = None,
-    fallback: Literal["Radau", "none"] = "Radau",
+    fallback: Fallback = "Radau",
 ) -> tuple[np.ndarray, bool]:
     """Forward motion of ``ctl`` minus the angles ``phi`` at ``phase``, (F, N), and success.
 
@@ -659,7 +659,7 @@ def refine_control(
     n = fold.test_phi.shape[1]
     p_start, unit, n_c = law_vector(ctl, spec)
 
-    def run(q: np.ndarray, fallback: Literal["Radau", "none"] = "Radau") -> np.ndarray | None:
+    def run(q: np.ndarray, fallback: Fallback = "Radau") -> np.ndarray | None:
         r, ok = run_control(fold, spec, law_control(q, spec, n), extras, fold.train_phase,
                             fold.train_phi, fallback=fallback)  # type: ignore[arg-type]
         return r.ravel() if ok else None

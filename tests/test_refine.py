@@ -267,8 +267,17 @@ def test_a_chord_step_over_the_bdf3_step_budget_is_refused_without_a_radau_redo(
 
     scale = trajectory.chord_for(fold, spec).scale
     monkeypatch.setattr(trajectory, "cho_solve", lambda factor, b: (stiff - p0) / unit * scale)
+    fallbacks = []
+    real_run = trajectory.run_control
+
+    def spied(*args, **kwargs):
+        fallbacks.append(kwargs.get("fallback", "Radau"))
+        return real_run(*args, **kwargs)
+
+    monkeypatch.setattr(trajectory, "run_control", spied)
     out, done = refine_control(fold, spec, ctl, [], runs=CHORD_RUNS, method="chord")
     assert redos == []  # the step's run was not redone by Radau
+    assert fallbacks == ["Radau", "none"]  # the start run keeps the fallback; the step not
     assert done.runs == 2  # the start run and the refused step, which ended it
     np.testing.assert_array_equal(done.p, done.p_start)
     assert done.cost == pytest.approx(float(np.sum(r0**2)), rel=1e-12)
