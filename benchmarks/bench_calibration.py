@@ -2,7 +2,7 @@
 
 Beats as in ``bench_diagnose.py`` (the smooth law and the paper's piecewise-constant law;
 100 frames per beat at 0.1° and 13 at 1°; 3 beats), each draw with fresh noise. Every
-beat is diagnosed once, calibrated (``n_null`` null beats per screened effect, Holm over
+beat is diagnosed once, calibrated (up to ``n_null`` null beats per screened effect, Holm over
 the effects tried, alpha 0.01); what ``--fast`` would have said is each entry's
 ``screened`` flag (the screen alone), and its time is the total minus the calibration's.
 

@@ -12,7 +12,7 @@ Cells: control-law family × hidden truth × quality.
 
 Each (family, truth, quality) is simulated once until periodic; every draw adds fresh
 Gaussian angle noise; ``diagnose`` runs as ``cilia diagnose`` does by default: the control
-law chosen by the criterion, calibrated (``--null-beats`` null beats per screened effect,
+law chosen by the criterion, calibrated (up to ``--null-beats`` null beats per screened effect,
 Holm over the effects tried, alpha 0.01), with the stepwise test (an effect the best one
 explains is not significant; ``--marginal`` turns it off). What the screen alone would have
 said is read from the same run (each entry's ``screened``, each effect judged alone); its

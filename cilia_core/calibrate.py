@@ -22,6 +22,7 @@ discovery"):
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -254,17 +255,55 @@ def bootstrap_p_value(
     emp = (1 + n_ge) / (b + 1)
     if n_ge > 0:
         return float(emp), f"empirical over {b} null replicates"
-    x = allx[np.isfinite(allx)]
+    tail, how = _scaled_chi2_tail(observed, allx[np.isfinite(allx)], df=df, inflation=inflation)
+    return float(min(tail, emp)), f"beyond all {b} null replicates{how}"
+
+
+def _scaled_chi2_tail(observed: float, x: np.ndarray, *, df: int, inflation: float,
+                      level: float | None = None) -> tuple[float, str]:
+    """P(a·χ²_ν ≥ observed) matched to the replicates ``x``, and how it was matched.
+
+    With ``level`` the mean and variance are also taken at their one-sided ``level``
+    upper confidence bounds (Student's t, χ²), and the largest of the four tails is
+    returned: a tail that a few replicates cannot have underestimated.
+    """
     y = np.clip(x, 0.0, None)
-    mean, var = float(np.mean(y)), float(np.var(y, ddof=1)) if y.size > 1 else 0.0
+    k = y.size
+    mean, var = float(np.mean(y)) if k else 0.0, float(np.var(y, ddof=1)) if k > 1 else 0.0
     if mean <= 0 or var <= 0:
         a, nu = max(float(inflation), 1.0), float(df)
         tail = max(float(stats.chi2.sf(max(observed, 0.0) / a, nu)), P_FLOOR)
-        return float(min(tail, emp)), (f"beyond all {b} null replicates, which show no spread: "
-                                       f"χ²({df}) tail scaled by {a:.2g}")
-    a, nu = var / (2 * mean), 2 * mean**2 / var
-    tail = max(float(stats.chi2.sf(max(observed, 0.0) / a, nu)), P_FLOOR)
-    return float(min(tail, emp)), f"beyond all {b} null replicates: scaled χ² tail (ν = {nu:.2g})"
+        return tail, f", which show no spread: χ²({df}) tail scaled by {a:.2g}"
+    m, v = np.array([mean]), np.array([var])
+    if level is not None:
+        t_q, chi_q = _bound_quantiles(level, k)
+        mean_hi, var_hi = mean + t_q * np.sqrt(var / k), var * (k - 1) / chi_q
+        m, v = np.array([mean, mean, mean_hi, mean_hi]), np.array([var, var_hi, var, var_hi])
+    tails = stats.chi2.sf(max(observed, 0.0) / (v / (2 * m)), 2 * m**2 / v)
+    return max(float(np.max(tails)), P_FLOOR), f": scaled χ² tail (ν = {2 * mean**2 / var:.2g})"
+
+
+@functools.lru_cache(maxsize=256)
+def _bound_quantiles(level: float, k: int) -> tuple[float, float]:
+    """Student's t and χ² quantiles of the one-sided ``level`` bounds from ``k`` values."""
+    return float(stats.t.ppf(level, k - 1)), float(stats.chi2.ppf(1.0 - level, k - 1))
+
+
+def beyond_reach(observed: float, null: Sequence[float], *, n_total: int, df: int = 1,
+                 inflation: float = 1.0, level: float = 0.95) -> tuple[float, float]:
+    """How safely ``observed`` lies beyond the null replicates drawn so far.
+
+    Returns the conservative tail p (:func:`_scaled_chi2_tail` at ``level``) and the
+    chance, under that tail, that any of the ``n_total − len(null)`` replicates not yet
+    drawn would reach ``observed``; the calibration stops an effect's replicates early
+    once both are small (its sequential rule on the significant side).
+    """
+    x = np.asarray(null, dtype=float)
+    if x.size == 0 or not np.all(np.isfinite(x)) or np.any(x >= observed):
+        return 1.0, 1.0
+    p_c, _ = _scaled_chi2_tail(observed, x, df=df, inflation=inflation, level=level)
+    rest = max(int(n_total) - x.size, 0)
+    return p_c, float(-np.expm1(rest * np.log1p(-min(p_c, 1.0 - 1e-16))))
 
 
 def holm_adjust(p: Sequence[float | None]) -> list[float | None]:

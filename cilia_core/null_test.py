@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from ._workers import stream_tasks
-from .calibrate import bootstrap_p_value, estimate_noise, holm_adjust, null_motion
+from .calibrate import beyond_reach, bootstrap_p_value, estimate_noise, holm_adjust, null_motion
 from .effects import Effect
 from .errors import CiliaSolverError
 from .scores import EffectScore, _f
@@ -21,10 +21,41 @@ from .trajectory import LawSpec
 NOT_TESTABLE = "not testable"
 NOT_JUDGED = "not judged significant"
 
+#: the significant side of the sequential stop: at least this many null beats, none at or
+#: above the observed Λ, a conservative tail p below alpha over the effects tried (Holm's
+#: strictest bar), and at most this chance that any of the null beats not drawn would
+#: reach Λ (docs/model.md §5, item 7, *Decision*)
+STOP_MIN_REPLICATES = 20
+STOP_RISK = 1e-3
+
 
 def was_judged(p_method: str) -> bool:
     """Whether the calibration really tested the effect (its p is not the placeholder 1)."""
     return NOT_JUDGED not in p_method and NOT_TESTABLE not in p_method
+
+
+def stop_rule(observed: float, null: list[float], *, n_null: int, alpha: float, n_tests: int,
+              df: int, inflation: float) -> Literal["open", "done", "reached", "beyond"]:
+    """Whether an effect needs more null beats, given its first ones in seed order.
+
+    ``"done"``: all ``n_null`` are in. ``"reached"``: one did as well as ``observed`` (a
+    failed one, nan or inf, counts so) and the empirical p, which more can only raise, is
+    at ``alpha``. ``"beyond"``: at least ``STOP_MIN_REPLICATES``, none reached it, the
+    conservative tail p times ``n_tests`` (Holm's strictest bar) is below ``alpha``, and
+    the chance that any of the rest would reach it is at most ``STOP_RISK``
+    (:func:`~cilia_core.calibrate.beyond_reach`). Otherwise ``"open"``.
+    """
+    x = np.asarray(null, dtype=float)
+    n_ge = int(np.sum(~(x < observed)))
+    if x.size >= n_null:
+        return "done"
+    if n_ge >= 1:
+        return "reached" if (1 + n_ge) / (n_null + 1) >= alpha else "open"
+    if x.size >= STOP_MIN_REPLICATES:
+        p_c, risk = beyond_reach(observed, x, n_total=n_null, df=df, inflation=inflation)
+        if p_c * n_tests < alpha and risk <= STOP_RISK:
+            return "beyond"
+    return "open"
 
 
 def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs: list[LawSpec], law_res,
@@ -48,7 +79,10 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     lay 1.5° from the trace and gave gains of 0–1% where the trace showed 26%; those of
     free L=20, within the noise, gave 16–23%). When no law does as well as the pair, the
     null beats are the effect's own law without it. A candidate stops drawing replicates
-    once its raw p can no longer fall below alpha (the Holm-adjusted p is never smaller).
+    once its raw p can no longer fall below alpha (the Holm-adjusted p is never smaller),
+    or once its Λ lies so far beyond its first null beats that the rest could not change
+    the verdict (:func:`~cilia_core.calibrate.beyond_reach`; at least
+    ``STOP_MIN_REPLICATES``, a risk of ``STOP_RISK``).
     """
     lo_bar, hi_bar = span
     say(lo_bar, "the null model: simulating the fitted motion without each screened effect")
@@ -93,13 +127,16 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
 
     # Null beats are drawn one at a time over all open effects, on one pool. An effect is
     # settled at the first replicate count k (counted in seed order, so the verdict does
-    # not depend on which worker finished first) where all n_null are in, or where a null
+    # not depend on which worker finished first) where all n_null are in, where a null
     # beat did as well and the empirical p, which more replicates can only raise, has
-    # reached alpha (with none at or above, the tail beyond the replicates decides).
+    # reached alpha (with none at or above, the tail beyond the replicates decides), or
+    # where none did and even a conservative tail leaves the rest no real chance to.
+    n_tests = sum(1 for sc in ranking if sc.kind == "effect")
+    inflation = (1 + rho) / (1 - rho)
+    far: set[int] = set()  # settled on the significant side before all n_null were in
     got: dict[int, dict[int, float]] = {i: {} for i in active}  # replicate b's Λ, as they end
     sent = dict.fromkeys(active, 0)
     seen = dict.fromkeys(active, 0)  # replicates 0…seen−1 are in and counted
-    n_ge = dict.fromkeys(active, 0)  # of those, at or above the observed Λ
     settled: set[int] = set()
     turn = [0]
     t_start = time.perf_counter()
@@ -124,10 +161,14 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
             return
         got[i][b] = res[0]
         while i not in settled and seen[i] in got[i]:
-            n_ge[i] += not (got[i][seen[i]] < lam_obs[i])  # a failed replicate (nan) counts against
             seen[i] += 1
-            if seen[i] >= n_null or (n_ge[i] >= 1 and (1 + n_ge[i]) / (n_null + 1) >= alpha):
+            state = stop_rule(lam_obs[i], [got[i][b] for b in range(seen[i])], n_null=n_null,
+                              alpha=alpha, n_tests=n_tests, df=cand_of[ranking[i].effect].n_coef,
+                              inflation=inflation)
+            if state != "open":
                 settled.add(i)
+            if state == "beyond":
+                far.add(i)
         frac = sum(n_null if j in settled else len(got[j]) for j in got) / max(1, n_null * len(got))
         say(lo_bar + (hi_bar - lo_bar) * frac, f"null beat {len(got[i])}/{n_null} for {ranking[i].effect}")
 
@@ -148,11 +189,14 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
             x = null_lam[i]
             pv, how[i] = bootstrap_p_value(
                 lam_obs[i], [v if np.isfinite(v) else np.inf for v in x],
-                df=cand_of[ranking[i].effect].n_coef, inflation=(1 + rho) / (1 - rho))
+                df=cand_of[ranking[i].effect].n_coef, inflation=inflation)
             if i in active:  # the budget ran out before its replicates were all drawn
                 pv = 1.0
                 how[i] = (f"calibration incomplete: {len(x)} of {n_null} null beats within the "
                           f"{budget:g} s budget, so {NOT_JUDGED}")
+            elif i in far:
+                how[i] += (f" (stopped after {len(x)} of {n_null}: the rest could not reach Λ, "
+                           f"risk ≤ {STOP_RISK:g})")
             elif len(x) < n_null:
                 how[i] += f" (stopped after {len(x)} of {n_null}: cannot reach alpha)"
             pvals.append(pv)

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from cilia_core.calibrate import bootstrap_p_value, estimate_noise, holm_adjust
+from cilia_core.calibrate import beyond_reach, bootstrap_p_value, estimate_noise, holm_adjust
 from cilia_core.diagnose import RANKING_SHARE, diagnose
 from cilia_core.formats import load_trace
+from cilia_core.null_test import stop_rule
 from cilia_core.pipeline import resolve_period
 from cilia_core.smoothing import fold_phase
 
@@ -67,6 +68,55 @@ def test_holm_adjustment_by_its_definition():
     adj = holm_adjust(p)
     assert adj[:3] == pytest.approx([0.04, 0.09, 0.09])
     assert adj[3] is None
+
+
+def _sequential_verdict(obs, null, *, n_tests=6, alpha=0.01, df=2):
+    """The calibration's verdict from the first k of ``null`` where its stop rule settles."""
+    for k in range(1, null.size + 1):
+        state = stop_rule(obs, list(null[:k]), n_null=null.size, alpha=alpha, n_tests=n_tests,
+                          df=df, inflation=1.0)
+        if state != "open":
+            break
+    p, _ = bootstrap_p_value(obs, null[:k], df=df)
+    return p * n_tests < alpha, k, state
+
+
+def test_the_significant_side_stop_gives_the_full_runs_verdict_on_scaled_chi2_nulls():
+    """Stopping once Λ is far beyond the first null beats must not change the verdict.
+
+    Null Λ drawn from a·χ²_ν (a skewed ν = 1, and ν = 10), 100 replicates per run, the
+    observed Λ at a known true tail p. The full run's verdict (Holm over 6 at 0.01, all 100
+    drawn) and the sequential one must agree on at least 97% of 120 runs per case, and the
+    runs must really stop early (at most 30 beats in the median) where Λ is far out.
+    """
+    rng = np.random.default_rng(11)
+    for a, nu in ((3.0, 1.0), (2.0, 10.0)):
+        for q in (1e-3, 1e-4, 1e-10):
+            obs = a * stats.chi2.isf(q, nu)
+            agree, ks = 0, []
+            for _ in range(120):
+                null = a * rng.chisquare(nu, 100)
+                full = bootstrap_p_value(obs, null, df=2)[0] * 6 < 0.01
+                seq, k, _ = _sequential_verdict(obs, null)
+                agree += seq == full
+                ks.append(k)
+            assert agree >= 0.97 * 120, (a, nu, q, agree)
+            if q == 1e-10:
+                assert np.median(ks) <= 30, (a, nu, ks)
+
+
+def test_the_stop_rule_by_its_cases():
+    null = list(np.linspace(0.0, 10.0, 20))
+    kw = dict(n_null=100, alpha=0.01, n_tests=6, df=1, inflation=1.0)
+    assert stop_rule(1e4, null, **kw) == "beyond"
+    assert stop_rule(1e4, null[:19], **kw) == "open", "fewer than STOP_MIN_REPLICATES"
+    assert stop_rule(5.0, null, **kw) == "reached"
+    assert stop_rule(1e4, null + [np.nan], **kw) == "reached", "a failed beat counts as reaching"
+    assert stop_rule(12.0, null, **kw) == "open", "beyond, but not by enough"
+    assert stop_rule(1e4, null, **(kw | {"n_null": 20})) == "done"
+    p_c, risk = beyond_reach(25.0, null, n_total=100)
+    assert p_c >= bootstrap_p_value(25.0, null)[0], "the conservative tail is no smaller"
+    assert risk == pytest.approx(1 - (1 - p_c) ** 80)
 
 
 CHEAP = ("fluid_drag", "quadratic_damping", "cubic_stiffness")

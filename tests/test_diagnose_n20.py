@@ -7,7 +7,7 @@ stiffness chain resetting at its own ψ maximum, recorded from 0.37 of its cycle
 switch grid is not the analysis grid; made here by ``synthetic.paper_law_beat``, within
 1e-5 rad of the matrix's beat, the periodicity tolerance). Each draw adds fresh Gaussian angle noise, seeded
 1000 + draw as in the matrix, and is diagnosed as ``cilia diagnose`` does by default
-(the law chosen by the criterion, calibrated with 100 null beats per screened effect; the
+(the law chosen by the criterion, calibrated with up to 100 null beats per screened effect; the
 screen alone, ``--fast``, passes drag on draw 3 of the smooth law). A miss costs nothing
 here; any significant effect is a false discovery. The refined diagnoses at N = 20 are in
 ``test_diagnose_n20_refined.py``, a file of their own so that the two test workers share
