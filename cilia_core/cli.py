@@ -137,7 +137,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="family-wise error rate of the calibrated test, Holm over the effects tried "
                    "(default: %(default)g)")
     d.add_argument("--null-beats", type=int, default=100,
-                   help="null replicates per screened effect for its p-value (default: %(default)d)")
+                   help="at most this many null replicates per screened effect for its p-value; "
+                        "each stops once more could not change its verdict (default: %(default)d)")
     d.add_argument("--seed", type=int, default=0, help="seed of the null replicates' noise")
     d.add_argument("--calibration-budget", type=_number, default=1800.0,
                    help="seconds the null replicates may take; an effect left incomplete is not judged "
