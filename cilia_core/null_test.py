@@ -25,7 +25,7 @@ NOT_JUDGED = "not judged significant"
 #: above the observed Λ, a conservative tail p below alpha over the effects tried (Holm's
 #: strictest bar), and at most this chance that any of the null beats not drawn would
 #: reach Λ (docs/model.md §5, item 7, *Decision*)
-STOP_MIN_REPLICATES = 20
+STOP_MIN_REPLICATES = 50
 STOP_RISK = 1e-3
 
 

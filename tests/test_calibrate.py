@@ -17,7 +17,7 @@ from scipy import stats
 from cilia_core.calibrate import beyond_reach, bootstrap_p_value, estimate_noise, holm_adjust
 from cilia_core.diagnose import RANKING_SHARE, diagnose
 from cilia_core.formats import load_trace
-from cilia_core.null_test import stop_rule
+from cilia_core.null_test import STOP_MIN_REPLICATES, stop_rule
 from cilia_core.pipeline import resolve_period
 from cilia_core.smoothing import fold_phase
 
@@ -87,7 +87,7 @@ def test_the_significant_side_stop_gives_the_full_runs_verdict_on_scaled_chi2_nu
     Null Λ drawn from a·χ²_ν (a skewed ν = 1, and ν = 10), 100 replicates per run, the
     observed Λ at a known true tail p. The full run's verdict (Holm over 6 at 0.01, all 100
     drawn) and the sequential one must agree on at least 97% of 120 runs per case, and the
-    runs must really stop early (at most 30 beats in the median) where Λ is far out.
+    runs must really stop early (at STOP_MIN_REPLICATES in the median) where Λ is far out.
     """
     rng = np.random.default_rng(11)
     for a, nu in ((3.0, 1.0), (2.0, 10.0)):
@@ -102,21 +102,46 @@ def test_the_significant_side_stop_gives_the_full_runs_verdict_on_scaled_chi2_nu
                 ks.append(k)
             assert agree >= 0.97 * 120, (a, nu, q, agree)
             if q == 1e-10:
-                assert np.median(ks) <= 30, (a, nu, ks)
+                assert np.median(ks) == STOP_MIN_REPLICATES, (a, nu, ks)
+
+
+#: the null Λ of a chord-refined calibration (smooth-law damping, N = 20, draw 2 of the
+#: matrix), in seed order, against its observed Λ: a heavy tail, four beats near 2200
+#: among values mostly below 300, the first of them the 21st
+HEAVY_NULL = [
+    0.0, 164.7, 6.3, 3.8, 37.4, 3.8, 0.0, 8.2, 5.4, 0.0, 19.8, 0.0, 0.0, 0.0, 0.0, 0.0, 5.6, 0.0,
+    70.1, 0.0, 2233.6, 291.1, 85.4, 84.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.4, 53.0, 0.0,
+    20.2, 0.0, 119.8, 259.4, 23.3, 0.0, 0.0, 0.0, 0.0, 2246.6, 29.9, 33.8, 0.0, 0.0, 0.0, 0.0, 138.2,
+    149.7, 59.2, 162.2, 0.0, 15.0, 183.6, 98.2, 6.0, 171.5, 445.5, 2155.6, 35.7, 0.0, 112.5, 53.7,
+    0.0, 45.3, 0.0, 35.3, 10.2, 73.8, 0.0, 145.8, 4.3, 0.0, 22.2, 0.0, 80.1, 2023.4, 0.0, 179.5, 0.0,
+    35.5, 0.0, 36.9, 13.6, 554.5, 95.0, 0.0, 0.0, 49.2, 12.1, 0.0, 34.9, 284.6, 0.0, 3.9, 0.0]
+HEAVY_OBS = 6190.49
+
+
+def test_a_heavy_tail_that_the_first_null_beats_hide_is_not_cut_short():
+    """The measured chord-refined null above: its first 20 beats reach only 165, and a stop
+    there (the rule's first minimum) put p at 8e-32 where all 100 give 2.4e-4. The rule
+    must not stop before the outliers show, and must give the full run's p."""
+    seq, k, state = _sequential_verdict(HEAVY_OBS, np.array(HEAVY_NULL), df=1)
+    full, _ = bootstrap_p_value(HEAVY_OBS, HEAVY_NULL, df=1)
+    assert k >= 90, (k, state)
+    assert bootstrap_p_value(HEAVY_OBS, HEAVY_NULL[:k], df=1)[0] == pytest.approx(full, rel=0.05)
+    assert seq and full * 6 < 0.01
 
 
 def test_the_stop_rule_by_its_cases():
-    null = list(np.linspace(0.0, 10.0, 20))
+    k = STOP_MIN_REPLICATES
+    null = list(np.linspace(0.0, 10.0, k))
     kw = dict(n_null=100, alpha=0.01, n_tests=6, df=1, inflation=1.0)
     assert stop_rule(1e4, null, **kw) == "beyond"
-    assert stop_rule(1e4, null[:19], **kw) == "open", "fewer than STOP_MIN_REPLICATES"
+    assert stop_rule(1e4, null[:-1], **kw) == "open", "fewer than STOP_MIN_REPLICATES"
     assert stop_rule(5.0, null, **kw) == "reached"
     assert stop_rule(1e4, null + [np.nan], **kw) == "reached", "a failed beat counts as reaching"
     assert stop_rule(12.0, null, **kw) == "open", "beyond, but not by enough"
-    assert stop_rule(1e4, null, **(kw | {"n_null": 20})) == "done"
+    assert stop_rule(1e4, null, **(kw | {"n_null": k})) == "done"
     p_c, risk = beyond_reach(25.0, null, n_total=100)
     assert p_c >= bootstrap_p_value(25.0, null)[0], "the conservative tail is no smaller"
-    assert risk == pytest.approx(1 - (1 - p_c) ** 80)
+    assert risk == pytest.approx(1 - (1 - p_c) ** (100 - k))
 
 
 CHEAP = ("fluid_drag", "quadratic_damping", "cubic_stiffness")

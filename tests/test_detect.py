@@ -74,7 +74,7 @@ def test_p_value_and_detectability_on_a_beat_of_known_noise_and_effect():
     """hidden_3: quadratic damping b2 = 250 at 0.15° noise (smooth law, 100 frames/beat).
 
     The calibrated p-value must be below alpha. Its Λ lies so far beyond the null beats
-    that the sequential rule stops at the first 20 of the 30 asked for (the rest could
+    that the sequential rule stops at the first 50 of the 100 asked for (the rest could
     not change the verdict), and says so in ``p_method``. The 80%-power size
     must lie below the hidden 250 (the trace shows it) and be positive, and the draws are
     simulated at the trace's noise estimate, which must match the known 0.15°.
@@ -84,13 +84,13 @@ def test_p_value_and_detectability_on_a_beat_of_known_noise_and_effect():
 
     tr = load_trace(SAMPLES / "hidden_3.csv")
     d = diagnose(tr, control="smooth", law_size=2, candidates=("quadratic_damping",),
-                 simulate_angles=False, calibrate=True, n_null=30, detect=True, detect_replicates=4)
+                 simulate_angles=False, calibrate=True, n_null=100, detect=True, detect_replicates=4)
     top = d.ranking[0]
     assert top.effect == "quadratic_damping" and top.significant, d.summary()
     assert top.p_value is not None and top.p_adjusted < 0.01
-    assert d.calibration["tests"]["quadratic_damping"]["replicates"] == STOP_MIN_REPLICATES == 20
-    assert "stopped after 20 of 30: the rest could not reach Λ" in top.p_method, top.p_method
-    assert d.calibration["replicates_run"] == 20
+    assert d.calibration["tests"]["quadratic_damping"]["replicates"] == STOP_MIN_REPLICATES == 50
+    assert "stopped after 50 of 100: the rest could not reach Λ" in top.p_method, top.p_method
+    assert d.calibration["replicates_run"] == 50
     assert "calibrated" in d.calibration_text()
     det = d.calibration["detectability"]["quadratic_damping"]
     assert det["status"] == "estimated", det
