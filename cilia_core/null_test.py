@@ -131,13 +131,12 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     # beat did as well and the empirical p, which more replicates can only raise, has
     # reached alpha (with none at or above, the tail beyond the replicates decides), or
     # where none did and even a conservative tail leaves the rest no real chance to.
-    n_tests = sum(1 for sc in ranking if sc.kind == "effect")
+    eff_idx = [i for i, sc in enumerate(ranking) if sc.kind == "effect"]  # Holm counts these
     inflation = (1 + rho) / (1 - rho)
-    far: set[int] = set()  # settled on the significant side before all n_null were in
     got: dict[int, dict[int, float]] = {i: {} for i in active}  # replicate b's Λ, as they end
     sent = dict.fromkeys(active, 0)
     seen = dict.fromkeys(active, 0)  # replicates 0…seen−1 are in and counted
-    settled: set[int] = set()
+    settled: dict[int, str] = {}  # how each settled effect stopped (stop_rule's state)
     turn = [0]
     t_start = time.perf_counter()
 
@@ -163,12 +162,10 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
         while i not in settled and seen[i] in got[i]:
             seen[i] += 1
             state = stop_rule(lam_obs[i], [got[i][b] for b in range(seen[i])], n_null=n_null,
-                              alpha=alpha, n_tests=n_tests, df=cand_of[ranking[i].effect].n_coef,
-                              inflation=inflation)
+                              alpha=alpha, n_tests=len(eff_idx),
+                              df=cand_of[ranking[i].effect].n_coef, inflation=inflation)
             if state != "open":
-                settled.add(i)
-            if state == "beyond":
-                far.add(i)
+                settled[i] = state
         frac = sum(n_null if j in settled else len(got[j]) for j in got) / max(1, n_null * len(got))
         say(lo_bar + (hi_bar - lo_bar) * frac, f"null beat {len(got[i])}/{n_null} for {ranking[i].effect}")
 
@@ -178,7 +175,6 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     active = [i for i in active if i not in settled]
     pvals: list[float | None] = []
     how: dict[int, str] = {}
-    eff_idx = [i for i, sc in enumerate(ranking) if sc.kind == "effect"]
     for i in eff_idx:
         if i not in screened:
             pvals.append(None)
@@ -194,10 +190,10 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
                 pv = 1.0
                 how[i] = (f"calibration incomplete: {len(x)} of {n_null} null beats within the "
                           f"{budget:g} s budget, so {NOT_JUDGED}")
-            elif i in far:
+            elif settled[i] == "beyond":
                 how[i] += (f" (stopped after {len(x)} of {n_null}: the rest could not reach Λ, "
                            f"risk ≤ {STOP_RISK:g})")
-            elif len(x) < n_null:
+            elif settled[i] == "reached":
                 how[i] += f" (stopped after {len(x)} of {n_null}: cannot reach alpha)"
             pvals.append(pv)
     adj = holm_adjust(pvals)
