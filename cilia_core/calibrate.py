@@ -259,6 +259,12 @@ def bootstrap_p_value(
     return float(min(tail, emp)), f"beyond all {b} null replicates{how}"
 
 
+def ar1_inflation(rho: float) -> float:
+    """(1 + ρ)/(1 − ρ): how much a sum of squares of residuals correlated at lag ρ (AR(1))
+    spreads beyond independent ones' (the χ² fallback's scale, docs/model.md §5 item 7)."""
+    return (1.0 + rho) / (1.0 - rho)
+
+
 def _scaled_chi2_tail(observed: float, x: np.ndarray, *, df: int, inflation: float,
                       level: float | None = None) -> tuple[float, str]:
     """P(a·χ²_ν ≥ observed) matched to the replicates ``x``, and how it was matched.

@@ -139,6 +139,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--null-beats", type=int, default=100,
                    help="at most this many null replicates per screened effect for its p-value; "
                         "each stops once more could not change its verdict (default: %(default)d)")
+    d.add_argument("--all-null-beats", action="store_true",
+                   help="draw all --null-beats for every screened effect, with no early stop: the "
+                        "full run's p-values, slower")
     d.add_argument("--seed", type=int, default=0, help="seed of the null replicates' noise")
     d.add_argument("--calibration-budget", type=_number, default=1800.0,
                    help="seconds the null replicates may take; an effect left incomplete is not judged "
@@ -292,6 +295,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
                       min_delta_ic=args.min_delta_ic, min_gain=args.min_gain, n_jobs=args.jobs,
                       functional=args.functional, refine=_refine_runs(args), refine_method=args.refine_method,
                       calibrate=not args.fast, n_null=args.null_beats,
+                      stop_early=not args.all_null_beats,
                       alpha=args.alpha, seed=args.seed, calibration_budget=args.calibration_budget,
                       detect=args.detectability, detect_replicates=args.detect_draws,
                       n_boot=args.coefficient_draws, stepwise=not args.marginal, progress=progress)

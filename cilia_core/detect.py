@@ -35,7 +35,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ._workers import map_tasks
-from .calibrate import ReplicateScore, bootstrap_p_value
+from .calibrate import ReplicateScore, ar1_inflation, bootstrap_p_value
 from .effects import Effect
 from .scores import EffectScore, screen_tests
 from .trajectory import Fold, LawSpec, coefficient_scale
@@ -195,7 +195,7 @@ def detectability(
     """
     t_start = time.perf_counter()
     n_tests = sum(1 for sc in ranking if sc.kind == "effect")
-    inflation = (1 + rho) / (1 - rho)
+    inflation = ar1_inflation(rho)
     eff = {e.name: e for e in cand}
     names = [sc.effect for sc in ranking if sc.kind == "effect" and sc.effect in eff
              and laws.get(sc.effect) is not None and alt["clean0"].get(laws[sc.effect].label) is not None]

@@ -177,6 +177,7 @@ def diagnose(
     refine_method: RefineMethod = "lm",
     calibrate: bool = False,
     n_null: int = DEFAULT_NULL_REPLICATES,
+    stop_early: bool = True,
     alpha: float = DEFAULT_ALPHA,
     seed: int = 0,
     calibration_budget: float = DEFAULT_CALIBRATION_BUDGET,
@@ -213,7 +214,9 @@ def diagnose(
     ``alpha``. Without it (the default here, ``--fast`` in the CLI) the screen alone
     decides, and the diagnosis says its verdicts are uncalibrated. An effect whose
     replicates do not all finish within ``calibration_budget`` seconds is not judged
-    significant, and says so. With ``detect`` (calibrated runs only; minutes more) every
+    significant, and says so. Each effect stops drawing null beats once more could not
+    change its verdict (docs/model.md §5, item 7); ``stop_early=False`` draws all
+    ``n_null``, for the full run's p. With ``detect`` (calibrated runs only; minutes more) every
     candidate also gets the size this trace would find it at with 80% power
     (:mod:`cilia_core.detect`), from ``detect_replicates`` noise draws per size simulated.
     In a calibrated run each significant effect's ± comes from ``n_boot`` replicates of a
@@ -266,7 +269,7 @@ def diagnose(
                    smoothing=smoothing, period=period, functional=functional,
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
                    n_jobs=n_jobs, max_nfev=max_nfev, refine=refine, refine_method=refine_method,
-                   calibrate=calibrate, n_null=n_null,
+                   calibrate=calibrate, n_null=n_null, stop_early=stop_early,
                    alpha=alpha, seed=seed, calibration_budget=calibration_budget,
                    detect=detect, detect_replicates=detect_replicates, n_boot=n_boot,
                    stepwise=stepwise)
@@ -510,7 +513,8 @@ def diagnose(
             jobs=jobs, damping=damping, smoothing=smoothing, max_nfev=max_nfev,
             common={**common, "chords": fold_chords} if refine else common,
             base_rss=base_rss, rho=rho, budget=float(calibration_budget), say=say, cancel=cancel,
-            cycles=cycles, span=(RANKING_SHARE, cal_end - (BOOT_SHARE if n_boot else 0.0)))
+            cycles=cycles, span=(RANKING_SHARE, cal_end - (BOOT_SHARE if n_boot else 0.0)),
+            stop_early=bool(stop_early))
         calib.update(record)
         calib["seconds"] = time.perf_counter() - t0
         timings["calibration"] = calib["seconds"]

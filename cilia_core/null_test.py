@@ -9,7 +9,14 @@ from typing import Any, Literal
 import numpy as np
 
 from ._workers import stream_tasks
-from .calibrate import beyond_reach, bootstrap_p_value, estimate_noise, holm_adjust, null_motion
+from .calibrate import (
+    ar1_inflation,
+    beyond_reach,
+    bootstrap_p_value,
+    estimate_noise,
+    holm_adjust,
+    null_motion,
+)
 from .effects import Effect
 from .errors import CiliaSolverError
 from .scores import EffectScore, _f
@@ -63,7 +70,8 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
                alpha: float, seed: int, jobs: int, damping: float, smoothing, max_nfev: int,
                common: dict, base_rss: float, rho: float, budget: float, say,
                cancel, cycles: np.ndarray | None = None,
-               span: tuple[float, float] = (0.05, 0.98)) -> tuple[dict[str, Any], dict[str, Any]]:
+               span: tuple[float, float] = (0.05, 0.98),
+               stop_early: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
     """p-values of the screened effects by a parametric bootstrap; updates ``ranking`` in place.
 
     Returns the calibration's JSON-safe record and, for the detectability, what it made:
@@ -82,14 +90,16 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     once its raw p can no longer fall below alpha (the Holm-adjusted p is never smaller),
     or once its Λ lies so far beyond its first null beats that the rest could not change
     the verdict (:func:`~cilia_core.calibrate.beyond_reach`; at least
-    ``STOP_MIN_REPLICATES``, a risk of ``STOP_RISK``).
+    ``STOP_MIN_REPLICATES``, a risk of ``STOP_RISK``). ``stop_early=False`` draws all
+    ``n_null`` for every screened effect (within the budget): the full run's p, slower.
     """
     lo_bar, hi_bar = span
     say(lo_bar, "the null model: simulating the fitted motion without each screened effect")
     # one spline of the whole recording serves the noise estimate and every null motion
     whole = smooth_periodic(phase, phi_frames, lam=smoothing)
     noise = estimate_noise(phase, phi_frames, smooth=whole)
-    out: dict[str, Any] = {**noise.to_json(), "calibrated": True, "alpha": alpha, "n_null": n_null}
+    out: dict[str, Any] = {**noise.to_json(), "calibrated": True, "alpha": alpha, "n_null": n_null,
+                           "stop_early": bool(stop_early)}
     screened = [i for i, sc in enumerate(ranking) if sc.kind == "effect" and sc.significant]
     ok = [k for k in range(len(law_specs)) if law_res[k][1] == 0] or list(range(len(law_specs)))
     law_rss = {law_specs[k].label: float(np.sum(law_res[k][0] ** 2)) for k in ok}
@@ -132,7 +142,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
     # reached alpha (with none at or above, the tail beyond the replicates decides), or
     # where none did and even a conservative tail leaves the rest no real chance to.
     eff_idx = [i for i, sc in enumerate(ranking) if sc.kind == "effect"]  # Holm counts these
-    inflation = (1 + rho) / (1 - rho)
+    inflation = ar1_inflation(rho)
     got: dict[int, dict[int, float]] = {i: {} for i in active}  # replicate b's Λ, as they end
     sent = dict.fromkeys(active, 0)
     seen = dict.fromkeys(active, 0)  # replicates 0…seen−1 are in and counted
@@ -164,7 +174,7 @@ def calibrate_ranking(ranking: list[EffectScore], cand: list[Effect], law_specs:
             state = stop_rule(lam_obs[i], [got[i][b] for b in range(seen[i])], n_null=n_null,
                               alpha=alpha, n_tests=len(eff_idx),
                               df=cand_of[ranking[i].effect].n_coef, inflation=inflation)
-            if state != "open":
+            if state == "done" or (stop_early and state != "open"):
                 settled[i] = state
         frac = sum(n_null if j in settled else len(got[j]) for j in got) / max(1, n_null * len(got))
         say(lo_bar + (hi_bar - lo_bar) * frac, f"null beat {len(got[i])}/{n_null} for {ranking[i].effect}")

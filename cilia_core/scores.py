@@ -277,7 +277,8 @@ class Diagnosis:
         if not c.get("calibrated"):
             return ("verdicts: UNCALIBRATED (screen only: ΔIC, every fold, gain floor; run without "
                     "--fast for p-values)")
-        return (f"verdicts: calibrated, up to {c['n_null']} null beats per screened effect "
+        up_to = "up to " if c.get("stop_early", True) else ""
+        return (f"verdicts: calibrated, {up_to}{c['n_null']} null beats per screened effect "
                 f"({c.get('replicates_run', 0)} run), "
                 f"{c['correction']}, alpha {c['alpha']:g}; noise σ̂ = {c['noise_deg']:.3g}°")
 

@@ -70,6 +70,35 @@ def test_first_guess_inverts_a_misfit_that_grows_as_s_squared():
 
 
 @pytest.mark.slow
+def test_without_the_early_stop_every_null_beat_asked_for_is_drawn():
+    """hidden_3 again, with ``stop_early=False``: where the sequential rule stops at 50 (the
+    test below), all 60 asked for are drawn, and the p and the verdict line say so. The first
+    50 null beats have the same seeds in both runs, so the p from 60 can differ from the
+    stopped run's only by what the last 10 add: the verdict stays significant."""
+    from cilia_core.diagnose import diagnose
+    from cilia_core.formats import load_trace
+
+    tr = load_trace(SAMPLES / "hidden_3.csv")
+    kw = dict(control="smooth", law_size=2, candidates=("quadratic_damping",),
+              simulate_angles=False, calibrate=True, n_null=60, n_boot=0, n_jobs=2)
+    d = diagnose(tr, stop_early=False, **kw)
+    top, cal = d.ranking[0], d.calibration
+    assert top.effect == "quadratic_damping" and top.significant, d.summary()
+    assert cal["stop_early"] is False and cal["tests"]["quadratic_damping"]["replicates"] == 60
+    assert cal["replicates_run"] == 60 and cal["incomplete"] == []
+    assert "stopped after" not in top.p_method, top.p_method
+    assert "calibrated, 60 null beats per screened effect (60 run)" in d.summary()
+    assert d.to_json()["calibration"]["stop_early"] is False
+    stopped = diagnose(tr, **kw)  # the default: the significant-side stop at 50
+    assert stopped.calibration["tests"]["quadratic_damping"]["replicates"] == STOP_MIN_REPLICATES
+    assert "up to 60 null beats per screened effect (50 run)" in stopped.summary()
+    t_all, t_cut = cal["tests"]["quadratic_damping"], stopped.calibration["tests"]["quadratic_damping"]
+    assert t_all["lambda"] == t_cut["lambda"]
+    assert t_all["null_max"] >= t_cut["null_max"]  # the same first 50, and 10 more
+    assert stopped.ranking[0].p_adjusted < 0.01 and top.p_adjusted < 0.01
+
+
+@pytest.mark.slow
 def test_p_value_and_detectability_on_a_beat_of_known_noise_and_effect():
     """hidden_3: quadratic damping b2 = 250 at 0.15° noise (smooth law, 100 frames/beat).
 

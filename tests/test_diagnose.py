@@ -386,17 +386,20 @@ def test_the_verdict_names_the_test_that_failed():
     assert "ΔIC −3.0 against the law used (given, not chosen" in given, given
 
 
-def test_cli_marginal_turns_the_stepwise_test_off(diagnose_spy, capsys):
-    """`cilia diagnose` judges beyond the best by default; `--marginal` judges each alone."""
+@pytest.mark.parametrize(("flag", "keyword"), [("--marginal", "stepwise"),
+                                               ("--all-null-beats", "stop_early")])
+def test_cli_switches_turn_a_default_off(diagnose_spy, capsys, flag, keyword):
+    """`cilia diagnose` judges beyond the best and stops each effect's null beats early by
+    default; `--marginal` judges each alone, `--all-null-beats` draws every null beat."""
     import cilia_core.cli as cli
 
     seen = diagnose_spy
     assert cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", "--no-progress"]) in (0, 1)
-    assert seen["stepwise"] is True
+    assert seen[keyword] is True
     seen.clear()
-    assert cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", "--marginal",
+    assert cli.main(["diagnose", str(SAMPLES / "hidden_2.csv"), "--fast", flag,
                      "--no-progress"]) in (0, 1)
-    assert seen["stepwise"] is False
+    assert seen[keyword] is False
     capsys.readouterr()
 
 
