@@ -220,9 +220,9 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     out = ["| family | truth | frames/beat, noise | beats | found | false discoveries | wrong picks "
-           "| fast: found / false | main coef. error (median) | all coef. (median max) "
+           "| explained | fast: found / false | main coef. error (median) | all coef. (median max) "
            "| seconds fast / calibrated (median) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["family"], r["truth"], r["fpb"], r["noise_deg"]) for r in rows},
                   key=lambda k: (k[0], list(TRUTHS).index(k[1]), -k[2]))
     for fam, tru, fpb, noise in keys:
@@ -230,7 +230,7 @@ def table(rows: list[dict]) -> str:
         n = len(rs)
 
         def cnt(k: str, rs=rs) -> int:
-            return sum(bool(r[k]) for r in rs)
+            return sum(bool(r.get(k)) for r in rs)
 
         found = "–" if tru == "none" else f"{cnt('calibrated_found')}/{n}"
         found_f = "–" if tru == "none" else f"{cnt('fast_found')}/{n}"
@@ -239,7 +239,8 @@ def table(rows: list[dict]) -> str:
         err = f"{100 * np.median(errs):.0f}%" if errs else "–"
         main = f"{100 * np.median(mains):.0f}%" if mains else "–"
         out.append(f"| {fam} | {tru} | {fpb}, {noise:g}° | {n} | {found} | {cnt('calibrated_false')}/{n} "
-                   f"| {cnt('calibrated_wrong_pick')}/{n} | {found_f} / {cnt('fast_false')}/{n} | {main} "
+                   f"| {cnt('calibrated_wrong_pick')}/{n} | {cnt('explained')}/{n} "
+                   f"| {found_f} / {cnt('fast_false')}/{n} | {main} "
                    f"| {err} | {np.median([r['fast_seconds'] for r in rs]):.0f} / "
                    f"{np.median([r['seconds'] for r in rs]):.0f} |")
     return "\n".join(out)
