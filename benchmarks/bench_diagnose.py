@@ -5,9 +5,12 @@ Cells: control-law family × hidden truth × quality.
 - families: ``smooth`` (``laws.travelling_wave_control``: constant c_i, ψ⁰_i(t) with 2
   harmonics) and ``paper`` (``synthetic.paper_law_beat``: c and ψ⁰ piecewise constant on
   10 intervals, each rod's stiffness chain resetting at its own ψ maximum, recorded from
-  0.37 of the control's cycle);
+  0.37 of the control's cycle); and ``varying`` (``synthetic.varying_stiffness_control``:
+  c_i(t) smooth, swinging ±40% in a wave that travels tipward, and ψ⁰_i(t) with 3 harmonics,
+  recorded from 0.29 of its cycle), a class that neither of the diagnosis's law families
+  holds;
 - truths: none, fluid_drag (ξ_t 10, ξ_n 20), quadratic_damping (b2 250 under the smooth
-  law, 2000 under the paper's), cubic_stiffness (k3 1.5e4);
+  and varying laws, 2000 under the paper's), cubic_stiffness (k3 1.5e4);
 - qualities: 100 frames per beat at 0.1°, and 13 frames per beat at 1° (hand traces).
 
 Each (family, truth, quality) is simulated once until periodic; every draw adds fresh
@@ -53,7 +56,7 @@ import numpy as np
 from cilia_core.diagnose import diagnose
 from cilia_core.effects import make_effect
 from cilia_core.laws import travelling_wave_control
-from cilia_core.synthetic import generate_beat, paper_law_control
+from cilia_core.synthetic import generate_beat, paper_law_control, varying_stiffness_control
 from cilia_core.trace import make_trace
 from cilia_core.trajectory import REFINE_METHODS
 
@@ -64,12 +67,12 @@ TRUTHS = {
     "quadratic_damping": None,  # per family below
     "cubic_stiffness": {"k3": 1.5e4},
 }
-QD = {"smooth": {"b2": 250.0}, "paper": {"b2": 2000.0}}
+QD = {"smooth": {"b2": 250.0}, "paper": {"b2": 2000.0}, "varying": {"b2": 250.0}}
 QUALITIES = ((100, 0.1), (13, 1.0))
 # the coefficient each effect is mainly judged by (ξ_t of drag: the chain hardly slides
 # along itself, so the tangential coefficient is weakly determined)
 MAIN = {"fluid_drag": "xi_n", "quadratic_damping": "b2", "cubic_stiffness": "k3"}
-PHASE_OFFSET = {"smooth": 0.21, "paper": 0.37}
+PHASE_OFFSET = {"smooth": 0.21, "paper": 0.37, "varying": 0.29}
 
 
 def coefficients(family: str, truth: str) -> dict[str, float] | None:
@@ -81,6 +84,8 @@ def coefficients(family: str, truth: str) -> dict[str, float] | None:
 def control_for(family: str, n_rods: int, extras):
     if family == "smooth":
         return travelling_wave_control(n_rods)
+    if family == "varying":
+        return varying_stiffness_control(n_rods)
     return paper_law_control(n_rods, 10, extras=extras)[0]
 
 
@@ -256,7 +261,7 @@ def main() -> None:
     ap.add_argument("--fast", action="store_true", help="the screen alone, as `cilia diagnose --fast`")
     ap.add_argument("--marginal", action="store_true",
                     help="no stepwise test: each effect judged alone, as `cilia diagnose --marginal`")
-    ap.add_argument("--families", default="smooth,paper")
+    ap.add_argument("--families", default="smooth,paper,varying")
     ap.add_argument("--frames", default="100,13", type=lambda v: {int(x) for x in v.split(",")},
                     help="the qualities to run, by frames per beat")
     ap.add_argument("--candidates", default=None, type=lambda v: v.split(","),

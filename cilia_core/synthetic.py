@@ -7,7 +7,7 @@ successive cycles differ by less than ``tol`` rad, so the beat is truly periodic
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -236,6 +236,56 @@ def base_model_beat(
         beat.control, damping=damping, frames_per_beat=frames_per_beat, n_beats=n_beats,
         noise_deg=noise_deg, seed=seed, phi_start=beat.phi_clean[0],
     )
+
+
+@dataclass(frozen=True)
+class VaryingStiffnessControl(Control):
+    """Stiffness and equilibria both smooth in time: c_i(t) = c̄_i (1 + a sin 2π(t − τ_i)),
+    ψ⁰_i(t) a harmonic series. A control class that neither of the diagnosis's law
+    families holds (the smooth law keeps c_i constant, the free law holds both piecewise
+    constant), for testing the diagnosis outside its own assumptions. ``c``/``psi0`` hold
+    samples at interval midpoints, for display; the forward run uses :meth:`at`.
+    """
+
+    c_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
+    c_swing: float = 0.0  # a: the stiffness's relative swing, < 1
+    c_phase: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) τ_i, in cycles
+    psi0_coef: np.ndarray = field(default_factory=lambda: np.zeros((1, 0)))  # (2M+1, N)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        c = self.c_mean * (1.0 + self.c_swing * np.sin(2 * np.pi * (t - self.c_phase)))
+        m = (self.psi0_coef.shape[0] - 1) // 2
+        return c, harmonic_basis(np.array([t]), m)[0] @ self.psi0_coef
+
+
+def varying_stiffness_control(
+    n_rods: int,
+    *,
+    stiffness: float = 5.0e4,
+    swing: float = 0.4,
+    stiffness_lag: float = 0.05,
+    third_harmonic: float = 0.15,
+    n_intervals: int = 50,
+) -> VaryingStiffnessControl:
+    """:func:`~cilia_core.laws.travelling_wave_control`'s equilibria with a third harmonic
+    (``third_harmonic`` × the bend, lagging as the others do) and a stiffness wave of
+    relative ``swing`` that travels tipward by ``stiffness_lag`` cycles per rod."""
+    if not 0 <= swing < 1:
+        raise CiliaInputError(f"the stiffness swing must be in [0, 1), got {swing}")
+    base = travelling_wave_control(n_rods, n_harmonics=2)
+    lag = 0.04  # travelling_wave_control's own lag per rod
+    coef = np.zeros((7, n_rods))
+    coef[:5] = base.d_coef / base.stiffness[None, :]
+    ph = 2 * np.pi * lag * np.arange(n_rods)
+    amp = third_harmonic * 0.3  # of travelling_wave_control's bend amplitude 0.3
+    coef[5, 1:], coef[6, 1:] = amp * np.cos(3 * ph[1:]), amp * np.sin(3 * ph[1:])
+    ctl = VaryingStiffnessControl(
+        c=np.zeros((n_intervals, n_rods)), psi0=np.zeros((n_intervals, n_rods)),
+        c_mean=np.full(n_rods, float(stiffness)), c_swing=float(swing),
+        c_phase=0.15 + stiffness_lag * np.arange(n_rods), psi0_coef=coef)
+    tm = (np.arange(n_intervals) + 0.5) / n_intervals
+    samples = [ctl.at(float(t)) for t in tm]
+    return replace(ctl, c=np.array([c for c, _ in samples]), psi0=np.array([q for _, q in samples]))
 
 
 def paper_law_control(
