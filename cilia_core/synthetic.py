@@ -265,19 +265,21 @@ def varying_stiffness_control(
     swing: float = 0.4,
     stiffness_lag: float = 0.05,
     third_harmonic: float = 0.15,
+    bend_amplitude: float = 0.3,
+    lag: float = 0.04,
     n_intervals: int = 50,
 ) -> VaryingStiffnessControl:
-    """:func:`~cilia_core.laws.travelling_wave_control`'s equilibria with a third harmonic
-    (``third_harmonic`` × the bend, lagging as the others do) and a stiffness wave of
-    relative ``swing`` that travels tipward by ``stiffness_lag`` cycles per rod."""
+    """:func:`~cilia_core.laws.travelling_wave_control`'s equilibria (its ``bend_amplitude``
+    and ``lag``) with a third harmonic (``third_harmonic`` × the bend, lagging as the others
+    do) and a stiffness wave of relative ``swing`` that travels tipward by
+    ``stiffness_lag`` cycles per rod."""
     if not 0 <= swing < 1:
         raise CiliaInputError(f"the stiffness swing must be in [0, 1), got {swing}")
-    base = travelling_wave_control(n_rods, n_harmonics=2)
-    lag = 0.04  # travelling_wave_control's own lag per rod
+    base = travelling_wave_control(n_rods, n_harmonics=2, bend_amplitude=bend_amplitude, lag=lag)
     coef = np.zeros((7, n_rods))
     coef[:5] = base.d_coef / base.stiffness[None, :]
     ph = 2 * np.pi * lag * np.arange(n_rods)
-    amp = third_harmonic * 0.3  # of travelling_wave_control's bend amplitude 0.3
+    amp = third_harmonic * bend_amplitude
     coef[5, 1:], coef[6, 1:] = amp * np.cos(3 * ph[1:]), amp * np.sin(3 * ph[1:])
     ctl = VaryingStiffnessControl(
         c=np.zeros((n_intervals, n_rods)), psi0=np.zeros((n_intervals, n_rods)),
