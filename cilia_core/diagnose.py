@@ -56,7 +56,7 @@ from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .failures import where_it_fails
 from .null_test import calibrate_ranking, was_judged
 from .pipeline import check_params, input_problems, resolve_period
-from .problems import HELD_OUT_MAX, Problem, problems_json
+from .problems import HELD_OUT_MAX, NULL_DISTANCE_MAX, Problem, problems_json
 from .scores import (
     Diagnosis,
     EffectScore,
@@ -630,6 +630,14 @@ def diagnose(
             f"{', '.join(beyond['not_judged'])} (significant alone) could not be judged beyond "
             f"{beyond['given'][-1]}, so not significant: the diagnosis with it in the model "
             "had " + "; ".join(f"{p['kind']}: {p['message']}" for p in beyond["problems"]))))
+    for lab, dist in calib.get("null_distance_rad", {}).items():
+        if dist > NULL_DISTANCE_MAX * scale:
+            users = sorted(e for e, g in calib.get("null_law", {}).items() if g == lab)
+            problems.append(Problem("null_model_unlike_data", (
+                f"the null beats of {', '.join(users)} ({lab} without the effect, run until "
+                f"periodic) lie {dist:.3g} rad RMS from the trace, {dist / scale:.2f} × the "
+                f"beat's RMS motion (above {NULL_DISTANCE_MAX:g}): the p-values rest on beats "
+                "unlike the measured one")))
     if len(complete) < 2:
         problems.append(Problem("single_beat", (
             "one complete beat only: the folds are even and odd frames of the same beat, "

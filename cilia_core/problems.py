@@ -32,6 +32,14 @@ OVERSMOOTH_SHARE = 0.3
 #: the mean shape) is above this predicts the motion worse than the mean shape does.
 HELD_OUT_MAX = 1.0
 
+#: A calibration's null beats come from the law without the effect, run until periodic. Where
+#: that beat lies further from the trace than this share of the beat's RMS motion about its
+#: mean shape (RMS over every angle), the null beats are not beats like the measured one:
+#: measured on a varying-stiffness null (N = 20), one hinge of the identified control's
+#: free run held near 2.1 rad where the data's swings about 0: 1.5 × the motion; on the
+#: matrix's smooth- and paper-law nulls the share was 0.02-0.61 (docs/model.md §5 item 7).
+NULL_DISTANCE_MAX = 0.5
+
 #: kind → what it means (one line each); docs/model.md and the README list the same.
 KINDS: dict[str, str] = {
     "period_fallback": "the period is a guess (the trace is shorter than the autocorrelation "
@@ -54,6 +62,9 @@ KINDS: dict[str, str] = {
     "chosen law",
     "stepwise_failed": "diagnosis: the rerun with the best effect in the model failed, so the "
     "effects it was to judge again are not judged, and not significant",
+    "null_model_unlike_data": f"diagnosis: a screened effect's null beats lie more than "
+    f"{NULL_DISTANCE_MAX:g} × the beat's RMS motion from the trace, so its p-value rests on "
+    "beats unlike the measured one",
     "single_beat": "diagnosis: one complete beat only, so the folds are its even and odd "
     "frames and cannot show beat-to-beat differences",
 }

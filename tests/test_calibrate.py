@@ -258,3 +258,25 @@ def test_a_tail_beyond_double_precision_is_floored_not_zero():
     p, how = bootstrap_p_value(1e6, 2.0 * rng.chisquare(2.0, size=100))
     assert p > 0 and p == pytest.approx(1e-300) and "scaled χ²" in how
     assert bootstrap_p_value(1e6, np.zeros(20), df=1)[0] > 0
+
+
+def test_null_beats_far_from_the_trace_are_a_problem(monkeypatch):
+    """hidden_3 (quadratic damping passes the screen): its null model runs within a small
+    share of the beat's motion, so no problem; the same run with the null model's distance
+    made 10 rad is ``null_model_unlike_data``, naming the effect and the law, and not ok."""
+    import cilia_core.null_test as nt
+
+    tr = load_trace(SAMPLES / "hidden_3.csv")
+    kw = dict(control="smooth", law_size=2, candidates=("quadratic_damping",),
+              simulate_angles=False, calibrate=True, n_null=20, n_boot=0, n_jobs=2)
+    near = diagnose(tr, **kw)
+    dist = near.calibration["null_distance_rad"]["smooth M=2"]
+    assert 0 < dist and "null_model_unlike_data" not in [p.kind for p in near.problems]
+    real = nt.null_motion
+    monkeypatch.setattr(nt, "null_motion", lambda *a, **k: (real(*a, **k)[0], 10.0))
+    far = diagnose(tr, **kw)
+    probs = [p for p in far.problems if p.kind == "null_model_unlike_data"]
+    assert len(probs) == 1 and not far.ok, far.problems
+    assert "quadratic_damping" in probs[0].message and "smooth M=2" in probs[0].message
+    assert "10 rad RMS from the trace" in probs[0].message
+    assert far.to_json()["problems"][-1]["kind"] == "null_model_unlike_data"
