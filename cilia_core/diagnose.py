@@ -550,13 +550,16 @@ def diagnose(
                 opts["chords"] = fold_chords
             laws_of = {e.name: chosen[k][0] for k, e in enumerate(cand)}
             floor = {e.name: float(np.sum(chosen[k][1].residual ** 2)) for k, e in enumerate(cand)}
-            det = _detectability(ranking, cand, laws_of, floor, folds[0], phase, phi_frames, bidx,
+            det, det_dist = _detectability(ranking, cand, laws_of, floor, folds[0], phase, phi_frames, bidx,
                                  complete, whole, clean_of, opts, calib, cycles, n_obs=n_obs,
                                  null_lam=null_lam, min_gain=min_gain,
                                  min_delta_ic=min_delta_ic, alpha=float(alpha), rho=rho,
                                  seed=int(seed), jobs=jobs, replicates=int(detect_replicates),
                                  budget=max(0.0, float(calibration_budget) - calib["seconds"]),
                                  say=say, cancel=cancel)
+            # the null motions its simulated beats start from, and how far they are from the trace
+            calib["detectability_null_law"] = {nm: laws_of[nm].label for nm in det if nm in laws_of}
+            calib["detectability_null_distance_rad"] = det_dist
             ranking = [replace(sc, detectable_above=det[sc.effect].detectable_above,
                                detectability=det[sc.effect].sentence()) if sc.effect in det else sc
                        for sc in ranking]
@@ -630,14 +633,19 @@ def diagnose(
             f"{', '.join(beyond['not_judged'])} (significant alone) could not be judged beyond "
             f"{beyond['given'][-1]}, so not significant: the diagnosis with it in the model "
             "had " + "; ".join(f"{p['kind']}: {p['message']}" for p in beyond["problems"]))))
-    for lab, dist in calib.get("null_distance_rad", {}).items():
-        if dist > NULL_DISTANCE_MAX * scale:
-            users = sorted(e for e, g in calib.get("null_law", {}).items() if g == lab)
-            problems.append(Problem("null_model_unlike_data", (
-                f"the null beats of {', '.join(users)} ({lab} without the effect, run until "
-                f"periodic) lie {dist:.3g} rad RMS from the trace, {dist / scale:.2f} × the "
-                f"beat's RMS motion (above {NULL_DISTANCE_MAX:g}): the p-values rest on beats "
-                "unlike the measured one")))
+    far = {lab: d for lab, d in {**calib.get("detectability_null_distance_rad", {}),
+                                 **calib.get("null_distance_rad", {})}.items()
+           if d is not None and d > NULL_DISTANCE_MAX * scale}
+    for lab, dist in far.items():
+        nulls = sorted(e for e, g in calib.get("null_law", {}).items() if g == lab)
+        sims = sorted(e for e, g in calib.get("detectability_null_law", {}).items() if g == lab)
+        uses = ([f"the null beats of {', '.join(nulls)}"] if nulls else []) + (
+            [f"the beats detectability simulated for {', '.join(sims)}"] if sims else [])
+        problems.append(Problem("null_model_unlike_data", (
+            f"{lab} without the effect, run until periodic, lies {dist:.3g} rad RMS from the "
+            f"trace, {dist / scale:.2f} × the beat's RMS motion (above {NULL_DISTANCE_MAX:g}): "
+            f"{' and '.join(uses)} start from it, so their p-values and sizes rest on beats "
+            "unlike the measured one")))
     if len(complete) < 2:
         problems.append(Problem("single_beat", (
             "one complete beat only: the folds are even and odd frames of the same beat, "
@@ -832,17 +840,20 @@ def _bootstrap_ranking(ranking: list[EffectScore], cand: list[Effect], law_of: d
 
 
 def _detectability(ranking, cand, laws, floor_rss, fold0, phase, phi, bidx, complete, whole, clean_of,
-                   opts, calib, cycles, **kw) -> dict[str, Detectability]:
+                   opts, calib, cycles, **kw) -> tuple[dict[str, Detectability], dict[str, float]]:
     """The detectability step, with each pair law's null motion (simulated here where the
-    calibration did not need it)."""
+    calibration did not need it); also each null motion's RMS distance from the trace."""
     clean0: dict[str, np.ndarray | None] = {}
+    dist: dict[str, float] = {}
     failed: dict[str, str] = {}
     for sp in {sp.label: sp for sp in laws.values()}.values():
         if clean_of.get(sp.label) is not None:
             clean0[sp.label] = clean_of[sp.label]
+            if sp.label in calib.get("null_distance_rad", {}):
+                dist[sp.label] = float(calib["null_distance_rad"][sp.label])
             continue
         try:
-            clean0[sp.label], _ = null_motion(
+            clean0[sp.label], dist[sp.label] = null_motion(
                 phase, phi, sp, damping=opts["damping"], effects=opts["included"],
                 theta=opts["inc_theta"] if len(opts["inc_theta"]) else None, smooth=whole,
                 smoothing=opts["smoothing"], sigma=calib["noise_rad"], cycles=cycles,
@@ -856,7 +867,7 @@ def _detectability(ranking, cand, laws, floor_rss, fold0, phase, phi, bidx, comp
         if e.name not in out:
             out[e.name] = Detectability(e.name, "failed", None, {}, (), (), 0, 0, laws[e.name].label,
                                         None, kw["alpha"], message=failed.get(laws[e.name].label, "not run"))
-    return out
+    return out, dist
 
 
 def write_json(diag: Diagnosis, path: str) -> None:

@@ -62,9 +62,10 @@ KINDS: dict[str, str] = {
     "chosen law",
     "stepwise_failed": "diagnosis: the rerun with the best effect in the model failed, so the "
     "effects it was to judge again are not judged, and not significant",
-    "null_model_unlike_data": f"diagnosis: a screened effect's null beats lie more than "
-    f"{NULL_DISTANCE_MAX:g} × the beat's RMS motion from the trace, so its p-value rests on "
-    "beats unlike the measured one",
+    "null_model_unlike_data": f"diagnosis: the null model that a screened effect's null beats "
+    f"(or detectability's simulated beats) start from lies more than {NULL_DISTANCE_MAX:g} × the "
+    "beat's RMS motion from the trace, so their p-values (or sizes) rest on beats unlike the "
+    "measured one",
     "single_beat": "diagnosis: one complete beat only, so the folds are its even and odd "
     "frames and cannot show beat-to-beat differences",
 }

@@ -280,3 +280,30 @@ def test_null_beats_far_from_the_trace_are_a_problem(monkeypatch):
     assert "quadratic_damping" in probs[0].message and "smooth M=2" in probs[0].message
     assert "10 rad RMS from the trace" in probs[0].message
     assert far.to_json()["problems"][-1]["kind"] == "null_model_unlike_data"
+
+
+def test_detectability_beats_from_a_far_null_model_are_a_problem_too(monkeypatch):
+    """Detectability simulates its beats from the pair laws' null motions, including laws
+    the calibration did not need (neighbour coupling does not pass hidden_3's screen): with
+    every null motion made 10 rad from the trace, the problem names both uses."""
+    import importlib
+
+    import cilia_core.null_test as nt
+
+    dg = importlib.import_module("cilia_core.diagnose")  # the module (the package exports the function)
+    real = nt.null_motion
+    far = lambda *a, **k: (real(*a, **k)[0], 10.0)  # noqa: E731
+    monkeypatch.setattr(nt, "null_motion", far)
+    monkeypatch.setattr(dg, "null_motion", far)
+    d = diagnose(load_trace(SAMPLES / "hidden_3.csv"), control="smooth", law_size=2,
+                 candidates=("quadratic_damping", "neighbour_coupling"), simulate_angles=False,
+                 calibrate=True, n_null=20, n_boot=0, detect=True, detect_replicates=4, n_jobs=2)
+    assert d.calibration["null_law"] == {"quadratic_damping": "smooth M=2"}
+    assert d.calibration["detectability_null_law"] == {"quadratic_damping": "smooth M=2",
+                                                       "neighbour_coupling": "smooth M=2"}
+    assert d.calibration["detectability_null_distance_rad"] == {"smooth M=2": 10.0}
+    probs = [p.message for p in d.problems if p.kind == "null_model_unlike_data"]
+    assert len(probs) == 1 and not d.ok, d.problems
+    assert "the null beats of quadratic_damping" in probs[0], probs[0]
+    assert ("the beats detectability simulated for neighbour_coupling, quadratic_damping"
+            in probs[0]), probs[0]
