@@ -558,7 +558,7 @@ def diagnose(
                                  budget=max(0.0, float(calibration_budget) - calib["seconds"]),
                                  say=say, cancel=cancel)
             # the null motions its simulated beats start from, and how far they are from the trace
-            calib["detectability_null_law"] = {nm: laws_of[nm].label for nm in det if nm in laws_of}
+            calib["detectability_null_law"] = {nm: laws_of[nm].label for nm in det}
             calib["detectability_null_distance_rad"] = det_dist
             ranking = [replace(sc, detectable_above=det[sc.effect].detectable_above,
                                detectability=det[sc.effect].sentence()) if sc.effect in det else sc
@@ -635,7 +635,7 @@ def diagnose(
             "had " + "; ".join(f"{p['kind']}: {p['message']}" for p in beyond["problems"]))))
     far = {lab: d for lab, d in {**calib.get("detectability_null_distance_rad", {}),
                                  **calib.get("null_distance_rad", {})}.items()
-           if d is not None and d > NULL_DISTANCE_MAX * scale}
+           if d > NULL_DISTANCE_MAX * scale}
     for lab, dist in far.items():
         nulls = sorted(e for e, g in calib.get("null_law", {}).items() if g == lab)
         sims = sorted(e for e, g in calib.get("detectability_null_law", {}).items() if g == lab)

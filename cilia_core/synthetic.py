@@ -7,7 +7,7 @@ successive cycles differ by less than ``tol`` rad, so the beat is truly periodic
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -253,9 +253,16 @@ class VaryingStiffnessControl(Control):
     psi0_coef: np.ndarray = field(default_factory=lambda: np.zeros((1, 0)))  # (2M+1, N)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        c = self.c_mean * (1.0 + self.c_swing * np.sin(2 * np.pi * (t - self.c_phase)))
-        m = (self.psi0_coef.shape[0] - 1) // 2
-        return c, harmonic_basis(np.array([t]), m)[0] @ self.psi0_coef
+        c, psi0 = _stiffness_wave(np.array([t]), self.c_mean, self.c_swing, self.c_phase,
+                                  self.psi0_coef)
+        return c[0], psi0[0]
+
+
+def _stiffness_wave(t: np.ndarray, c_mean: np.ndarray, swing: float, phase: np.ndarray,
+                    psi0_coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """c(t) and ψ⁰(t) of a :class:`VaryingStiffnessControl` at phases ``t``, each (len(t), N)."""
+    c = c_mean * (1.0 + swing * np.sin(2 * np.pi * (t[:, None] - phase[None, :])))
+    return c, harmonic_basis(t, (psi0_coef.shape[0] - 1) // 2) @ psi0_coef
 
 
 def varying_stiffness_control(
@@ -281,13 +288,11 @@ def varying_stiffness_control(
     ph = 2 * np.pi * lag * np.arange(n_rods)
     amp = third_harmonic * bend_amplitude
     coef[5, 1:], coef[6, 1:] = amp * np.cos(3 * ph[1:]), amp * np.sin(3 * ph[1:])
-    ctl = VaryingStiffnessControl(
-        c=np.zeros((n_intervals, n_rods)), psi0=np.zeros((n_intervals, n_rods)),
-        c_mean=np.full(n_rods, float(stiffness)), c_swing=float(swing),
-        c_phase=0.15 + stiffness_lag * np.arange(n_rods), psi0_coef=coef)
-    tm = (np.arange(n_intervals) + 0.5) / n_intervals
-    samples = [ctl.at(float(t)) for t in tm]
-    return replace(ctl, c=np.array([c for c, _ in samples]), psi0=np.array([q for _, q in samples]))
+    c_mean, phase = np.full(n_rods, float(stiffness)), 0.15 + stiffness_lag * np.arange(n_rods)
+    c, psi0 = _stiffness_wave((np.arange(n_intervals) + 0.5) / n_intervals, c_mean, float(swing),
+                              phase, coef)
+    return VaryingStiffnessControl(c=c, psi0=psi0, c_mean=c_mean, c_swing=float(swing),
+                                   c_phase=phase, psi0_coef=coef)
 
 
 def paper_law_control(
