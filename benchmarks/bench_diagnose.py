@@ -7,8 +7,8 @@ Cells: control-law family × hidden truth × quality.
   10 intervals, each rod's stiffness chain resetting at its own ψ maximum, recorded from
   0.37 of the control's cycle); and ``varying`` (``synthetic.varying_stiffness_control``:
   c_i(t) smooth, swinging ±40% in a wave that travels tipward, and ψ⁰_i(t) with 3 harmonics,
-  recorded from 0.29 of its cycle), a class that neither of the diagnosis's law families
-  holds;
+  recorded from 0.29 of its cycle), a class that only the smooth law with c(t) varying
+  (``--c-harmonics 1``) holds;
 - truths: none, fluid_drag (ξ_t 10, ξ_n 20), quadratic_damping (b2 250 under the smooth
   and varying laws, 2000 under the paper's), cubic_stiffness (k3 1.5e4);
 - qualities: 100 frames per beat at 0.1°, and 13 frames per beat at 1° (hand traces).
@@ -35,7 +35,9 @@ to tell a miss below the trace's power from one above it; ``--qd-b2 500`` sets t
 law's quadratic-damping truth (default 250), to try the effect at a size the traces can show.
 ``--refine 60`` refines every control by output error (``cilia diagnose --refine``;
 ``--refine 4 --refine-method chord --control smooth`` by the chord form), and
-``--control smooth|free`` keeps the ladder to one family; ``--scores FILE`` appends each
+``--control smooth|free`` keeps the ladder to one family, ``--c-harmonics 1`` adds the
+smooth law with c(t) varying to it, ``--functional strong`` fits in the paper's pointwise
+form; ``--scores FILE`` appends each
 diagnosis's candidates (gain against their own law, ΔIC, folds improved) and its timings
 as a JSON line;
 ``--cache DIR`` keeps the noise-free beats (minutes each under the paper's law) for the
@@ -177,7 +179,8 @@ def run(args: argparse.Namespace, path: Path) -> list[dict]:
                              candidates=args.candidates, detect=args.detect and not args.fast,
                              control=args.control, refine=args.refine,
                              refine_method=args.refine_method,
-                             stepwise=not args.marginal)
+                             stepwise=not args.marginal, functional=args.functional,
+                             law_c_harmonics=args.c_harmonics)
                 secs = time.perf_counter() - t1
                 effs = [s for s in d.ranking if s.kind == "effect"]
                 row = dict(family=family, truth=truth, fpb=fpb, noise_deg=noise, draw=draw,
@@ -273,6 +276,11 @@ def main() -> None:
                          "(`cilia diagnose --refine`; 0: off)")
     ap.add_argument("--refine-method", default="lm", choices=REFINE_METHODS,
                     help="how (`cilia diagnose --refine-method`)")
+    ap.add_argument("--c-harmonics", type=int, default=0, metavar="M_C",
+                    help="add smooth M=4 with c(t) varying by M_C harmonics to the ladder, as "
+                    "`cilia diagnose --c-harmonics`")
+    ap.add_argument("--functional", default="weak", choices=("weak", "strong"),
+                    help="the identification's functional, as `cilia diagnose --functional`")
     ap.add_argument("--control", default="auto", choices=("auto", "free", "smooth"),
                     help="the control-law family of the ladder")
     ap.add_argument("--truths", default=",".join(TRUTHS))

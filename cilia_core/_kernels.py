@@ -199,6 +199,28 @@ def _set_psi0(harm, t, p0):
             p0[i] += harm[2 * mh - 1, i] * cm + harm[2 * mh, i] * sm
 
 
+#: a smooth law's stiffness floor, relative to max(largest c, 1): a rod at c = 0 still carries
+#: its force d(t) as a tiny stiffness with a huge ψ⁰ (as ``laws.SmoothControl``'s)
+C_FLOOR = 1e-9
+
+
+@njit(cache=True)
+def _set_control(harm, charm, t, c, p0):
+    """A smooth control at t. Without ``charm`` rows, ψ⁰(t) from ``harm`` (c is constant);
+    with them, c(t) from ``charm`` (rows as ``harm``'s, the mean first) and ψ⁰(t) =
+    d(t)/c(t), ``harm`` then holding d = cψ⁰'s harmonics, c floored by :data:`C_FLOOR`."""
+    _set_psi0(harm, t, p0)
+    if charm.shape[0] == 0:
+        return
+    _set_psi0(charm, t, c)
+    top = 1.0
+    for i in range(c.size):
+        top = max(top, charm[0, i])
+    for i in range(c.size):
+        c[i] = max(c[i], C_FLOOR * top)
+        p0[i] /= c[i]
+
+
 @njit(cache=True)
 def _rhs_into(y, m, adiag, c, psi0, damping, ex, out, a, b, lo, v1, v2, v3):
     """``_rhs`` without allocations (same arithmetic): out = f(y); a, b, lo (N×N) and
@@ -659,7 +681,7 @@ def _change_d(dd, order, factor, rm, um, tmp):
 
 
 @njit(cache=True)
-def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa, ex, harm):
+def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa, ex, harm, charm):
     """Variable-order (≤ 3) BDF/NDF on one interval of constant control, as scipy's BDF.
 
     ``kappa`` (orders 0..3): zeros give the BDF, ``NDF_KAPPA`` scipy's NDF. Returns
@@ -670,7 +692,8 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     that right-hand side is counted in njev, as scipy counts an analytic Jacobian that
     evaluates it internally. ``ex`` holds the compiled extra effects (``N_EXTRA``
     values, zeros for none); ``harm`` (K, N), if it has rows, makes ψ⁰ the smooth law's
-    ψ⁰(t) (harmonics as in ``_set_psi0``), set at the time of every evaluation. A state
+    ψ⁰(t) (harmonics as in ``_set_psi0``), set at the time of every evaluation; ``charm``
+    (K_c, N), if it has rows, makes c(t) vary too (``_set_control``). A state
     ``y0`` of 3N values carries viscoelastic memory's z (``ex[MEM_KM]``, ``ex[MEM_TAU]``),
     integrated and error-controlled with (φ, φ̇) as scipy's BDF does the whole state.
     ``atol`` has one absolute tolerance per state value (scipy's vector ``atol``).
@@ -732,7 +755,8 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     k_out = 0
     nfev, njev, nsteps, nlu = 0, 0, 0, 0
     psi0 = psi0.copy()  # ψ⁰(t) when harm has rows
-    _set_psi0(harm, t0, psi0)
+    c = c.copy()  # c(t) when charm has rows
+    _set_control(harm, charm, t0, c, psi0)
 
     _f_into(chain, y, m, g, adiag, c, psi0, damping, ex, f, wa, wb, wl, v1, v2, v3, wk)
     nfev += 1
@@ -748,7 +772,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
     h0 = min(h0, span)
     for i in range(size):
         y_new[i] = y[i] + h0 * f[i]
-    _set_psi0(harm, t0 + h0, psi0)
+    _set_control(harm, charm, t0 + h0, c, psi0)
     _f_into(chain, y_new, m, g, adiag, c, psi0, damping, ex, fk, wa, wb, wl, v1, v2, v3, wk)
     nfev += 1
     for i in range(size):
@@ -792,7 +816,7 @@ def bdf3_base(y0, t0, t1, t_eval, rtol, atol, m, adiag, c, psi0, damping, kappa,
                 lu_valid = False
             h = t_new - t
             h_abs = abs(h)
-            _set_psi0(harm, t_new, psi0)
+            _set_control(harm, charm, t_new, c, psi0)
             for i in range(size):
                 acc = 0.0
                 for k in range(order + 1):
@@ -951,10 +975,12 @@ def warm_up() -> None:
     ex = np.zeros(N_EXTRA)
     tol = np.full(2 * n, 1e-6)
     bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, tol, m, adiag, np.ones(n), np.zeros(n), 1.0,
-              BDF_KAPPA, ex, np.zeros((0, n)))
+              BDF_KAPPA, ex, np.zeros((0, n)), np.zeros((0, n)))
     bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, tol, m, adiag, np.ones(n), np.zeros(n), 1.0,
-              BDF_KAPPA, np.ones(N_EXTRA), np.zeros((3, n)))
+              BDF_KAPPA, np.ones(N_EXTRA), np.zeros((3, n)), np.zeros((0, n)))
+    bdf3_base(y, 0.0, 0.01, np.array([0.005]), 1e-4, tol, m, adiag, np.ones(n), np.zeros(n), 1.0,
+              BDF_KAPPA, ex, np.zeros((3, n)), np.ones((3, n)))  # c(t) varying
     bdf3_base(np.zeros(3 * n), 0.0, 0.01, np.array([0.005]), 1e-4, np.full(3 * n, 1e-6), m, adiag,
               np.ones(n), np.zeros(n),
-              1.0, BDF_KAPPA, np.ones(N_EXTRA), np.zeros((0, n)))  # with memory's state
+              1.0, BDF_KAPPA, np.ones(N_EXTRA), np.zeros((0, n)), np.zeros((0, n)))  # with memory's state
     _pava.warm_up()  # the identification's kernel, kept in its own module

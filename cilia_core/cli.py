@@ -114,6 +114,10 @@ def _parser() -> argparse.ArgumentParser:
                    "(default: %(default)s)")
     d.add_argument("--law-size", type=int, default=None,
                    help="fix the law's size: L intervals (free) or M harmonics (smooth) (default: chosen)")
+    d.add_argument("--c-harmonics", type=int, default=0, metavar="M_C",
+                   help="add smooth M=4 with each stiffness c_i(t) varying by M_C harmonics of its own "
+                   "to the ladder; with --control smooth --law-size M, that law with c(t) varying is the "
+                   "law (default: %(default)s, constant stiffness)")
     d.add_argument("--effects", default="", help="effects already included, comma-separated (default: none)")
     d.add_argument("--min-delta-ic", type=_number, default=10.0,
                    help="information-criterion drop an effect needs to be significant (default: %(default)g)")
@@ -291,7 +295,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 
     try:
         dg = diagnose(trace, n_rods=args.rods, damping=args.damping, control=args.control,
-                      law_size=args.law_size, effects=_effects(args.effects),
+                      law_size=args.law_size, law_c_harmonics=args.c_harmonics,
+                      effects=_effects(args.effects),
                       min_delta_ic=args.min_delta_ic, min_gain=args.min_gain, n_jobs=args.jobs,
                       functional=args.functional, refine=_refine_runs(args), refine_method=args.refine_method,
                       calibrate=not args.fast, n_null=args.null_beats,

@@ -142,14 +142,23 @@ def beat_index(time: np.ndarray, period: float) -> tuple[np.ndarray, list[int]]:
     return idx, [int(k) for k in np.flatnonzero(counts >= need)]
 
 
-def _ladder(control: str, law_size: int | None) -> list[LawSpec]:
+#: the smooth size of the rung ``law_c_harmonics`` adds to the ladder: the richest smooth law,
+#: so under a smooth base it is never one of the simpler laws an effect is also tried on
+WAVE_SIZE = 4
+
+
+def _ladder(control: str, law_size: int | None, c_harmonics: int = 0) -> list[LawSpec]:
+    """The laws the base is chosen from; ``c_harmonics`` > 0 adds smooth M = 4 with c(t)
+    varying (docs/model.md §4), or with ``law_size`` under the smooth law makes it the law."""
     if law_size is not None and control == "smooth":
-        return [LawSpec("smooth", int(law_size))]
+        return [LawSpec("smooth", int(law_size), c_harmonics=int(c_harmonics))]
     if law_size is not None and control == "free":
         return [LawSpec("free", int(law_size), off) for off in GRID_OFFSETS]
-    if control == "auto":
-        return list(DEFAULT_LADDER)
-    return [s for s in DEFAULT_LADDER if s.law == control]
+    ladder = list(DEFAULT_LADDER) if control == "auto" else [s for s in DEFAULT_LADDER if s.law == control]
+    if c_harmonics:
+        k = max(i for i, s in enumerate(ladder) if s.law == "smooth")
+        ladder.insert(k + 1, LawSpec("smooth", WAVE_SIZE, c_harmonics=int(c_harmonics)))
+    return ladder
 
 
 def diagnose(
@@ -160,6 +169,7 @@ def diagnose(
     control: ControlChoice = "auto",
     law_size: int | None = None,
     law_offset: float | None = None,
+    law_c_harmonics: int = 0,
     effects: Iterable[str | Effect] = (),
     candidates: Iterable[str | Effect] | None = None,
     stiffness_max: float = np.inf,
@@ -192,9 +202,13 @@ def diagnose(
 
     ``control`` "auto" chooses the law from :data:`DEFAULT_LADDER` by the information
     criterion; "free" or "smooth" restricts the ladder to that family, and ``law_size``
-    (L or M) fixes it. ``effects`` are already in the model (their θ is fitted the same
-    way); ``candidates`` defaults to every registered effect. ``n_jobs`` worker processes
-    (default: every core) score the candidates; ``progress(fraction, text)`` is called as
+    (L or M) fixes it. ``law_c_harmonics`` = M_c > 0 adds smooth M = 4 with each c_i(t)
+    varying by M_c harmonics of its own to the ladder (off by default: under the weak
+    functional it found nothing more in the benchmark, README), or, with "smooth" and
+    ``law_size``, makes that law with c(t) varying the law. ``effects`` are already in
+    the model (their θ is fitted the same way); ``candidates`` defaults to every
+    registered effect. ``n_jobs`` worker processes (default: every core) score the
+    candidates; ``progress(fraction, text)`` is called as
     work ends, and setting ``cancel`` stops the work with :class:`CiliaCancelled`.
 
     ``refine`` (0 = off; else at most that many training runs each, usually
@@ -239,6 +253,12 @@ def diagnose(
         raise CiliaInputError(f"unknown control law {control!r}; choose auto, free or smooth")
     if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
         raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")
+    if not (isinstance(law_c_harmonics, int | np.integer) and 0 <= law_c_harmonics <= 8):
+        raise CiliaInputError(f"c(t)'s harmonics (law_c_harmonics) must be an integer in 0…8, got "
+                              f"{law_c_harmonics!r}")
+    if law_c_harmonics and control == "free":
+        raise CiliaInputError("c(t)'s harmonics (law_c_harmonics) belong to the smooth law, but the "
+                              "control ladder is 'free': choose auto or smooth")
     refine = check_refine(refine)
     refine_method = check_refine_method(refine_method, control=control, refine=refine)
     if functional not in ("weak", "strong"):
@@ -264,7 +284,7 @@ def diagnose(
     cand = [e for e in make_effects(EFFECTS if candidates is None else candidates)
             if e.name not in names_in]
     options = dict(n_rods=n_rods, damping=damping, control=control, law_size=law_size,
-                   law_offset=law_offset,
+                   law_offset=law_offset, law_c_harmonics=law_c_harmonics,
                    effects=effects_in, candidates=candidates, stiffness_max=stiffness_max,
                    smoothing=smoothing, period=period, functional=functional,
                    min_delta_ic=min_delta_ic, min_gain=min_gain, n_bins=n_bins, simulate_angles=simulate_angles,
@@ -291,9 +311,9 @@ def diagnose(
 
     common = dict(stiffness_max=stiffness_max, functional=functional, refine=refine,
                   refine_method=refine_method)
-    ladder = _ladder(control, law_size)
+    ladder = _ladder(control, law_size, law_c_harmonics)
     if law_offset is not None and law_size is not None:
-        ladder = [LawSpec(control, int(law_size), float(law_offset))]
+        ladder = [LawSpec(control, int(law_size), float(law_offset), int(law_c_harmonics or 0))]
     n_units = len(ladder) + len(included) + len(cand)  # the effects' part is replanned below
     done = [0]
 
@@ -350,7 +370,8 @@ def diagnose(
         r, failed = law_res[k]
         rss = float(np.sum(r**2))
         scores.append(LawScore(sp.label, sp.law, sp.size, sp.n_params(n_rods), rel(rss),
-                               ic(rss, sp.n_params(n_rods) + len(inc_theta)), failed))
+                               ic(rss, sp.n_params(n_rods) + len(inc_theta)), failed,
+                               c_harmonics=sp.c_harmonics))
     ok_laws = [k for k, sc in enumerate(scores) if sc.failed_runs == 0] or list(range(len(scores)))
     kbest = min(ok_laws, key=lambda k: scores[k].ic)
     spec = law_specs[kbest]
@@ -656,13 +677,15 @@ def diagnose(
         error_metric=ERROR_METRIC.format(cv=cv_text) + (
             REFINE_METRIC.format(k=refine, how=REFINE_HOW[refine_method]) if refine else ""),
         control={"label": spec.label, "law": spec.law, "size": spec.size,
-                 "offset": spec.offset, "n_params": spec.n_params(n_rods), "reason": reason},
+                 "offset": spec.offset, "c_harmonics": spec.c_harmonics,
+                 "n_params": spec.n_params(n_rods), "reason": reason},
         laws=scores, effects=tuple(e.name for e in included), coefficients=coefs_in,
         base_error=base_err, base_error_deg=float(np.rad2deg(np.sqrt(base_rss / n_obs))),
         n_params=int(p_base), phase_bins=np.linspace(0.0, 1.0, n_bins + 1),
         force_residual=force_map, angle_error=angle_map, flags=flags, history=hist,
         params={"n_rods": int(n_rods), "damping": float(damping), "control": control,
-                "law_size": law_size, "functional": functional, "refine": int(refine),
+                "law_size": law_size, "law_c_harmonics": int(law_c_harmonics or 0),
+                "functional": functional, "refine": int(refine),
                 "refine_method": refine_method,
                 "min_delta_ic": float(min_delta_ic), "period": float(per), "time_unit": time_unit,
                 "period_method": per_info.get("method"), "cv": cv_text,

@@ -9,7 +9,7 @@ import numpy as np
 from .chain import to_relative
 from .forward import Control, simulate
 from .identify import identify_free, psi0_bounds
-from .laws import LawFit, identify_smooth
+from .laws import LawFit, harmonic_basis, identify_smooth
 from .scores import ImplausibleFlag
 from .smoothing import smooth_periodic
 from .trajectory import Fold, LawSpec, bound_effects, effect_force
@@ -34,7 +34,7 @@ def where_it_fails(phase, phi_frames, spec: LawSpec, included, theta, *, damping
         ctl = Control(ident.c, ident.psi0)
         lawfit = None
     else:
-        lawfit = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size,
+        lawfit = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size, c_harmonics=spec.c_harmonics,
                                  stiffness_max=stiffness_max)
         model = lawfit.model
         ctl = lawfit.control
@@ -95,13 +95,17 @@ def _flags(fit: LawFit | None, s: _Samples, spec: LawSpec, c_max: float, *,
                 out.append(ImplausibleFlag("psi0_jump", i + 1, l_ + 1,
                                            float(p0[nxt, i] - p0[l_, i]), "free"))
     if law == "smooth" and fit is not None:
-        st = fit.control.stiffness
-        top = float(np.max(st)) or 1.0
+        ctl = fit.control
+        low = high = ctl.stiffness
+        if ctl.c_harmonics:  # c(t) varies: its extremes over the cycle, before any floor
+            ct = ctl.stiffness + harmonic_basis(s.t, ctl.c_harmonics)[:, 1:] @ ctl.c_coef
+            low, high = ct.min(axis=0), ct.max(axis=0)
+        top = float(np.max(ctl.stiffness)) or 1.0
         for i in range(n):
-            if st[i] <= 1e-9 * top:
-                out.append(ImplausibleFlag("c_at_zero", i + 1, None, float(st[i]), "smooth"))
-            elif np.isfinite(c_max) and st[i] >= c_max * (1 - 1e-9):
-                out.append(ImplausibleFlag("c_at_max", i + 1, None, float(st[i]), "smooth"))
+            if low[i] <= 1e-9 * top:  # (a varying c_i: at zero somewhere in the cycle)
+                out.append(ImplausibleFlag("c_at_zero", i + 1, None, float(low[i]), "smooth"))
+            elif np.isfinite(c_max) and high[i] >= c_max * (1 - 1e-9):
+                out.append(ImplausibleFlag("c_at_max", i + 1, None, float(high[i]), "smooth"))
         ps = fit.control.psi0
         for l_, i in zip(*np.nonzero((ps <= lo) | (ps >= hi)), strict=True):
             out.append(ImplausibleFlag("psi0_at_bound", int(i) + 1, int(l_) + 1,

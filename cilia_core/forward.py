@@ -371,10 +371,13 @@ def simulate(
         dyn.rhs = _budgeted(dyn.rhs, int(max_rhs))
     dyn.control_fn = getattr(control, "at", None)
     ex = compiled_extras(tuple(dyn.extras) + tuple(dyn.aux_extras), n_rods=n)
-    harm = np.zeros((0, n))
+    harm = charm = np.zeros((0, n))
     if dyn.control_fn is not None and hasattr(control, "d_coef"):
-        c_eff = control._c_eff()
-        harm = np.ascontiguousarray(control.d_coef / c_eff[None, :])  # ψ⁰(t) harmonics
+        if getattr(control, "c_harmonics", 0):  # c(t) varies: d's harmonics and c's own
+            harm = np.ascontiguousarray(control.d_coef)
+            charm = np.ascontiguousarray(np.vstack([control.stiffness, control.c_coef]))
+        else:
+            harm = np.ascontiguousarray(control.d_coef / control._c_eff()[None, :])  # ψ⁰(t)
     requested, why = method, ""
     bdf3 = None  # the BDF3 kernel to run
     if method == "BDF3":
@@ -414,7 +417,7 @@ def simulate(
         if dyn.control_fn is None:
             dyn.set_control(control.c[idx], control.psi0[idx])
         elif bdf3 is not None:
-            dyn.set_control(*dyn.control_fn(a))  # c is constant; ψ⁰(t) comes from harm
+            dyn.set_control(*dyn.control_fn(a))  # the kernel sets c(t), ψ⁰(t) from harm, charm
         last = k == len(edges) - 2
         sel = (t_eval >= a) & ((t_eval < b) if not last else (t_eval <= b))
         if bdf3 is not None:
@@ -423,7 +426,7 @@ def simulate(
             inner = sel & ~at_start
             y_end, vals, arr = bdf3(
                 y, a, b, t_eval[inner], rtol, tol, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
-                kappa, ex_k, harm,
+                kappa, ex_k, harm, charm,
             )
             nfev += int(arr[0])
             njev += int(arr[1])

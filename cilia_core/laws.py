@@ -24,9 +24,10 @@ from typing import Literal
 
 import numpy as np
 
+from ._kernels import C_FLOOR
 from .chain import to_relative
 from .effects import extras_for, feature_stack, make_effects
-from .errors import CiliaSolverError
+from .errors import CiliaInputError, CiliaSolverError
 from .forward import Control
 from .identify import (
     ControlLaw,
@@ -71,48 +72,75 @@ def harmonic_basis(t: np.ndarray, n_harmonics: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SmoothControl(Control):
-    """Constant stiffness c_i and harmonic d_i(t) = c_iψ⁰_i(t); ``c``/``psi0`` hold samples.
+    """Stiffness c_i(t) and harmonic d_i(t) = c_iψ⁰_i(t); ``c``/``psi0`` hold samples.
 
-    ``at(t)`` makes :func:`forward.simulate` treat it as a smooth, time-dependent control.
+    c_i is constant (its mean ``stiffness``) unless ``c_coef`` holds its own harmonics
+    (cos 2πt, sin 2πt, … beyond the mean): the smooth law with c(t) varying
+    (docs/model.md §4). ``at(t)`` makes :func:`forward.simulate` treat it as a smooth,
+    time-dependent control.
     """
 
-    stiffness: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
+    stiffness: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,), c's mean
     d_coef: np.ndarray = field(default_factory=lambda: np.zeros((1, 0)))  # (2M+1, N)
+    c_coef: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (2M_c, N) or empty
 
     @property
     def n_harmonics(self) -> int:
         return (self.d_coef.shape[0] - 1) // 2
 
+    @property
+    def c_harmonics(self) -> int:
+        """M_c, the harmonics of c(t) (0: constant stiffness)."""
+        return self.c_coef.shape[0] // 2
+
     def d_at(self, t: np.ndarray) -> np.ndarray:
         return harmonic_basis(np.atleast_1d(t), self.n_harmonics) @ self.d_coef
 
+    def stiffness_at(self, t: np.ndarray) -> np.ndarray:
+        """c(t), (G, N), floored as the forward runs use it."""
+        t = np.atleast_1d(t)
+        c = np.broadcast_to(self.stiffness, (t.size, self.stiffness.size))
+        if self.c_harmonics:
+            c = c + harmonic_basis(t, self.c_harmonics)[:, 1:] @ self.c_coef
+        return np.maximum(c, self._c_floor())
+
     def psi0_at(self, t: np.ndarray) -> np.ndarray:
-        return self.d_at(t) / self._c_eff()
+        return self.d_at(t) / self.stiffness_at(t)
+
+    def _c_floor(self) -> float:
+        # a rod with c = 0 still carries its force d(t): keep a tiny stiffness with a huge ψ⁰
+        return C_FLOOR * max(float(np.max(self.stiffness, initial=0.0)), 1.0)
 
     def _c_eff(self) -> np.ndarray:
-        # a rod with c = 0 still carries its force d(t): keep a tiny stiffness with a huge ψ⁰
-        floor = 1e-9 * max(float(np.max(self.stiffness, initial=0.0)), 1.0)
-        return np.maximum(self.stiffness, floor)
+        return np.maximum(self.stiffness, self._c_floor())
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        m = 2 * np.pi * t * np.arange(1, self.n_harmonics + 1)
-        basis = np.empty(2 * self.n_harmonics + 1)
+        m = 2 * np.pi * t * np.arange(1, max(self.n_harmonics, self.c_harmonics) + 1)
+        basis = np.empty(2 * m.size + 1)
         basis[0], basis[1::2], basis[2::2] = 1.0, np.cos(m), np.sin(m)
-        c = self._c_eff()
-        return c, (basis @ self.d_coef) / c
+        c = self.stiffness
+        if self.c_harmonics:
+            c = c + basis[1 : 2 * self.c_harmonics + 1] @ self.c_coef
+        c = np.maximum(c, self._c_floor())
+        return c, (basis[: 2 * self.n_harmonics + 1] @ self.d_coef) / c
 
     @classmethod
     def build(
-        cls, stiffness: np.ndarray, d_coef: np.ndarray, *, n_intervals: int = 50
+        cls, stiffness: np.ndarray, d_coef: np.ndarray, *, n_intervals: int = 50,
+        c_coef: np.ndarray | None = None,
     ) -> SmoothControl:
-        """From c (N,) and d harmonics (2M+1, N); samples at L interval midpoints for display."""
+        """From c's mean (N,), d harmonics (2M+1, N) and c's own harmonics beyond the mean
+        (2M_c, N; none: constant c); samples at L interval midpoints for display."""
         stiffness = np.asarray(stiffness, dtype=float)
         d_coef = np.asarray(d_coef, dtype=float)
+        c_coef = (np.zeros((0, stiffness.size)) if c_coef is None
+                  else np.asarray(c_coef, dtype=float).reshape(-1, stiffness.size))
+        ctl = cls(c=np.zeros((0, stiffness.size)), psi0=np.zeros((0, stiffness.size)),
+                  stiffness=stiffness, d_coef=d_coef, c_coef=c_coef)
         tm = (np.arange(n_intervals) + 0.5) / n_intervals
-        c_eff = np.maximum(stiffness, 1e-9 * max(float(stiffness.max(initial=0.0)), 1.0))
-        d = harmonic_basis(tm, (d_coef.shape[0] - 1) // 2) @ d_coef
-        return cls(c=np.tile(stiffness, (n_intervals, 1)), psi0=d / c_eff, stiffness=stiffness,
-                   d_coef=d_coef)
+        c_eff = ctl.stiffness_at(tm)
+        return replace(ctl, c=c_eff if ctl.c_harmonics else np.tile(stiffness, (n_intervals, 1)),
+                       psi0=ctl.d_at(tm) / c_eff)
 
     @classmethod
     def from_psi0(
@@ -137,6 +165,7 @@ def identify_smooth(
     target: np.ndarray,
     *,
     n_harmonics: int = 2,
+    c_harmonics: int = 0,
     features: np.ndarray | None = None,
     theta_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     stiffness_max: float = np.inf,
@@ -157,20 +186,28 @@ def identify_smooth(
     :func:`identify.weak_parts` on W equal intervals, one uniform cycle ``t``): it needs
     ``phi``, ``dphi`` and ``damping`` (the target then comes from them, minus ``force``);
     ``weak_base`` is :func:`identify.weak_parts`' result for them without ``force``.
+    ``c_harmonics`` = M_c > 0 lets c_i(t) vary with M_c harmonics of its own, kept in
+    [0, ``stiffness_max``] at every sample of ``t`` (without θ only: the diagnosis holds
+    the effects' force fixed).
     """
     g, n = psi.shape
     feats = np.zeros((g, n, 0)) if features is None else np.asarray(features, dtype=float)
     p = feats.shape[2]
-    h = harmonic_basis(t, n_harmonics)  # (G, K)
-    k = h.shape[1]
+    h = harmonic_basis(t, max(n_harmonics, c_harmonics))  # (G, ·)
+    k = 2 * n_harmonics + 1
     nv = n * (k + 1) + p
     if weak_intervals is not None and (phi is None or dphi is None or damping is None):
         raise ValueError("the weak smooth law needs phi, dphi and damping")
+    if c_harmonics and p:
+        raise CiliaInputError("the smooth law with c(t) varying is identified without effect "
+                              "coefficients θ (the effects' force held fixed)")
     if p == 0:  # no θ: the rods' problems are independent (the trajectory search's inner solve)
-        x, a3 = _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping,
-                               force, weak_base)
+        x, a3 = _smooth_by_rod(psi, target, h[:, :k], stiffness_max, weak_intervals, phi, dphi,
+                               damping, force, weak_base, c_basis=h[:, : 2 * c_harmonics + 1])
         return _smooth_result(x, np.einsum("giv,iv->gi", a3, x), psi, target, n_harmonics,
-                              n_intervals, weak_intervals, labels, 1, _BY_ROD, np.zeros(0))
+                              n_intervals, weak_intervals, labels, 1,
+                              _BY_ROD_VARYING if c_harmonics else _BY_ROD, np.zeros(0))
+    h = h[:, :k]
     a = np.zeros((g, n, nv))
     for i in range(n):
         a[:, i, i * (k + 1)] = -psi[:, i]
@@ -207,15 +244,18 @@ def identify_smooth(
 
 
 _BY_ROD = "exact: one rod at a time (no θ), the stiffness clipped to its bounds"
+_BY_ROD_VARYING = ("exact: one rod at a time (no θ), c(t) kept in its bounds on the grid "
+                   "(least distance by NNLS where a bound is active)")
 
 
 def _smooth_result(blocks, model, psi, target, n_harmonics, n_intervals, weak_intervals, labels,
                    status, message, theta) -> Identification:
     g, n = psi.shape
     p = theta.size
-    stiff, d_coef = blocks[:, 0], blocks[:, 1:].T
+    k = 2 * n_harmonics + 1
+    stiff, d_coef, c_coef = blocks[:, 0], blocks[:, 1 : k + 1].T, blocks[:, k + 1 :].T
     resid = model - np.asarray(target, dtype=float)
-    ctl = SmoothControl.build(stiff, d_coef, n_intervals=n_intervals)
+    ctl = SmoothControl.build(stiff, d_coef, n_intervals=n_intervals, c_coef=c_coef)
     plo, phi_ = psi0_bounds(n)
     bound_active = (ctl.psi0 <= plo[None, :]) | (ctl.psi0 >= phi_[None, :])
     return Identification(
@@ -225,12 +265,18 @@ def _smooth_result(blocks, model, psi, target, n_harmonics, n_intervals, weak_in
         status=status, message=message, n_params=int(blocks.size + p), control=ctl,
         theta=theta, labels=list(labels or [("", "")] * p)[:p], model=model, residual=resid,
         info={"status": status, "message": message, "n_harmonics": n_harmonics,
-              "functional": "strong" if weak_intervals is None else "weak"},
+              "c_harmonics": ctl.c_harmonics, "functional": "strong" if weak_intervals is None else "weak"},
     )
 
 
-def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping, force, weak_base=None):
+def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, damping, force, weak_base=None,
+                   c_basis=None):
     """The smooth law without θ: N independent problems of K + 1 unknowns (c_i, d_i harmonics).
+
+    With ``c_basis`` (G, 2M_c + 1) of more than one column, c_i(t) varies: its 2M_c
+    harmonics beyond the mean are unknowns too (after d_i's), and a rod whose c_i(t) leaves
+    [0, c_max] on the grid is solved as least squares under those linear inequalities
+    (:func:`_least_squares_above`).
 
     Each rod's columns meet only its own rows, so the joint problem is block diagonal; only
     c_i is bounded, and the partial minimum over d_i is a convex function of c_i, so the
@@ -242,16 +288,19 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     """
     g, n = psi.shape
     k = h.shape[1]
-    a3 = np.empty((g, n, k + 1))
+    kc = 0 if c_basis is None else c_basis.shape[1] - 1
+    a3 = np.empty((g, n, k + 1 + kc))
     a3[:, :, 0] = -psi
-    a3[:, :, 1:] = h[:, None, :]
+    a3[:, :, 1 : k + 1] = h[:, None, :]
+    if kc:
+        a3[:, :, k + 1 :] = -psi[:, :, None] * c_basis[:, None, 1:]
     if weak_intervals is None:
         a_fit, y_fit = a3, np.asarray(target, dtype=float)
     else:
         w, _, rhs, wscale = weak_parts(phi, dphi, weak_intervals, damping, force=force, base=weak_base)
         mw = g // weak_intervals
-        aw = np.einsum("km,lmiv->lkiv", w, a3.reshape(weak_intervals, mw, n, k + 1))
-        a_fit = aw.reshape(-1, n, k + 1) * np.sqrt(wscale)
+        aw = np.einsum("km,lmiv->lkiv", w, a3.reshape(weak_intervals, mw, n, a3.shape[2]))
+        a_fit = aw.reshape(-1, n, a3.shape[2]) * np.sqrt(wscale)
         y_fit = rhs.reshape(-1, n) * np.sqrt(wscale)
     scale = np.sqrt(np.einsum("riv,riv->iv", a_fit, a_fit))  # (N, K + 1) column norms
     scale = np.where(scale > 0, scale, 1.0)
@@ -261,6 +310,20 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     ev = _floor_eigenvalues(ev)  # over all rods: the joint Gram matrix's own spectrum
     gram = np.einsum("ivk,ik,iuk->ivu", vec, ev, vec)
     x = np.linalg.solve(gram, b[:, :, None])[:, :, 0]
+    if kc:
+        cols = np.r_[0, np.arange(k + 1, k + 1 + kc)]
+        for i in range(n):
+            cmat = c_basis / scale[i, cols]  # c_i at every grid time, from the scaled unknowns
+            c_t = cmat @ x[i, cols]
+            if c_t.min() < 0.0 or c_t.max() > stiffness_max:
+                rows = [cmat] + ([-cmat] if np.isfinite(stiffness_max) else [])
+                lows = [np.zeros(g)] + ([np.full(g, -stiffness_max)] if np.isfinite(stiffness_max) else [])
+                full = np.zeros((sum(r.shape[0] for r in rows), k + 1 + kc))
+                full[:, cols] = np.vstack(rows)
+                x[i] = _least_squares_above(ev[i], vec[i], b[i], full, np.concatenate(lows))
+        if not np.all(np.isfinite(x)):
+            raise CiliaSolverError("smooth law: the per-rod solve gave non-finite values")
+        return x / scale, a3
     lo, hi = 0.0, stiffness_max * scale[:, 0]
     out = (x[:, 0] < lo) | (x[:, 0] > hi)
     for i in np.flatnonzero(out):  # c_i on its bound: re-solve d_i
@@ -270,6 +333,31 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     if not np.all(np.isfinite(x)):
         raise CiliaSolverError("smooth law: the per-rod solve gave non-finite values")
     return x / scale, a3
+
+
+def _least_squares_above(ev: np.ndarray, vec: np.ndarray, b: np.ndarray, cmat: np.ndarray,
+                         low: np.ndarray) -> np.ndarray:
+    """argmin ½xᵀGx − bᵀx subject to Cx ≥ low, exactly, with G = V diag(ev) Vᵀ.
+
+    Lawson & Hanson's route (Solving Least Squares Problems, ch. 23): with R = diag(√ev)Vᵀ
+    and z = Rx − R⁻ᵀb it is the least-distance problem min ‖z‖ subject to CR⁻¹z ≥ low −
+    CR⁻¹R⁻ᵀb, whose solution comes from one non-negative least squares (SciPy's ``nnls``).
+    """
+    from scipy.optimize import nnls
+
+    root = np.sqrt(ev)
+    f = (vec.T @ b) / root  # R⁻ᵀb
+    e = (cmat @ vec) / root[None, :]  # CR⁻¹
+    rhs = low - e @ f
+    a = np.vstack([e.T, rhs[None, :]])
+    target = np.zeros(a.shape[0])
+    target[-1] = 1.0
+    u, _ = nnls(a, target, maxiter=50 * a.shape[1])
+    r = a @ u - target
+    if not r[-1] < -1e-12:
+        raise CiliaSolverError("smooth law: the stiffness bounds on c(t) admit no solution")
+    z = -r[:-1] / r[-1]
+    return vec @ ((z + f) / root)
 
 
 def _floor_eigenvalues(w: np.ndarray) -> np.ndarray:

@@ -100,9 +100,11 @@ class LawScore:
     error: float
     ic: float
     failed_runs: int
+    c_harmonics: int = 0  # a smooth law's c(t) harmonics (0: constant stiffness)
 
     def to_json(self) -> dict[str, Any]:
         return {"label": self.label, "law": self.law, "size": self.size,
+                "c_harmonics": self.c_harmonics,
                 "n_params": self.n_params, "error": _f(self.error), "ic": _f(self.ic),
                 "failed_runs": self.failed_runs}
 
@@ -232,6 +234,7 @@ class Diagnosis:
         spec = self._pair_laws.get(name)
         if spec is not None:  # the law this effect was scored with
             opts["control"], opts["law_size"], opts["law_offset"] = spec.law, spec.size, spec.offset
+            opts["law_c_harmonics"] = spec.c_harmonics
         return self._rerun(self._trace, history=self.history, progress=progress, cancel=cancel, **opts)
 
     def flags_by_kind(self) -> dict[str, int]:

@@ -60,11 +60,13 @@ class LawSpec:
     law: LawName
     size: int
     offset: float = 0.0  # free law: the switch grid starts this fraction of an interval late
+    #: smooth law: c(t)'s own harmonics M_c (0: constant stiffness, docs/model.md §4)
+    c_harmonics: int = 0
 
     @property
     def label(self) -> str:
         if self.law == "smooth":
-            return f"smooth M={self.size}"
+            return f"smooth M={self.size}" + (f" c(t) M={self.c_harmonics}" if self.c_harmonics else "")
         return f"free L={self.size}" + (f" +{self.offset:.2g}" if self.offset else "")
 
     @property
@@ -74,10 +76,10 @@ class LawSpec:
 
     def n_params(self, n_rods: int) -> int:
         """Free: (c, ψ⁰) per rod and interval (+1 for a shifted grid). Smooth: c and 2M+1
-        harmonics of cψ⁰ per rod."""
+        harmonics of cψ⁰ per rod, and 2M_c more for c(t)'s own harmonics."""
         if self.law == "free":
             return 2 * n_rods * self.size + (1 if self.offset else 0)
-        return n_rods * (2 * self.size + 2)
+        return n_rods * (2 * self.size + 2 + 2 * self.c_harmonics)
 
     def grid(self) -> int:
         """Samples per cycle: a multiple of L with at least 16 samples per interval."""
@@ -211,9 +213,10 @@ def identify_control(
         ident = identify_free(s["psi"], y, spec.size, stiffness_max=stiffness_max, stats=stats)
         return Control(ident.c, ident.psi0)
     windows = 20 if functional == "weak" else None  # the smooth law's weak-form intervals
-    lf = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size, stiffness_max=stiffness_max,
-                         weak_intervals=windows, phi=s["phi"], dphi=s["dphi"], damping=fold.damping,
-                         force=force, weak_base=fold.weak(g, spec.shift, windows) if windows else None)
+    lf = identify_smooth(s["t"], s["psi"], y, n_harmonics=spec.size, c_harmonics=spec.c_harmonics,
+                         stiffness_max=stiffness_max, weak_intervals=windows, phi=s["phi"],
+                         dphi=s["dphi"], damping=fold.damping, force=force,
+                         weak_base=fold.weak(g, spec.shift, windows) if windows else None)
     return lf.control  # (identify_smooth raises CiliaSolverError if its solver fails)
 
 
@@ -348,18 +351,18 @@ SENSITIVITY_MIN_RODS = 12
 def law_vector(ctl: Control, spec: LawSpec) -> tuple[np.ndarray, np.ndarray, int]:
     """A law's parameters as one vector p, each one's unit, and how many are stiffnesses.
 
-    Smooth: c (N) then the harmonics d = cψ⁰ (2M+1, N), d in units of c × 1 rad; free: c
-    then ψ⁰ on every interval (L, N), ψ⁰ in radians. A rod at c = 0 keeps a unit of 10⁻³
-    of the largest c.
+    Smooth: c (N) then the harmonics d = cψ⁰ (2M+1, N), d in units of c × 1 rad, then
+    c(t)'s own harmonics (2M_c, N) in units of c; free: c then ψ⁰ on every interval (L, N),
+    ψ⁰ in radians. A rod at c = 0 keeps a unit of 10⁻³ of the largest c.
     """
     def c_unit(c: np.ndarray) -> np.ndarray:
         return np.maximum(c, 1e-3 * max(float(c.max(initial=0.0)), 1e-12))
 
     if spec.law == "smooth":
-        c0, d0 = ctl.stiffness, ctl.d_coef  # type: ignore[attr-defined]
+        c0, d0, k0 = ctl.stiffness, ctl.d_coef, ctl.c_coef  # type: ignore[attr-defined]
         cu = c_unit(c0)
-        return (np.concatenate([c0, d0.ravel()]), np.concatenate([cu, np.tile(cu, d0.shape[0])]),
-                int(c0.size))
+        return (np.concatenate([c0, d0.ravel(), k0.ravel()]),
+                np.concatenate([cu, np.tile(cu, d0.shape[0] + k0.shape[0])]), int(c0.size))
     c = ctl.c.ravel()
     return np.concatenate([c, ctl.psi0.ravel()]), np.concatenate([c_unit(c), np.ones(c.size)]), int(c.size)
 
@@ -367,7 +370,9 @@ def law_vector(ctl: Control, spec: LawSpec) -> tuple[np.ndarray, np.ndarray, int
 def law_control(p: np.ndarray, spec: LawSpec, n_rods: int) -> Control:
     """The control of :func:`law_vector`'s p."""
     if spec.law == "smooth":
-        return SmoothControl.build(p[:n_rods], p[n_rods:].reshape(2 * spec.size + 1, n_rods))
+        nd = n_rods * (2 * spec.size + 2)
+        return SmoothControl.build(p[:n_rods], p[n_rods:nd].reshape(2 * spec.size + 1, n_rods),
+                                   c_coef=p[nd:].reshape(2 * spec.c_harmonics, n_rods))
     n_c = spec.size * n_rods
     return Control(p[:n_c].reshape(spec.size, n_rods), p[n_c:].reshape(spec.size, n_rods))
 
@@ -375,7 +380,7 @@ def law_control(p: np.ndarray, spec: LawSpec, n_rods: int) -> Control:
 def _columns_segments(spec: LawSpec, n_rods: int, segments: int) -> list[list[int] | None]:
     """Per parameter, the segments it acts in (None: all, as a smooth law's do)."""
     if spec.law == "smooth":
-        return [None] * (n_rods * (2 * spec.size + 2))
+        return [None] * spec.n_params(n_rods)
     out = []
     for j in range(2 * spec.size * n_rods):
         lo, hi = ((j % (spec.size * n_rods)) // n_rods + np.array([0, 1])) / spec.size
@@ -481,9 +486,8 @@ def sensitivity_jacobian(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequen
     g = spec.grid()
     grid = fold.on_grid(g, spec.shift) if dyn.n_aux else None
     if smooth:
-        c_eff = ctl._c_eff()  # type: ignore[attr-defined]
-        c_on = (ctl.stiffness > c_eff * (1 - 1e-12)).astype(float)  # type: ignore[attr-defined]
-        n_h = ctl.n_harmonics  # type: ignore[attr-defined]
+        n_h, n_ch = ctl.n_harmonics, ctl.c_harmonics  # type: ignore[attr-defined]
+        c_floor = ctl._c_floor()  # type: ignore[attr-defined]
     acts_in = _columns_segments(spec, n, SEGMENTS)  # a free law's: the segments each acts in
     for j in range(SEGMENTS):
         sel = seg == j
@@ -522,10 +526,18 @@ def sensitivity_jacobian(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequen
             jac = dyn.jac(t, y)
             a_in = ChainDynamics._solve_spd(dyn._ab(y[:n])[0], pt)  # ∂φ̈/∂Q^rel = A⁻¹Pᵀ
             psi = to_relative(y[:n])
-            if smooth:
-                force[n:2 * n, :n] = a_in * (-psi * c_on)[None, :]
-                basis = harmonic_basis(np.array([t]), n_h)[0]
-                force[n:2 * n, n:] = np.concatenate([a_in * w for w in basis], axis=1)
+            if smooth:  # Q^rel = −c(t)ψ + d(t): c's columns act where c(t) is above its floor
+                basis = harmonic_basis(np.array([t]), max(n_h, n_ch))[0]
+                c_raw = ctl.stiffness  # type: ignore[attr-defined]
+                if n_ch:
+                    c_raw = c_raw + basis[1:2 * n_ch + 1] @ ctl.c_coef  # type: ignore[attr-defined]
+                c_psi = -psi * (c_raw > c_floor * (1 - 1e-12))
+                force[n:2 * n, :n] = a_in * c_psi[None, :]
+                force[n:2 * n, n:n * (2 * n_h + 2)] = np.concatenate(
+                    [a_in * w for w in basis[:2 * n_h + 1]], axis=1)
+                if n_ch:
+                    force[n:2 * n, n * (2 * n_h + 2):] = np.concatenate(
+                        [a_in * (c_psi * w)[None, :] for w in basis[1:2 * n_ch + 1]], axis=1)
             else:  # Q^rel_i = −c_ki (ψ_i − ψ⁰_ki) on interval k
                 qc, qp = where[k * n], where[n_c + k * n]
                 force[n:2 * n, qc:qc + n] = a_in * (-(psi - ctl.psi0[k]))[None, :]

@@ -167,7 +167,7 @@ def test_bdf3_kernel_matches_scipy_bdf_step_for_step(monkeypatch, atol_rate):
         sol = solve_ivp(dyn.rhs, (a, b), y, method=BDFOrder3, jac=dyn.jac, rtol=1e-4, atol=tol,
                         dense_output=True)
         y_end, vals, st = bdf3_base(y, a, b, te, 1e-4, tol, dyn.m, dyn._adiag, dyn.c, dyn.psi0, dyn.b,
-                                    NDF_KAPPA, np.zeros(N_EXTRA), np.zeros((0, n)))
+                                    NDF_KAPPA, np.zeros(N_EXTRA), np.zeros((0, n)), np.zeros((0, n)))
         assert sol.success and st[4] == 0
         assert st[2] == sol.t.size - 1  # steps
         assert (st[0], st[1], st[3]) == (sol.nfev, sol.njev, sol.nlu)
@@ -296,3 +296,28 @@ def test_shape_kept_control_beats_as_before_with_the_effect_acting():
     miss, moved = np.max(np.abs(near - before)), np.max(np.abs(changed - before))
     assert moved > 0.05  # the drag alone does change the beat
     assert 1e-4 < miss < 0.5 * moved  # within the class (M = 2): nearer, not the same
+
+
+def test_bdf3_runs_a_smooth_law_with_varying_stiffness_as_a_tight_reference_does():
+    """c_i(t) with harmonics of its own (the kernel sets c(t) and ψ⁰ = d/c at every
+    evaluation) against SciPy's Radau at rtol 1e-10 through at(t): the same motion, and
+    it differs from the same law with c held at its mean."""
+    from cilia_core.laws import SmoothControl
+
+    n = 6
+    stiff = np.full(n, 2000.0)
+    psi0 = np.zeros((5, n))
+    psi0[0], psi0[1], psi0[2], psi0[3] = 0.1, 0.5, 0.3 * np.linspace(-1, 1, n), 0.1
+    k = np.arange(n)
+    ctl = SmoothControl.build(stiff, psi0 * stiff, c_coef=np.vstack([800 * np.cos(k), 800 * np.sin(k)]))
+    assert ctl.c_harmonics == 1 and np.ptp(ctl.c[:, 0]) > 1000  # the samples vary too
+    phi0 = np.cumsum(ctl.psi0_at(0.0)[0])
+    te = np.linspace(0, 1, 41)
+    kw = dict(damping=5000.0, phi0=phi0, dphi0=np.zeros(n), t_span=(0, 1), t_eval=te)
+    fast = simulate(ctl, method="BDF3", rtol=1e-8, atol=1e-10, **kw)
+    ref = simulate(ctl, method="Radau", rtol=1e-10, atol=1e-12, **kw)
+    assert fast.method == "BDF3" and fast.success and ref.success
+    assert np.abs(fast.phi - ref.phi).max() < 1e-6  # measured 1.4e-7, with 4.3 rad of motion
+    mean_c = simulate(SmoothControl.build(stiff, psi0 * stiff), method="BDF3", rtol=1e-8,
+                      atol=1e-10, **kw)
+    assert np.abs(mean_c.phi - ref.phi).max() > 0.05

@@ -173,3 +173,72 @@ def test_smooth_law_without_effects_matches_a_general_bounded_solver(weak):
     np.testing.assert_allclose(stiff, ref[:, 0], rtol=1e-8, atol=1e-6 * smax)
     np.testing.assert_allclose(fit.control.d_coef, ref[:, 1:].T, rtol=1e-7,
                                atol=1e-9 * np.abs(ref[:, 1:]).max())
+
+
+# ------------------------------------------------------------------ c(t) varying
+def _varying_case(swing, seed=4, g=400, n=3):
+    """ψ with harmonics beyond d's (else c's mean hides in d), c_i(t) swinging by ``swing``."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(g) / g
+    psi = harmonic_basis(t, 7) @ rng.normal(0, 0.2, (15, n))
+    c = 1e3 * (1 + np.asarray(swing)[None, :] * np.sin(2 * np.pi * (t[:, None] - rng.random(n))))
+    y = -c * psi + harmonic_basis(t, 2) @ rng.normal(0, 300.0, (5, n))
+    return t, psi, c, y
+
+
+def test_smooth_law_with_varying_stiffness_recovers_an_exact_c_of_t():
+    t, psi, c, y = _varying_case([0.4, 0.7, 0.2])
+    fit = identify_smooth(t, psi, y, n_harmonics=2, c_harmonics=1)
+    np.testing.assert_allclose(fit.control.stiffness_at(t), c, rtol=1e-8)
+    np.testing.assert_allclose(fit.model, y, rtol=0, atol=1e-7 * np.abs(y).max())
+    assert fit.n_params == 3 * (1 + 5 + 2) and fit.control.c_harmonics == 1
+    # the control's samples and at(t) say the same c(t), ψ⁰(t) = d(t)/c(t)
+    c_at, p_at = fit.control.at(0.3)
+    np.testing.assert_allclose(c_at, fit.control.stiffness_at(0.3)[0])
+    np.testing.assert_allclose(p_at * c_at, fit.control.d_at(0.3)[0])
+    # a constant-c law cannot hold it
+    const = identify_smooth(t, psi, y, n_harmonics=2)
+    assert np.abs(const.residual).max() > 100 * np.abs(fit.residual).max()
+
+
+def test_varying_stiffness_bounds_give_a_general_optimisers_minimum():
+    """c(t) swinging through zero and past c_max: the bounded solve (least distance by NNLS)
+    against SLSQP on each rod's own small problem, c(t) ∈ [0, c_max] at every grid time."""
+    t, psi, c, y = _varying_case([1.6, 0.5, 2.5], seed=5, g=200)
+    y = y + np.random.default_rng(6).normal(0, 20.0, y.shape)
+    c_max = 2500.0
+    fit = identify_smooth(t, psi, y, n_harmonics=2, c_harmonics=1, stiffness_max=c_max)
+    ct = fit.control.stiffness_at(t)
+    assert ct.min() >= 0.0 and ct.max() <= c_max * (1 + 1e-8)
+    h = harmonic_basis(t, 2)
+    for i in range(3):
+        a = np.column_stack([-psi[:, i], h, -psi[:, i, None] * h[:, 1:3]])
+        cm = np.column_stack([np.ones_like(t), np.zeros((t.size, 5)), h[:, 1:3]])
+        scale = np.sqrt((a**2).sum(axis=0))
+        a, cm = a / scale, cm / scale
+
+        def cost(x, a=a, i=i):
+            return 0.5 * np.sum((a @ x - y[:, i]) ** 2)
+
+        ref = minimize(cost, np.linalg.lstsq(a, y[:, i], rcond=None)[0],
+                       jac=lambda x, a=a, i=i: a.T @ (a @ x - y[:, i]), method="SLSQP",
+                       constraints=[{"type": "ineq", "fun": lambda x, cm=cm: cm @ x, "jac": lambda x, cm=cm: cm},
+                                    {"type": "ineq", "fun": lambda x, cm=cm: c_max - cm @ x,
+                                     "jac": lambda x, cm=cm: -cm}],
+                       options={"ftol": 1e-15, "maxiter": 2000})
+        ours = 0.5 * np.sum(fit.residual[:, i] ** 2)
+        assert ours <= ref.fun * (1 + 1e-7), i  # never worse than the general optimiser
+        assert ours >= ref.fun * (1 - 1e-6), i  # and the same minimum
+        unconstrained = 0.5 * np.sum((a @ np.linalg.lstsq(a, y[:, i], rcond=None)[0] - y[:, i]) ** 2)
+        if i == 1:  # its swing (0.5) stays inside the bounds: the free minimum
+            assert ours == pytest.approx(unconstrained, rel=1e-9)
+        else:  # a bound is active
+            assert ours > unconstrained * (1 + 1e-6), i
+
+
+def test_varying_stiffness_with_effect_coefficients_is_refused():
+    t, psi, c, y = _varying_case([0.4, 0.7, 0.2])
+    from cilia_core.errors import CiliaInputError
+
+    with pytest.raises(CiliaInputError, match="c\\(t\\) varying"):
+        identify_smooth(t, psi, y, n_harmonics=2, c_harmonics=1, features=np.zeros((t.size, 3, 1)))

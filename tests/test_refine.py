@@ -90,6 +90,7 @@ def test_free_law_jacobian_equals_forward_differences_of_whole_runs(paper_beat):
     ("free", None, ()),  # a shifted grid: intervals straddle segment ends
     ("smooth", "fluid_drag", (30.0, 60.0)),
     ("free", "viscoelastic_memory", (500.0,)),  # a memory state z, with its own sensitivity
+    ("smooth c(t)", None, ()),  # c(t) varying: its own harmonics' columns (the last 10)
 ])
 def test_sensitivity_jacobian_matches_tight_central_differences(paper_beat, monkeypatch, law, effect,
                                                               theta):
@@ -99,7 +100,8 @@ def test_sensitivity_jacobian_matches_tight_central_differences(paper_beat, monk
     were off by up to 85% on smooth-law columns), and their run must give run_control's
     residual."""
     fold = _folds(paper_beat)[0]
-    spec = LawSpec("free", 10, 1 / 3) if law == "free" else LawSpec("smooth", 2)
+    spec = {"free": LawSpec("free", 10, 1 / 3), "smooth": LawSpec("smooth", 2),
+            "smooth c(t)": LawSpec("smooth", 2, c_harmonics=1)}[law]
     extras = []
     if effect:
         e = make_effect(effect)
@@ -113,7 +115,7 @@ def test_sensitivity_jacobian_matches_tight_central_differences(paper_beat, monk
     monkeypatch.setattr(trajectory, "RTOL", 1e-8)
     monkeypatch.setattr(trajectory, "ATOL", 1e-10)
     monkeypatch.setattr(trajectory, "ATOL_RATE", 1e-10)
-    for j in (0, 23, 53, 99) if law == "free" else (0, 7, 12, 29):
+    for j in {"free": (0, 23, 53, 99), "smooth": (0, 7, 12, 29), "smooth c(t)": (0, 12, 31, 38)}[law]:
         rs = []
         for sign in (1.0, -1.0):
             p = p0.copy()
