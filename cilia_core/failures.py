@@ -9,7 +9,7 @@ import numpy as np
 from .chain import to_relative
 from .forward import Control, simulate
 from .identify import identify_free, psi0_bounds
-from .laws import LawFit, harmonic_basis, identify_smooth
+from .laws import LawFit, identify_smooth
 from .scores import ImplausibleFlag
 from .smoothing import smooth_periodic
 from .trajectory import Fold, LawSpec, bound_effects, effect_force
@@ -96,10 +96,8 @@ def _flags(fit: LawFit | None, s: _Samples, spec: LawSpec, c_max: float, *,
                                            float(p0[nxt, i] - p0[l_, i]), "free"))
     if law == "smooth" and fit is not None:
         ctl = fit.control
-        low = high = ctl.stiffness
-        if ctl.c_harmonics:  # c(t) varies: its extremes over the cycle, before any floor
-            ct = ctl.stiffness + harmonic_basis(s.t, ctl.c_harmonics)[:, 1:] @ ctl.c_coef
-            low, high = ct.min(axis=0), ct.max(axis=0)
+        ct = ctl.stiffness_at(s.t, floor=False)  # c(t)'s extremes over the cycle, as fitted
+        low, high = ct.min(axis=0), ct.max(axis=0)
         top = float(np.max(ctl.stiffness)) or 1.0
         for i in range(n):
             if low[i] <= 1e-9 * top:  # (a varying c_i: at zero somewhere in the cycle)

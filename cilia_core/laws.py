@@ -96,13 +96,13 @@ class SmoothControl(Control):
     def d_at(self, t: np.ndarray) -> np.ndarray:
         return harmonic_basis(np.atleast_1d(t), self.n_harmonics) @ self.d_coef
 
-    def stiffness_at(self, t: np.ndarray) -> np.ndarray:
-        """c(t), (G, N), floored as the forward runs use it."""
+    def stiffness_at(self, t: np.ndarray, *, floor: bool = True) -> np.ndarray:
+        """c(t), (G, N): floored as the forward runs use it, or (``floor=False``) as fitted."""
         t = np.atleast_1d(t)
         c = np.broadcast_to(self.stiffness, (t.size, self.stiffness.size))
         if self.c_harmonics:
             c = c + harmonic_basis(t, self.c_harmonics)[:, 1:] @ self.c_coef
-        return np.maximum(c, self._c_floor())
+        return np.maximum(c, self._c_floor()) if floor else c
 
     def psi0_at(self, t: np.ndarray) -> np.ndarray:
         return self.d_at(t) / self.stiffness_at(t)
@@ -313,23 +313,21 @@ def _smooth_by_rod(psi, target, h, stiffness_max, weak_intervals, phi, dphi, dam
     if kc:
         cols = np.r_[0, np.arange(k + 1, k + 1 + kc)]
         for i in range(n):
-            cmat = c_basis / scale[i, cols]  # c_i at every grid time, from the scaled unknowns
-            c_t = cmat @ x[i, cols]
+            cons = np.zeros((g, k + 1 + kc))  # c_i at every grid time, from the scaled unknowns
+            cons[:, cols] = c_basis / scale[i, cols]
+            c_t = cons @ x[i]
             if c_t.min() < 0.0 or c_t.max() > stiffness_max:
-                rows = [cmat] + ([-cmat] if np.isfinite(stiffness_max) else [])
-                lows = [np.zeros(g)] + ([np.full(g, -stiffness_max)] if np.isfinite(stiffness_max) else [])
-                full = np.zeros((sum(r.shape[0] for r in rows), k + 1 + kc))
-                full[:, cols] = np.vstack(rows)
-                x[i] = _least_squares_above(ev[i], vec[i], b[i], full, np.concatenate(lows))
-        if not np.all(np.isfinite(x)):
-            raise CiliaSolverError("smooth law: the per-rod solve gave non-finite values")
-        return x / scale, a3
-    lo, hi = 0.0, stiffness_max * scale[:, 0]
-    out = (x[:, 0] < lo) | (x[:, 0] > hi)
-    for i in np.flatnonzero(out):  # c_i on its bound: re-solve d_i
-        c = min(max(x[i, 0], lo), hi[i])
-        x[i, 0] = c
-        x[i, 1:] = np.linalg.solve(gram[i, 1:, 1:], b[i, 1:] - gram[i, 1:, 0] * c)
+                low = np.zeros(g)
+                if np.isfinite(stiffness_max):  # and −c_i(t) ≥ −c_max
+                    cons, low = np.vstack([cons, -cons]), np.r_[low, np.full(g, -stiffness_max)]
+                x[i] = _least_squares_above(ev[i], vec[i], b[i], cons, low)
+    else:
+        lo, hi = 0.0, stiffness_max * scale[:, 0]
+        out = (x[:, 0] < lo) | (x[:, 0] > hi)
+        for i in np.flatnonzero(out):  # c_i on its bound: re-solve d_i
+            c = min(max(x[i, 0], lo), hi[i])
+            x[i, 0] = c
+            x[i, 1:] = np.linalg.solve(gram[i, 1:, 1:], b[i, 1:] - gram[i, 1:, 0] * c)
     if not np.all(np.isfinite(x)):
         raise CiliaSolverError("smooth law: the per-rod solve gave non-finite values")
     return x / scale, a3

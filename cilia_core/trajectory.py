@@ -528,9 +528,7 @@ def sensitivity_jacobian(fold: Fold, spec: LawSpec, ctl: Control, extras: Sequen
             psi = to_relative(y[:n])
             if smooth:  # Q^rel = −c(t)ψ + d(t): c's columns act where c(t) is above its floor
                 basis = harmonic_basis(np.array([t]), max(n_h, n_ch))[0]
-                c_raw = ctl.stiffness  # type: ignore[attr-defined]
-                if n_ch:
-                    c_raw = c_raw + basis[1:2 * n_ch + 1] @ ctl.c_coef  # type: ignore[attr-defined]
+                c_raw = ctl.stiffness_at(t, floor=False)[0]  # type: ignore[attr-defined]
                 c_psi = -psi * (c_raw > c_floor * (1 - 1e-12))
                 force[n:2 * n, :n] = a_in * c_psi[None, :]
                 force[n:2 * n, n:n * (2 * n_h + 2)] = np.concatenate(
