@@ -21,10 +21,17 @@ from typing import TYPE_CHECKING, Any
 
 import viser
 
-from cilia_core.diagnose import CONTROL_CHOICES, ControlChoice, ErrorHistory, diagnose
+from cilia_core.diagnose import (
+    CONTROL_CHOICES,
+    ControlChoice,
+    ErrorHistory,
+    check_c_harmonics,
+    diagnose,
+)
 from cilia_core.errors import CiliaCancelled, CiliaInputError
 from cilia_core.trajectory import (
     CHORD_RUNS,
+    FUNCTIONALS,
     MAX_REFINE,
     REFINE_METHODS,
     REFINE_RUNS,
@@ -68,15 +75,18 @@ def run_ranking(
     refine: int = 0,
     refine_method: str = "lm",
     ladder: ControlChoice = "auto",
+    functional: str = "weak",
+    c_harmonics: int = 0,
 ) -> Any:
     """Rank the effects for ``trace`` under ``settings`` (or add ``add`` to a diagnosis).
 
     ``progress(fraction, text)`` is called by the core as its work ends; setting
     ``cancel`` stops it (its worker processes are terminated) and raises
     :class:`RankingCancelled`. ``refine`` (training runs of the output-error refinement,
-    0 = off), ``refine_method`` and ``ladder`` (the law families the base is chosen from)
-    are ``diagnose``'s ``refine``, ``refine_method`` and ``control``; an added effect keeps
-    the diagnosis's own.
+    0 = off), ``refine_method``, ``ladder`` (the law families the base is chosen from),
+    ``functional`` and ``c_harmonics`` are ``diagnose``'s ``refine``, ``refine_method``,
+    ``control``, ``functional`` and ``law_c_harmonics``; an added effect keeps the
+    diagnosis's own.
     """
     if cancel.is_set():
         raise RankingCancelled
@@ -89,6 +99,10 @@ def run_ranking(
             how = (f", each control refined by output error ({refine_method}, {refine} runs)"
                    if refine else "")
             among = "" if ladder == "auto" else f" ({ladder} laws only)"
+            if c_harmonics:
+                among += f", smooth M=4 with c(t) varying by {c_harmonics} harmonics among them"
+            if functional != "weak":
+                among += f", {functional} functional"
             progress(0.0, f"choosing the control law{among} and scoring each candidate on "
                           f"{trace.n_frames} frames{how}…")
             result = diagnose(
@@ -104,6 +118,8 @@ def run_ranking(
                 refine=refine,
                 refine_method=refine_method,
                 control=ladder,
+                functional=functional,
+                law_c_harmonics=c_harmonics,
                 progress=progress,
                 cancel=cancel,
             )
@@ -190,6 +206,19 @@ class RankingPanel:
             hint="the laws the ranking chooses its base law from: auto scores the smooth (M = 1…4) "
                  "and the free (L = 5, 10, 20) ladders; smooth or free scores that family only, "
                  "faster (the command line's --control)")
+        self.functional_dd = gui.add_dropdown(
+            "Functional", options=FUNCTIONALS, initial_value="weak",
+            hint="what every control is identified with: weak (tested against smooth windows; the "
+                 "free law's switches stay out of the fit), strong (pointwise), or per-family (the "
+                 "smooth laws pointwise, the free laws weak: in the benchmark it found damping on "
+                 "smooth- and varying-law beats that weak misses, and lost some under the paper's "
+                 "law) (the command line's --functional)")
+        self.charm_box = gui.add_number(
+            "c(t) harmonics (0 = off)", initial_value=0, min=0, max=8, step=1,
+            hint="adds smooth M = 4 with each rod's stiffness varying by this many harmonics to the "
+                 "ladder (auto or smooth): for beats whose stiffness changes through the cycle; "
+                 "it earns its place with the strong or per-family functional (the command "
+                 "line's --c-harmonics)")
         self.refine_box = gui.add_number(
             "Refine runs (0 = off)", initial_value=0, min=0, max=MAX_REFINE, step=1,
             hint="refine every control by output error on the training beats' raw angles, at most "
@@ -246,10 +275,17 @@ class RankingPanel:
             self._notify("Could not rank effects", f"unknown control laws {ladder!r}; choose "
                          + ", ".join(CONTROL_CHOICES), color="red")
             return
-        runs = self.refine_box.value
+        functional = self.functional_dd.value
+        if functional not in FUNCTIONALS:  # a crafted client again
+            self._notify("Could not rank effects", f"unknown functional {functional!r}; choose "
+                         + ", ".join(FUNCTIONALS), color="red")
+            return
+        runs, harm = self.refine_box.value, self.charm_box.value
         try:  # the core's own checks, before a worker starts (viser may send 2.0 for 2)
             refine = check_refine(int(runs) if float(runs).is_integer() else runs)
             method = check_refine_method(self.refine_dd.value, control=ladder, refine=refine)
+            c_harmonics = check_c_harmonics(int(harm) if float(harm).is_integer() else harm,
+                                            control=ladder)
         except CiliaInputError as exc:
             self._notify("Could not rank effects", str(exc), color="red")
             return
@@ -257,7 +293,8 @@ class RankingPanel:
                                                           cancel=job.cancel, history=history,
                                                           calibrate=calibrate, detect=detect,
                                                           refine=refine, refine_method=method,
-                                                          ladder=ladder))
+                                                          ladder=ladder, functional=functional,
+                                                          c_harmonics=c_harmonics))
 
     def add(self, name: str) -> None:
         """Add an effect: the fit takes it too, and the rest is re-ranked."""
@@ -383,7 +420,8 @@ class RankingPanel:
         control = diagnosis.control
         best = diagnosis.best
         rows += [
-            f"**Control law:** {control['label']} ({html.escape(str(control['reason']))})",
+            f"**Control law:** {control['label']} ({html.escape(str(control['reason']))})"
+            + _functional_text(diagnosis),
             "",
             f"**Model:** {diagnosis.model_label}{_included_text(diagnosis)} · held-out error "
             f"**{diagnosis.base_error:.4g}** ({diagnosis.base_error_deg:.3g}°) · {diagnosis.n_params} parameters · "
@@ -508,6 +546,18 @@ def _refined_text(refine: int, method: str = "lm") -> str:
         return (f"**Controls:** refined by output error on the training beats' raw angles ({method}, "
                 f"at most {refine} runs each)")
     return "**Controls:** the inverse method's, not refined (set *Refine runs* for more power on noisy beats)"
+
+
+def _functional_text(diagnosis: Any) -> str:
+    """What the laws were identified with, when it is not the default weak form."""
+    asked = diagnosis.params.get("functional", "weak")
+    if asked == "weak":
+        return ""
+    used = diagnosis.control.get("functional", asked)
+    if asked == "per-family":
+        return (f" · identified {'pointwise' if used == 'strong' else 'in the weak form'} (per-family "
+                "functional: smooth laws pointwise, free laws weak)")
+    return " · identified pointwise (strong functional)"
 
 
 def _describe(params: dict[str, Any]) -> str:

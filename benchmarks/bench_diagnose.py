@@ -37,7 +37,7 @@ law's quadratic-damping truth (default 250), to try the effect at a size the tra
 ``--refine 4 --refine-method chord --control smooth`` by the chord form), and
 ``--control smooth|free`` keeps the ladder to one family, ``--c-harmonics 1`` adds the
 smooth law with c(t) varying to it, ``--functional strong`` fits in the paper's pointwise
-form; ``--scores FILE`` appends each
+form and ``--functional per-family`` the smooth laws only; ``--scores FILE`` appends each
 diagnosis's candidates (gain against their own law, ΔIC, folds improved) and its timings
 as a JSON line;
 ``--cache DIR`` keeps the noise-free beats (minutes each under the paper's law) for the
@@ -279,7 +279,7 @@ def main() -> None:
     ap.add_argument("--c-harmonics", type=int, default=0, metavar="M_C",
                     help="add smooth M=4 with c(t) varying by M_C harmonics to the ladder, as "
                     "`cilia diagnose --c-harmonics`")
-    ap.add_argument("--functional", default="weak", choices=("weak", "strong"),
+    ap.add_argument("--functional", default="weak", choices=("weak", "strong", "per-family"),
                     help="the identification's functional, as `cilia diagnose --functional`")
     ap.add_argument("--control", default="auto", choices=("auto", "free", "smooth"),
                     help="the control-law family of the ladder")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -38,6 +38,7 @@ from .trajectory import (
     Fold,
     LawSpec,
     RefineMethod,
+    TrajectoryFunctional,
     bound_effects,
     fit_effect,
     force_space_start,
@@ -88,7 +89,7 @@ def null_motion(
     effects: Sequence[Effect] = (),
     theta: np.ndarray | None = None,
     stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
     smoothing: float | None = None,
     smooth: SmoothBeat | None = None,
     sigma: float = 0.0,
@@ -188,7 +189,7 @@ def score_replicate(
     included: Sequence[Effect] = (),
     inc_theta: np.ndarray | None = None,
     stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
     smoothing: float | None = None,
     max_nfev: int = 12,
     refine: int = 0,

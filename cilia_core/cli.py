@@ -166,8 +166,12 @@ def _parser() -> argparse.ArgumentParser:
                    "is not significant (explained by it)")
     d.add_argument("--jobs", type=int, default=None,
                    help="worker processes for the candidates (default: every core)")
-    d.add_argument("--functional", choices=["weak", "strong"], default="weak",
-                   help="criterion of the control identification (default: %(default)s)")
+    # trajectory.FUNCTIONALS, written out for the same reason
+    d.add_argument("--functional", choices=("weak", "strong", "per-family"), default="weak",
+                   help="criterion of the control identification: weak, strong (pointwise), or "
+                   "per-family (the smooth laws pointwise, the free laws weak; with --c-harmonics 1 "
+                   "it found smooth- and varying-law damping the default misses, README) "
+                   "(default: %(default)s)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     bt = sub.add_parser("batch", help="fit many traces and write one summary table (CSV)",

@@ -71,14 +71,17 @@ from .smoothing import fold_phase
 from .synthetic import HIDDEN_EFFECTS, hidden_effect_beat
 from .trace import Trace
 from .trajectory import (
+    FUNCTIONALS,
     EffectFit,
     LawSpec,
     RefineMethod,
+    TrajectoryFunctional,
     check_refine,
     check_refine_method,
     effective_count,
     fit_effect,
     force_space_start,
+    functional_for,
     information_criterion,
     make_folds,
     split_folds,
@@ -147,6 +150,17 @@ def beat_index(time: np.ndarray, period: float) -> tuple[np.ndarray, list[int]]:
 WAVE_SIZE = 4
 
 
+def check_c_harmonics(c_harmonics: Any, *, control: str = "auto") -> int:
+    """``diagnose``'s ``law_c_harmonics``, checked (0…8, a smooth or auto ladder), as an int."""
+    if not (isinstance(c_harmonics, int | np.integer) and 0 <= c_harmonics <= 8):
+        raise CiliaInputError(f"c(t)'s harmonics (law_c_harmonics) must be an integer in 0…8, got "
+                              f"{c_harmonics!r}")
+    if c_harmonics and control == "free":
+        raise CiliaInputError("c(t)'s harmonics (law_c_harmonics) belong to the smooth law, but the "
+                              "control ladder is 'free': choose auto or smooth")
+    return int(c_harmonics)
+
+
 def _ladder(control: str, law_size: int | None, c_harmonics: int = 0) -> list[LawSpec]:
     """The laws the base is chosen from; ``c_harmonics`` > 0 adds smooth M = 4 with c(t)
     varying (docs/model.md §4), or with ``law_size`` under the smooth law makes it the law."""
@@ -175,7 +189,7 @@ def diagnose(
     stiffness_max: float = np.inf,
     smoothing: float | None = None,
     period: float | None = None,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
     min_delta_ic: float = 10.0,
     min_gain: float = 0.25,
     n_bins: int = 20,
@@ -205,7 +219,11 @@ def diagnose(
     (L or M) fixes it. ``law_c_harmonics`` = M_c > 0 adds smooth M = 4 with each c_i(t)
     varying by M_c harmonics of its own to the ladder (off by default: under the weak
     functional it found nothing more in the benchmark, README), or, with "smooth" and
-    ``law_size``, makes that law with c(t) varying the law. ``effects`` are already in
+    ``law_size``, makes that law with c(t) varying the law. ``functional`` is what every
+    control is identified with: "weak" (the default), "strong" (pointwise), or
+    "per-family", the smooth laws pointwise and the free laws weak, which in the benchmark
+    found smooth- and varying-law damping the default misses and lost paper-law damping
+    (README). ``effects`` are already in
     the model (their θ is fitted the same way); ``candidates`` defaults to every
     registered effect. ``n_jobs`` worker processes (default: every core) score the
     candidates; ``progress(fraction, text)`` is called as
@@ -253,16 +271,12 @@ def diagnose(
         raise CiliaInputError(f"unknown control law {control!r}; choose auto, free or smooth")
     if law_size is not None and not (isinstance(law_size, int | np.integer) and 1 <= law_size <= 200):
         raise CiliaInputError(f"law size (L or M) must be an integer in 1…200, got {law_size}")
-    if not (isinstance(law_c_harmonics, int | np.integer) and 0 <= law_c_harmonics <= 8):
-        raise CiliaInputError(f"c(t)'s harmonics (law_c_harmonics) must be an integer in 0…8, got "
-                              f"{law_c_harmonics!r}")
-    if law_c_harmonics and control == "free":
-        raise CiliaInputError("c(t)'s harmonics (law_c_harmonics) belong to the smooth law, but the "
-                              "control ladder is 'free': choose auto or smooth")
+    law_c_harmonics = check_c_harmonics(law_c_harmonics, control=control)
     refine = check_refine(refine)
     refine_method = check_refine_method(refine_method, control=control, refine=refine)
-    if functional not in ("weak", "strong"):
-        raise CiliaInputError(f"unknown functional {functional!r}; choose 'weak' or 'strong'")
+    if functional not in FUNCTIONALS:
+        raise CiliaInputError(f"unknown functional {functional!r}; choose "
+                              + ", ".join(repr(f) for f in FUNCTIONALS))
     if not 0 <= min_gain < 1:
         raise CiliaInputError(f"min_gain must be in [0, 1), got {min_gain}")
     if not (np.isfinite(min_delta_ic) and min_delta_ic >= 0):
@@ -371,7 +385,8 @@ def diagnose(
         rss = float(np.sum(r**2))
         scores.append(LawScore(sp.label, sp.law, sp.size, sp.n_params(n_rods), rel(rss),
                                ic(rss, sp.n_params(n_rods) + len(inc_theta)), failed,
-                               c_harmonics=sp.c_harmonics))
+                               c_harmonics=sp.c_harmonics,
+                               functional=functional_for(sp, functional)))
     ok_laws = [k for k, sc in enumerate(scores) if sc.failed_runs == 0] or list(range(len(scores)))
     kbest = min(ok_laws, key=lambda k: scores[k].ic)
     spec = law_specs[kbest]
@@ -678,6 +693,7 @@ def diagnose(
             REFINE_METRIC.format(k=refine, how=REFINE_HOW[refine_method]) if refine else ""),
         control={"label": spec.label, "law": spec.law, "size": spec.size,
                  "offset": spec.offset, "c_harmonics": spec.c_harmonics,
+                 "functional": functional_for(spec, functional),
                  "n_params": spec.n_params(n_rods), "reason": reason},
         laws=scores, effects=tuple(e.name for e in included), coefficients=coefs_in,
         base_error=base_err, base_error_deg=float(np.rad2deg(np.sqrt(base_rss / n_obs))),

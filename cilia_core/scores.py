@@ -101,10 +101,11 @@ class LawScore:
     ic: float
     failed_runs: int
     c_harmonics: int = 0  # a smooth law's c(t) harmonics (0: constant stiffness)
+    functional: str = "weak"  # what it was identified with ("weak" or "strong")
 
     def to_json(self) -> dict[str, Any]:
         return {"label": self.label, "law": self.law, "size": self.size,
-                "c_harmonics": self.c_harmonics,
+                "c_harmonics": self.c_harmonics, "functional": self.functional,
                 "n_params": self.n_params, "error": _f(self.error), "ic": _f(self.ic),
                 "failed_runs": self.failed_runs}
 

@@ -38,6 +38,10 @@ from .laws import SmoothControl, harmonic_basis, identify_smooth, positional_tar
 from .smoothing import SmoothBeat, smooth_periodic
 
 LawName = Literal["free", "smooth"]
+#: the identification's functional: "weak" or "strong" for every law, or "per-family", the
+#: smooth laws pointwise and the free laws weak (docs/model.md §5, item 3)
+TrajectoryFunctional = Literal["weak", "strong", "per-family"]
+FUNCTIONALS: tuple[str, ...] = ("weak", "strong", "per-family")
 SAMPLES_PER_CYCLE = 800  # phase grid of the identification: divisible by every ladder L
 RTOL, ATOL = 1e-4, 1e-6  # forward tolerances (as fit's verification)
 # the rates' absolute tolerance: only φ is scored, and resolving the thin layer where φ̇
@@ -191,6 +195,18 @@ def bound_effects(fold: Fold, effects: Sequence[Effect], theta: np.ndarray | Non
     return out
 
 
+def functional_for(spec: LawSpec, functional: TrajectoryFunctional) -> Literal["weak", "strong"]:
+    """The functional ``spec`` is identified with: "per-family" fits a smooth law pointwise,
+    where the weak form's windows cost it accuracy, and a free law weak, where the pointwise
+    form is hurt by the switches' kinks (README, *A law with its stiffness varying*)."""
+    if functional == "per-family":
+        return "strong" if spec.law == "smooth" else "weak"
+    if functional not in ("weak", "strong"):
+        raise CiliaInputError(f"unknown functional {functional!r}; choose "
+                              + ", ".join(repr(f) for f in FUNCTIONALS))
+    return functional
+
+
 def identify_control(
     fold: Fold,
     spec: LawSpec,
@@ -198,9 +214,11 @@ def identify_control(
     effects: Sequence[Effect] = (),
     theta: np.ndarray | None = None,
     stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
 ) -> Control:
-    """The control of ``spec`` identified exactly with the effects' force Fθ held fixed."""
+    """The control of ``spec`` identified exactly with the effects' force Fθ held fixed,
+    under ``functional`` (:func:`functional_for`)."""
+    functional = functional_for(spec, functional)
     g = spec.grid()
     s = fold.on_grid(g, spec.shift)
     force = effect_force(fold, g, effects, theta, spec.shift)
@@ -570,7 +588,7 @@ def make_chord(
     ctl: Control | None = None,
     extras: Sequence = (),
     stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
     jacobian: Literal["auto", "sensitivity", "differences"] = "auto",
     step: float = REFINE_STEP,
 ) -> Chord:
@@ -603,7 +621,7 @@ def make_chord(
 
 
 def chord_for(fold: Fold, spec: LawSpec, *, stiffness_max: float = np.inf,
-              functional: Literal["weak", "strong"] = "weak") -> Chord:
+              functional: TrajectoryFunctional = "weak") -> Chord:
     """The fold's :class:`Chord` of ``spec``, made on first use (a failure is kept too)."""
     if spec not in fold.chords:
         try:
@@ -626,7 +644,7 @@ def refine_control(
     runs: int = REFINE_RUNS,
     method: RefineMethod = "lm",
     stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
 ) -> tuple[Control, Refined]:
     """``ctl`` refined by output error on the fold's training frames, and where it ended.
 
@@ -761,7 +779,7 @@ def fold_residual(
     effects: Sequence[Effect] = (),
     theta: np.ndarray | None = None,
     stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
     segments: int = SEGMENTS,
     refine: int = 0,
     refine_method: RefineMethod = "lm",
@@ -869,7 +887,7 @@ def fit_effect(
     fixed_theta: np.ndarray | None = None,
     start: np.ndarray | None = None,
     stiffness_max: float = np.inf,
-    functional: Literal["weak", "strong"] = "weak",
+    functional: TrajectoryFunctional = "weak",
     max_nfev: int = 12,
     refine: int = 0,
     refine_method: RefineMethod = "lm",

@@ -849,3 +849,58 @@ def test_control_laws_choice_reaches_the_core_and_a_bad_one_is_refused(session, 
     assert d.params["control"] == "smooth" and {s.law for s in d.laws} == {"smooth"}
     assert len(d.laws) > 1 and d.control["law"] == "smooth"
     assert f"lowest IC of the smooth {len(d.laws)} laws scored" in panel.ranking_md.content
+
+
+def test_functional_and_c_harmonics_reach_the_core_and_bad_ones_are_refused(session, monkeypatch):
+    """*Functional* and *c(t) harmonics* reach diagnose as ``functional`` and
+    ``law_c_harmonics``; the control-law line says what the chosen law was identified with,
+    and an added effect keeps the functional and the law it was scored with. A functional
+    that is not a choice (a crafted client), a c(t) law under the free ladder and a
+    harmonic count outside 0…8 are refused by name before any ranking starts."""
+    import app.ranking as ranking
+
+    seen = []
+    real = ranking.diagnose
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs.get("functional"), kwargs.get("law_c_harmonics")))
+        kwargs.update(candidates=("quadratic_damping",))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ranking, "diagnose", spy)
+    from app.teach import SAMPLE_DIR
+
+    assert session.load_file(SAMPLE_DIR / "hidden_2.csv")
+    settle(session)
+    panel = session.ranking
+    assert panel.functional_dd.value == "weak" and panel.charm_box.value == 0
+    assert tuple(panel.functional_dd.options) == ("weak", "strong", "per-family")
+    for setting, bad, words in ((panel.functional_dd, "pointwise", "'pointwise'"),
+                                (panel.charm_box, 9, "0…8")):
+        good = setting.value
+        setting.value = bad
+        panel.rank()
+        title, body = session.notifications[-1]
+        assert title == "Could not rank effects" and words in body, body
+        assert not panel.rank_button.disabled and seen == []
+        setting.value = good
+    panel.ladder_dd.value, panel.charm_box.value = "free", 1
+    panel.rank()
+    title, body = session.notifications[-1]
+    assert title == "Could not rank effects" and "belong to the smooth law" in body, body
+    assert seen == []
+    panel.ladder_dd.value, panel.functional_dd.value = "smooth", "per-family"
+    panel.rank()
+    wait_ranking(session)
+    assert seen == [("per-family", 1)]
+    d = panel.diagnosis
+    assert d.params["functional"] == "per-family" and d.params["law_c_harmonics"] == 1
+    assert "smooth M=4 c(t) M=1" in {s.label for s in d.laws}
+    assert d.control["functional"] == "strong"
+    assert "identified pointwise (per-family functional" in panel.ranking_md.content
+    panel.add("quadratic_damping")
+    wait_ranking(session)
+    d2 = panel.diagnosis
+    assert d2.effects == ("quadratic_damping",) and d2.params["functional"] == "per-family"
+    pair = d._pair_laws["quadratic_damping"]  # the law the effect was scored with, c(t) or not
+    assert d2.control["label"] == pair.label and d2.params["law_c_harmonics"] == pair.c_harmonics

@@ -206,7 +206,8 @@ def test_what_the_best_explains_reads_explained_by(app_page: AppPage):
 def test_refined_ranking_says_so_and_add_keeps_it(app_page: AppPage, tmp_path: Path):
     """Refine runs > 0 reaches the diagnosis (issue 10): the ranking says its controls were
     refined, with how many runs, and an added effect's re-ranking is refined the same way.
-    The *Law ladder* chosen (smooth only) reaches it too, and the table says so."""
+    The *Law ladder* chosen (smooth only) and the *Functional* (per-family: the smooth laws
+    pointwise) reach it too, and the table says so."""
     page = app_page.page
     app_page.tab("Data")
     # 3 rods and the smooth ladder, for the test's budget: with every law it took 150 s
@@ -216,12 +217,15 @@ def test_refined_ranking_says_so_and_add_keeps_it(app_page: AppPage, tmp_path: P
     app_page.tab("Effects")
     app_page.row("Law ladder").locator("input, select").first.click()
     page.get_by_role("option", name="smooth").click()
+    app_page.row("Functional").locator("input, select").first.click()
+    page.get_by_role("option", name="per-family").click()
     app_page.set_number("Refine runs (0 = off)", 2)  # 2 runs: the test's budget, not a useful setting
     page.get_by_role("button", name="Rank effects").click()
     add = page.get_by_role("button", name=re.compile("^Add ")).first
     add.wait_for(timeout=RANK_TIMEOUT_MS)
     chosen = re.compile(r"Control law: smooth M=\d \(lowest IC of the smooth \d+ laws scored\)")
     page.get_by_text(chosen).first.wait_for()
+    page.get_by_text(re.compile(r"identified pointwise \(per-family functional")).first.wait_for()
     page.get_by_text(re.compile(r"Controls: refined by output error .*at most 2 runs each")).first.wait_for()
     page.get_by_text(re.compile(r"each control refined by output error .*at most 2 training runs")).first.wait_for()
     app_page.shot("09b-refined-ranking")
