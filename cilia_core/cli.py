@@ -95,6 +95,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="control law: free (paper eqs. 6-8) or smooth (default: %(default)s)")
     f.add_argument("--effects", default="", help="comma-separated extra effects, e.g. fluid_drag (default: none)")
     f.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law (default: 2)")
+    f.add_argument("--c-harmonics", type=int, default=0, metavar="M_C",
+                   help="with --control smooth: each stiffness c_i(t) varies with M_C harmonics of "
+                   "its own, kept in [0, C] (no --effects; default: constant c)")
     f.add_argument("--functional", choices=["weak", "strong"], default="weak",
                    help="least-squares criterion of the free law: weak form (needs φ, φ') or pointwise "
                    "forces (needs φ'') (default: %(default)s)")
@@ -241,6 +244,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         kw["effects"] = effects
     if args.harmonics is not None:
         kw["n_harmonics"] = args.harmonics
+    if args.c_harmonics:
+        kw["c_harmonics"] = args.c_harmonics
     res = fit(
         trace, n_rods=args.rods, n_intervals=args.intervals, damping=args.damping,
         stiffness_max=args.stiffness_max, smoothing=args.smoothing, period=args.period,

@@ -501,18 +501,23 @@ def identify_law(
     labels: list[tuple[str, str]] | None = None,
     n_intervals: int = 50,
     n_harmonics: int = 2,
+    c_harmonics: int = 0,
     stiffness_max: float = np.inf,
     weak: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> Identification:
     """Dispatch on the control law (``"free"`` or ``"smooth"``).
 
     ``weak`` = (φ, φ̇, b) on the grid ``t`` (laid out in ``n_intervals`` equal intervals)
-    selects the weak functional; None the pointwise (strong) one.
+    selects the weak functional; None the pointwise (strong) one. ``c_harmonics`` > 0 (the
+    smooth law only) lets each c_i(t) vary with that many harmonics of its own.
     """
+    if c_harmonics and law != "smooth":
+        raise CiliaInputError("c(t)'s harmonics belong to the smooth law, not the free one")
     if law == "smooth":
         wk = {} if weak is None else dict(weak_intervals=n_intervals, phi=weak[0],
                                           dphi=weak[1], damping=weak[2])
-        return identify_smooth(t, psi, target, n_harmonics=n_harmonics, features=features,
+        return identify_smooth(t, psi, target, n_harmonics=n_harmonics, c_harmonics=c_harmonics,
+                               features=features,
                                theta_bounds=theta_bounds, stiffness_max=stiffness_max,
                                labels=labels, n_intervals=n_intervals, **wk)
     if law == "free":
@@ -569,6 +574,7 @@ def identify_for_fit(
     effects=(),
     n_intervals: int = 50,
     n_harmonics: int = 2,
+    c_harmonics: int = 0,
     stiffness_max: float = np.inf,
     band: int | None | Literal["auto"] = "auto",
     functional: Literal["weak", "strong"] = "weak",
@@ -578,8 +584,9 @@ def identify_for_fit(
     ``functional`` "weak" tests the equations against the windows of
     ``identify.weak_parts`` on the L intervals of the grid (for either law); "strong"
     matches forces pointwise, and fits the smooth law in harmonics ≤ K (``band``; "auto":
-    K = 2M). The model force is then evaluated on the full motion: the result's
-    ``q_model`` is the model Q^rel on the grid ``t``.
+    K = 2M, or 2(M + M_c) with c(t) varying by ``c_harmonics`` = M_c). The model force is
+    then evaluated on the full motion: the result's ``q_model`` is the model Q^rel on the
+    grid ``t``.
     """
     effs = make_effects(effects)
     psi, dpsi = to_relative(phi), to_relative(dphi)
@@ -588,18 +595,18 @@ def identify_for_fit(
     hi = np.concatenate([e.coef_bounds()[1] for e in effs]) if effs else np.zeros(0)
     k = None
     if law == "smooth" and functional == "strong":
-        k = default_band(n_harmonics, t.size) if band == "auto" else band
+        k = default_band(n_harmonics + c_harmonics, t.size) if band == "auto" else band
     y = q_rel + damping * dpsi
     fit = identify_law(law, t, band_limit(psi, k), band_limit(y, k),
                        features=band_limit(feats, k), theta_bounds=(lo, hi), labels=labels,
                        n_intervals=n_intervals, n_harmonics=n_harmonics,
-                       stiffness_max=stiffness_max,
+                       c_harmonics=c_harmonics, stiffness_max=stiffness_max,
                        weak=(phi, dphi, damping) if functional == "weak" else None)
     coefs = fit.coefficients()
     ctl = fit.control
     model = fit.model
     if law == "smooth":
-        model = (-ctl.stiffness * psi + harmonic_basis(t, n_harmonics) @ ctl.d_coef
+        model = (-ctl.stiffness_at(t, floor=False) * psi + harmonic_basis(t, n_harmonics) @ ctl.d_coef
                  + feats @ fit.theta)
     return replace(fit, q_model=model - damping * dpsi,
                    extras=tuple(extras_for(effs, coefs, phi.shape[1])), effects=coefs)

@@ -42,6 +42,7 @@ from .stages import (
     Law,
     PeriodInfo,
     PreparedTrace,
+    SmoothLaw,
     SplineSmoother,
     StageCache,
     beat_error,
@@ -63,6 +64,8 @@ __all__ = [
 
 MAX_RODS = 200
 MAX_INTERVALS = 2000
+MAX_HARMONICS = 50  # a smooth law's M: 2M + 1 harmonics stay far below the grid's 400 samples
+MAX_C_HARMONICS = 8  # c(t)'s own harmonics, as the diagnosis's law_c_harmonics
 #: L when none is given, unless the beat has fewer frames (then one interval per frame).
 DEFAULT_INTERVALS = 50
 _DEFAULT: Any = object()  # "build the verifier from verify, rtol and atol"
@@ -276,6 +279,23 @@ def check_params(
         )
 
 
+def check_harmonics(law: Law, effects: Sequence[str | Effect] = ()) -> None:
+    """A smooth law's M (1…50) and M_c (0…8, without effects), checked by name."""
+    if not isinstance(law, SmoothLaw):
+        return
+    m, mc = law.n_harmonics, law.c_harmonics
+    if isinstance(m, bool) or not isinstance(m, int | np.integer) or not 1 <= m <= MAX_HARMONICS:
+        raise CiliaInputError(f"harmonics M of the smooth law must be an integer in 1…{MAX_HARMONICS}, "
+                              f"got {m!r}")
+    if isinstance(mc, bool) or not isinstance(mc, int | np.integer) or not 0 <= mc <= MAX_C_HARMONICS:
+        raise CiliaInputError(f"c(t)'s harmonics M_c must be an integer in 0…{MAX_C_HARMONICS}, "
+                              f"got {mc!r}")
+    if mc and effects:
+        raise CiliaInputError("the smooth law with c(t) varying (c_harmonics > 0) is fitted without "
+                              "effects; fit the effects with a constant c (c_harmonics=0), or rank "
+                              "them with cilia diagnose --c-harmonics")
+
+
 def resolve_period(trace: Trace, period: float | None, *,
                    cache: StageCache | None = DEFAULT_CACHE) -> tuple[float, dict[str, Any]]:
     """The period to use: given, stated by the trace, or estimated from the data (cached)."""
@@ -313,6 +333,7 @@ def fit(
     atol: float = 1e-6,
     effects: Sequence[str | Effect] = (),
     n_harmonics: int = 2,
+    c_harmonics: int = 0,
     functional: FunctionalName | Functional = "weak",
     differentiation: Differentiation | None = None,
     law: Law | None = None,
@@ -329,6 +350,8 @@ def fit(
     ``n_intervals=None`` takes :data:`DEFAULT_INTERVALS`, capped at the frames per beat
     (more intervals than frames leave intervals no frame determines); the result's
     ``notes`` say so. ``problems`` lists every reason not to trust the result.
+    ``n_harmonics`` (M, 1…50) and ``c_harmonics`` (M_c, 0…8: each c_i(t) varying with M_c
+    harmonics of its own, without effects) shape the smooth law (docs/model.md §4).
 
     The stages can be swapped: ``differentiation`` (default ``SplineSmoother(smoothing)``),
     ``functional`` (a name or ``WeakForm()``/``StrongForm()``), ``law`` (default
@@ -343,7 +366,7 @@ def fit(
         if control not in ("free", "smooth"):
             raise CiliaInputError(f"unknown control law {control!r}; choose 'free' or 'smooth'")
         law = make_law(control, n_intervals=n_intervals, stiffness_max=stiffness_max,
-                       n_harmonics=n_harmonics)
+                       n_harmonics=n_harmonics, c_harmonics=c_harmonics)
     if law.n_intervals is None:
         n_int, note = default_intervals(trace, period, cache=cache)
         notes += [note] if note else []
@@ -355,10 +378,11 @@ def fit(
         n_rods=n_rods, n_intervals=law.n_intervals, damping=damping,
         stiffness_max=law.stiffness_max, smoothing=lam,
     )
+    effects = tuple(effects)
+    check_harmonics(law, effects)
     func = make_functional(functional)
     if verifier is _DEFAULT:
         verifier = ForwardVerifier(rtol=rtol, atol=atol) if verify else None
-    effects = tuple(effects)
     stages = FitStages(differentiation=differentiation, functional=func, law=law,
                        verifier=verifier, effects=effects)
     n_int = int(law.n_intervals)
@@ -396,6 +420,7 @@ def fit(
         "source": trace.source,
         "n_params": int(ident.n_params),
         "effects": list(ident.effects), "n_harmonics": int(getattr(law, "n_harmonics", n_harmonics)),
+        "c_harmonics": int(getattr(law, "c_harmonics", 0)),
     }
     res = FitResult(
         prepared=prep, smooth=sb, forces=forces, identification=ident, forward=fw, K=k,

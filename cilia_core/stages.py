@@ -357,11 +357,14 @@ class FreeLaw:
 
 @dataclass(frozen=True)
 class SmoothLaw:
-    """Constant c_i ≤ C and ψ⁰_i(t) of ``n_harmonics`` harmonics; L is the display/weak grid."""
+    """Constant c_i ≤ C and ψ⁰_i(t) of ``n_harmonics`` harmonics; L is the display/weak grid.
+    ``c_harmonics`` > 0 lets each c_i(t) vary in [0, C] with that many harmonics of its own
+    (docs/model.md §4; without effects only)."""
 
     n_intervals: int | None = None
     n_harmonics: int = 2
     stiffness_max: float = np.inf
+    c_harmonics: int = 0
     name: ClassVar[ControlLaw] = "smooth"
 
     def identify(self, forces: InverseForces, *, damping: float,
@@ -371,7 +374,8 @@ class SmoothLaw:
         return identify_for_fit(
             "smooth", forces.t, forces.phi, forces.dphi, forces.q_rel, damping=damping,
             effects=effects, n_intervals=_need_intervals(self), n_harmonics=self.n_harmonics,
-            stiffness_max=self.stiffness_max, functional=functional.name)
+            c_harmonics=self.c_harmonics, stiffness_max=self.stiffness_max,
+            functional=functional.name)
 
 
 Law = FreeLaw | SmoothLaw
@@ -384,13 +388,16 @@ def _need_intervals(law: Law) -> int:
 
 
 def make_law(control: ControlLaw, *, n_intervals: int | None, stiffness_max: float,
-             n_harmonics: int = 2) -> Law:
+             n_harmonics: int = 2, c_harmonics: int = 0) -> Law:
     """The law object for ``fit``'s ``control`` keyword."""
     if control == "free":
+        if c_harmonics:
+            raise CiliaInputError("c(t)'s harmonics (c_harmonics) belong to the smooth law: "
+                                  "choose control='smooth'")
         return FreeLaw(n_intervals=n_intervals, stiffness_max=stiffness_max)
     if control == "smooth":
         return SmoothLaw(n_intervals=n_intervals, n_harmonics=n_harmonics,
-                         stiffness_max=stiffness_max)
+                         stiffness_max=stiffness_max, c_harmonics=c_harmonics)
     raise CiliaInputError(f"unknown control law {control!r}; choose 'free' or 'smooth'")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -199,3 +200,73 @@ def test_fit_honours_the_functional_with_effects_and_the_smooth_law():
     plain = fit(tr, n_intervals=10, functional="weak", verify=False)
     assert np.allclose(free["weak"].c, plain.c)  # b2 = 0 here: exactly the weak base fit
     assert not np.allclose(free["weak"].c, free["strong"].c)
+
+
+@pytest.fixture(scope="module")
+def wave_beat():
+    """N = 6 under the stiffness wave c_i(t) = c̄(1 + 0.4 sin 2π(t − φ_i)), 3 beats × 100
+    frames, 0.02° noise, recorded from phase 0."""
+    from cilia_core.synthetic import generate_beat, varying_stiffness_control
+
+    return generate_beat(varying_stiffness_control(6), frames_per_beat=100, n_beats=3,
+                         noise_deg=0.02, seed=3, phase_offset=0.0)
+
+
+def test_fit_with_c_harmonics_lets_the_stiffness_vary(wave_beat, tmp_path):
+    """``c_harmonics`` reaches the smooth law's identification and its forward run: the
+    stiffness varies through the cycle, the model force is −c(t)ψ + d(t) − bψ̇ on the grid,
+    and on this beat the pointwise fit's K falls (measured 8.8e-8 → 2.1e-8)."""
+    from cilia_core.laws import harmonic_basis
+
+    runs = {mc: fit(wave_beat.trace, n_rods=6, control="smooth", n_harmonics=4, c_harmonics=mc,
+                    functional="strong") for mc in (0, 1)}
+    ctl = runs[1].identification.control
+    assert ctl.c_harmonics == 1 and runs[0].identification.control.c_harmonics == 0
+    assert runs[1].params["c_harmonics"] == 1 and runs[0].params["c_harmonics"] == 0
+    assert runs[1].params["n_params"] == runs[0].params["n_params"] + 2 * 6
+    assert np.max(np.ptp(runs[1].c, axis=0)) > 0.1 * np.max(runs[1].c)  # c(t) varies
+    assert np.ptp(runs[0].c, axis=0).max() == 0.0
+    # the model force, rebuilt from the control alone
+    f, b = runs[1].forces, runs[1].damping
+    q = (-ctl.stiffness_at(f.t, floor=False) * f.psi + harmonic_basis(f.t, 4) @ ctl.d_coef
+         - b * f.dpsi)
+    np.testing.assert_allclose(runs[1].identification.q_model, q, rtol=1e-10,
+                               atol=1e-10 * np.abs(q).max())
+    assert np.mean(runs[1].K) < 0.5 * np.mean(runs[0].K)
+    assert runs[1].residual_rms_control < runs[0].residual_rms_control
+    out = json.loads(json.dumps(runs[1].to_json()))
+    assert out["params"]["c_harmonics"] == 1
+    path = tmp_path / "wave.csv"
+    pd.DataFrame(np.c_[wave_beat.trace.time, wave_beat.trace.phi],
+                 columns=["time"] + [f"phi_{i + 1}" for i in range(6)]).to_csv(path, index=False)
+    assert main(["fit", str(path), "--control", "smooth", "--harmonics", "4", "--c-harmonics", "1",
+                 "--functional", "strong", "--json", str(tmp_path / "f.json")]) in (0, 1)
+    assert json.loads((tmp_path / "f.json").read_text())["params"]["c_harmonics"] == 1
+
+
+@pytest.mark.parametrize("kw, words", [
+    (dict(n_harmonics=-1), "harmonics M of the smooth law must be an integer in 1…50, got -1"),
+    (dict(n_harmonics=51), "in 1…50, got 51"),
+    (dict(n_harmonics=2.5), "got 2.5"),
+    (dict(c_harmonics=9), "c(t)'s harmonics M_c must be an integer in 0…8, got 9"),
+    (dict(c_harmonics=1, effects=("fluid_drag",)), "fitted without effects"),
+    (dict(c_harmonics=1, control="free"), "belong to the smooth law"),
+])
+def test_bad_smooth_law_sizes_are_refused_by_name(kw, words):
+    from pathlib import Path
+
+    tr = load_trace(Path(__file__).resolve().parent.parent / "sample_data" / "hidden_2.csv")
+    kw = {"control": "smooth", **kw}
+    with pytest.raises(CiliaInputError, match=re.escape(words)):
+        fit(tr, verify=False, **kw)
+
+
+def test_cli_fit_refuses_a_negative_harmonic_count(capsys):
+    """It was a ValueError traceback from a matrix product."""
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parent.parent / "sample_data" / "hidden_2.csv"
+    assert main(["fit", str(sample), "--control", "smooth", "--harmonics", "-1", "--no-verify"]) == 2
+    err = capsys.readouterr().err
+    assert "harmonics M of the smooth law must be an integer in 1…50, got -1" in err
+    assert "Traceback" not in err
