@@ -19,6 +19,7 @@ from .loading import MAX_UPLOAD_BYTES, TraceFile, load_trace_file
 from .scene import CAMERA_LOOK_AT, CAMERA_POSITION
 from .session import Session
 from .uploads import forget_upload, guard_uploads
+from .validate import N_INTERVALS_RANGE, N_RODS_RANGE, whole
 
 if TYPE_CHECKING:
     from cilia_core.trace import Trace
@@ -150,6 +151,12 @@ def serve(
     trace's own). With ``block=False`` the running :class:`CiliaApp` is returned; call
     ``.stop()`` on it.
     """
+    # the Model tab's own ranges, before anything starts: a bad starting value is refused
+    # by name here instead of failing every tab's first fit
+    if n_rods is not None:
+        n_rods = whole("N rods (--rods)", n_rods, *N_RODS_RANGE)
+    if n_intervals is not None:
+        n_intervals = whole("L intervals (--intervals)", n_intervals, *N_INTERVALS_RANGE)
     if not is_loopback(host):
         warnings.warn(
             f"serving on {host}: anyone who can reach this address can use the app and "

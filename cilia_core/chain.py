@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: the most rods a chain may have: the loaders refuse more before resampling, and ``fit``
+#: and ``diagnose`` before any work (the dense chain algebra is O(N³) per step)
+MAX_RODS = 200
+
 
 def lever(n_rods: int) -> np.ndarray:
     """m_ij = ½ + N − max(i, j) (1-based): mass beyond the outer hinge, plus half a rod."""

@@ -281,6 +281,13 @@ def diagnose(
         raise CiliaInputError(f"min_gain must be in [0, 1), got {min_gain}")
     if not (np.isfinite(min_delta_ic) and min_delta_ic >= 0):
         raise CiliaInputError(f"min_delta_ic must be a number ≥ 0, got {min_delta_ic}")
+    max_jobs = 4 * (os.cpu_count() or 1)  # more worker processes than that only load the machine
+    if n_jobs is not None and (isinstance(n_jobs, bool) or not isinstance(n_jobs, int | np.integer)
+                               or not 1 <= n_jobs <= max_jobs):
+        raise CiliaInputError(f"n_jobs (worker processes) must be an integer in 1…{max_jobs} (4 × "
+                              f"this machine's cores), got {n_jobs!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise CiliaInputError(f"seed must be an integer ≥ 0, got {seed!r}")
     if not (isinstance(alpha, float | int) and 0 < alpha < 1):
         raise CiliaInputError(f"alpha must be in (0, 1), got {alpha}")
     if not (isinstance(calibration_budget, float | int) and calibration_budget > 0):
@@ -307,7 +314,7 @@ def diagnose(
                    alpha=alpha, seed=seed, calibration_budget=calibration_budget,
                    detect=detect, detect_replicates=detect_replicates, n_boot=n_boot,
                    stepwise=stepwise)
-    jobs = os.cpu_count() or 1 if n_jobs is None else max(1, int(n_jobs))
+    jobs = os.cpu_count() or 1 if n_jobs is None else int(n_jobs)
     timings: dict[str, float] = {}
     say = progress or (lambda frac, text: None)
 

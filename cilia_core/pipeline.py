@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .chain import MAX_RODS
 from .effects import Effect
 from .errors import CiliaInputError
 from .forward import ForwardResult
@@ -62,7 +63,6 @@ __all__ = [
     "phase_grid", "resolve_period",
 ]
 
-MAX_RODS = 200
 MAX_INTERVALS = 2000
 MAX_HARMONICS = 50  # a smooth law's M: 2M + 1 harmonics stay far below the grid's 400 samples
 MAX_C_HARMONICS = 8  # c(t)'s own harmonics, as the diagnosis's law_c_harmonics

@@ -245,12 +245,56 @@ def test_one_rod_fit_is_refused(corpus):
 @pytest.mark.parametrize(
     "opts",
     [{"fps": 0.0}, {"fps": math.nan}, {"fps": "fast"}, {"wall_angle": math.inf}, {"pixel_size": -1.0},
-     {"n_rods": 0}, {"n_rods": 2.5}, {"n_rods": math.nan}, {"period": -1.0}, {"length_policy": "x"}],
+     {"n_rods": 0}, {"n_rods": 2.5}, {"n_rods": math.nan}, {"period": -1.0}, {"length_policy": "x"},
+     {"n_rods": 201}, {"n_rods": 10**6}],
 )
 def test_bad_options_are_input_errors(opts):
+    """A million rods is refused before the resampling (it ran for minutes, then fit
+    refused N > 200)."""
+    t0 = time.perf_counter()
     with pytest.raises(CiliaInputError) as info:
         load_trace(hi.SAMPLE, **opts)
     assert_clean(info.value)
+    assert time.perf_counter() - t0 < 10.0
+    if opts.get("n_rods", 0) > 200:
+        assert "at most 200" in str(info.value)
+
+
+@pytest.mark.parametrize("kw, words", [
+    (dict(n_jobs=0), "n_jobs (worker processes) must be an integer in 1…"),
+    (dict(n_jobs=-3), "got -3"),
+    (dict(n_jobs=10**5), "4 × this machine's cores), got 100000"),
+    (dict(n_jobs=1.5), "got 1.5"),
+    (dict(seed=-1), "seed must be an integer ≥ 0, got -1"),
+    (dict(seed=0.5), "got 0.5"),
+])
+def test_bad_diagnose_options_are_refused_by_name(kw, words):
+    """``n_jobs`` was clamped to 1 below and taken as given above (100000 worker processes
+    asked for); a negative seed reached numpy's generator inside the workers."""
+    import importlib
+    import re
+
+    dg = importlib.import_module("cilia_core.diagnose")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trace = load_trace(hi.ANGLES)
+    with pytest.raises(CiliaInputError, match=re.escape(words)):
+        dg.diagnose(trace, calibrate=False, **kw)
+
+
+@pytest.mark.parametrize("kw, words", [
+    (dict(n_rods=0), "N rods (--rods): 0 is not a number in 2…200"),
+    (dict(n_rods=9999), "9999 is not a number in 2…200"),
+    (dict(n_intervals=0), "L intervals (--intervals): 0 is not a number in 2…250"),
+])
+def test_serve_refuses_bad_starting_settings_before_it_starts(kw, words):
+    """``cilia serve --rods 0`` served the trace's own N, and 9999 failed every tab's fit."""
+    import re
+
+    from app.server import serve
+
+    with pytest.raises(CiliaInputError, match=re.escape(words)):
+        serve(hi.ANGLES, port=0, block=False, verbose=False, **kw)
 
 
 @pytest.mark.parametrize("bad", [{"damping": "x"}, {"damping": math.nan}, {"stiffness_max": None},
