@@ -249,8 +249,8 @@ def test_one_rod_fit_is_refused(corpus):
      {"n_rods": 201}, {"n_rods": 10**6}],
 )
 def test_bad_options_are_input_errors(opts):
-    """A million rods is refused before the resampling (it ran for minutes, then fit
-    refused N > 200)."""
+    """A million rods is refused before the resampling (it was still resampling after
+    120 s; only the fit refused N > 200)."""
     t0 = time.perf_counter()
     with pytest.raises(CiliaInputError) as info:
         load_trace(hi.SAMPLE, **opts)

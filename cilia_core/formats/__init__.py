@@ -102,7 +102,7 @@ def _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, m
         ok = not isinstance(n_rods, bool) and isinstance(n_rods, int | np.integer | float)
         if not (ok and math.isfinite(n_rods) and int(n_rods) == n_rods and n_rods >= 1):
             raise CiliaInputError(f"n_rods must be a whole number ≥ 1, got {shorten(repr(n_rods), 40)}")
-        if n_rods > MAX_RODS:  # resampling a million rods took minutes before fit refused them
+        if n_rods > MAX_RODS:  # a million rods were still resampling after 120 s
             raise CiliaInputError(f"n_rods must be at most {MAX_RODS}, got {int(n_rods)}")
     for name, v in (("fps", fps), ("pixel_size", pixel_size), ("period", period)):
         if v is not None:
