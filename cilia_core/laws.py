@@ -346,6 +346,11 @@ def _least_squares_above(ev: np.ndarray, vec: np.ndarray, b: np.ndarray, cmat: n
     root = np.sqrt(ev)
     f = (vec.T @ b) / root  # R⁻ᵀb
     e = (cmat @ vec) / root[None, :]  # CR⁻¹
+    # in units of the problem's own size: the test r[-1] < 0 below reads 1/(1 + ‖z‖²), which
+    # for forces of 10⁶ (‖z‖ ~ 10⁷) fell under any absolute tolerance and called a feasible
+    # problem infeasible; x scales with (b, low), so solve at unit size and scale back
+    size = max(float(np.linalg.norm(f)), float(np.max(np.abs(low), initial=0.0)), 1e-300)
+    f, low = f / size, low / size
     rhs = low - e @ f
     a = np.vstack([e.T, rhs[None, :]])
     target = np.zeros(a.shape[0])
@@ -355,7 +360,7 @@ def _least_squares_above(ev: np.ndarray, vec: np.ndarray, b: np.ndarray, cmat: n
     if not r[-1] < -1e-12:
         raise CiliaSolverError("smooth law: the stiffness bounds on c(t) admit no solution")
     z = -r[:-1] / r[-1]
-    return vec @ ((z + f) / root)
+    return size * (vec @ ((z + f) / root))
 
 
 def _floor_eigenvalues(w: np.ndarray) -> np.ndarray:

@@ -236,6 +236,25 @@ def test_varying_stiffness_bounds_give_a_general_optimisers_minimum():
             assert ours > unconstrained * (1 + 1e-6), i
 
 
+@pytest.mark.parametrize("size", [1e-6, 1e6, 1e9])
+def test_varying_stiffness_bounds_hold_at_any_force_scale(size):
+    """The bounded solve is homogeneous: forces (and C) scaled by ``size`` scale c(t) and
+    d(t) by it. At 10⁶ (the shipped paper-law sample's forces) the least-distance test had
+    called a feasible problem infeasible ("admit no solution")."""
+    t, psi, c, y = _varying_case([1.6, 0.5, 2.5], seed=5, g=200)
+    y = y + np.random.default_rng(6).normal(0, 20.0, y.shape)
+    ref = identify_smooth(t, psi, y, n_harmonics=2, c_harmonics=1, stiffness_max=2500.0)
+    big = identify_smooth(t, psi, size * y, n_harmonics=2, c_harmonics=1,
+                          stiffness_max=size * 2500.0)
+    np.testing.assert_allclose(big.control.stiffness_at(t, floor=False),
+                               size * ref.control.stiffness_at(t, floor=False),
+                               rtol=1e-7, atol=1e-9 * size * 2500.0)
+    np.testing.assert_allclose(big.control.d_at(t), size * ref.control.d_at(t), rtol=1e-7,
+                               atol=1e-9 * size * np.abs(y).max())
+    ct = big.control.stiffness_at(t, floor=False)
+    assert ct.min() >= -1e-9 * size * 2500.0 and ct.max() <= size * 2500.0 * (1 + 1e-8)
+
+
 def test_varying_stiffness_with_effect_coefficients_is_refused():
     t, psi, c, y = _varying_case([0.4, 0.7, 0.2])
     from cilia_core.errors import CiliaInputError

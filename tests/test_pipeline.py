@@ -270,3 +270,17 @@ def test_cli_fit_refuses_a_negative_harmonic_count(capsys):
     err = capsys.readouterr().err
     assert "harmonics M of the smooth law must be an integer in 1…50, got -1" in err
     assert "Traceback" not in err
+
+
+def test_fit_with_c_harmonics_on_the_shipped_paper_law_sample():
+    """On ``ciliary_beat.csv`` (N = 20, forces of 10⁶) the c(t) bounds' least-distance solve
+    had called the problem infeasible. It fits now, c(t) ≥ 0 at every grid time, and its K
+    is below the constant-c law's (measured 0.058 → 0.022 weak)."""
+    from pathlib import Path
+
+    tr = load_trace(Path(__file__).resolve().parent.parent / "sample_data" / "ciliary_beat.csv", n_rods=20)
+    const, wave = (fit(tr, control="smooth", n_harmonics=4, n_intervals=50, c_harmonics=mc)
+                   for mc in (0, 1))
+    ct = wave.identification.control.stiffness_at(wave.forces.t, floor=False)
+    assert ct.min() >= -1e-12 * ct.max()
+    assert wave.K_mean < 0.6 * const.K_mean
