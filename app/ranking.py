@@ -35,6 +35,7 @@ from cilia_core.trajectory import (
     MAX_REFINE,
     REFINE_METHODS,
     REFINE_RUNS,
+    check_functional,
     check_refine,
     check_refine_method,
 )
@@ -275,13 +276,9 @@ class RankingPanel:
             self._notify("Could not rank effects", f"unknown control laws {ladder!r}; choose "
                          + ", ".join(CONTROL_CHOICES), color="red")
             return
-        functional = self.functional_dd.value
-        if functional not in FUNCTIONALS:  # a crafted client again
-            self._notify("Could not rank effects", f"unknown functional {functional!r}; choose "
-                         + ", ".join(FUNCTIONALS), color="red")
-            return
         runs, harm = self.refine_box.value, self.charm_box.value
         try:  # the core's own checks, before a worker starts (viser may send 2.0 for 2)
+            functional = check_functional(self.functional_dd.value)  # a crafted client again
             refine = check_refine(int(runs) if float(runs).is_integer() else runs)
             method = check_refine_method(self.refine_dd.value, control=ladder, refine=refine)
             c_harmonics = check_c_harmonics(int(harm) if float(harm).is_integer() else harm,

@@ -54,6 +54,7 @@ from .detect import Detectability, detectability
 from .effects import EFFECTS, Effect, make_effect, make_effects
 from .errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from .failures import where_it_fails
+from .laws import check_c_harmonics_count
 from .null_test import calibrate_ranking, was_judged
 from .pipeline import check_params, input_problems, resolve_period
 from .problems import HELD_OUT_MAX, NULL_DISTANCE_MAX, Problem, problems_json
@@ -71,11 +72,11 @@ from .smoothing import fold_phase
 from .synthetic import HIDDEN_EFFECTS, hidden_effect_beat
 from .trace import Trace
 from .trajectory import (
-    FUNCTIONALS,
     EffectFit,
     LawSpec,
     RefineMethod,
     TrajectoryFunctional,
+    check_functional,
     check_refine,
     check_refine_method,
     effective_count,
@@ -152,13 +153,11 @@ WAVE_SIZE = 4
 
 def check_c_harmonics(c_harmonics: Any, *, control: str = "auto") -> int:
     """``diagnose``'s ``law_c_harmonics``, checked (0…8, a smooth or auto ladder), as an int."""
-    if not (isinstance(c_harmonics, int | np.integer) and 0 <= c_harmonics <= 8):
-        raise CiliaInputError(f"c(t)'s harmonics (law_c_harmonics) must be an integer in 0…8, got "
-                              f"{c_harmonics!r}")
+    c_harmonics = check_c_harmonics_count(c_harmonics, "(law_c_harmonics)")
     if c_harmonics and control == "free":
         raise CiliaInputError("c(t)'s harmonics (law_c_harmonics) belong to the smooth law, but the "
                               "control ladder is 'free': choose auto or smooth")
-    return int(c_harmonics)
+    return c_harmonics
 
 
 def _ladder(control: str, law_size: int | None, c_harmonics: int = 0) -> list[LawSpec]:
@@ -274,9 +273,7 @@ def diagnose(
     law_c_harmonics = check_c_harmonics(law_c_harmonics, control=control)
     refine = check_refine(refine)
     refine_method = check_refine_method(refine_method, control=control, refine=refine)
-    if functional not in FUNCTIONALS:
-        raise CiliaInputError(f"unknown functional {functional!r}; choose "
-                              + ", ".join(repr(f) for f in FUNCTIONALS))
+    check_functional(functional)
     if not 0 <= min_gain < 1:
         raise CiliaInputError(f"min_gain must be in [0, 1), got {min_gain}")
     if not (np.isfinite(min_delta_ic) and min_delta_ic >= 0):
@@ -334,7 +331,7 @@ def diagnose(
                   refine_method=refine_method)
     ladder = _ladder(control, law_size, law_c_harmonics)
     if law_offset is not None and law_size is not None:
-        ladder = [LawSpec(control, int(law_size), float(law_offset), int(law_c_harmonics or 0))]
+        ladder = [LawSpec(control, int(law_size), float(law_offset), law_c_harmonics)]
     n_units = len(ladder) + len(included) + len(cand)  # the effects' part is replanned below
     done = [0]
 
@@ -707,7 +704,7 @@ def diagnose(
         n_params=int(p_base), phase_bins=np.linspace(0.0, 1.0, n_bins + 1),
         force_residual=force_map, angle_error=angle_map, flags=flags, history=hist,
         params={"n_rods": int(n_rods), "damping": float(damping), "control": control,
-                "law_size": law_size, "law_c_harmonics": int(law_c_harmonics or 0),
+                "law_size": law_size, "law_c_harmonics": law_c_harmonics,
                 "functional": functional, "refine": int(refine),
                 "refine_method": refine_method,
                 "min_delta_ic": float(min_delta_ic), "period": float(per), "time_unit": time_unit,

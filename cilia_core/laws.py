@@ -61,6 +61,19 @@ def default_band(n_harmonics: int, n_samples: int) -> int:
     return min(max(2 * n_harmonics, n_harmonics + 1), n_samples // 2 - 1)
 
 
+#: the most harmonics c(t) may have of its own, in ``fit`` and in the diagnosis's ladder
+MAX_C_HARMONICS = 8
+
+
+def check_c_harmonics_count(value, name: str) -> int:
+    """M_c, c(t)'s own harmonics, as an int in 0…:data:`MAX_C_HARMONICS` (``name`` says which
+    keyword it came from in the message)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value <= MAX_C_HARMONICS:
+        raise CiliaInputError(f"c(t)'s harmonics {name} must be an integer in 0…{MAX_C_HARMONICS}, "
+                              f"got {value!r}")
+    return int(value)
+
+
 def harmonic_basis(t: np.ndarray, n_harmonics: int) -> np.ndarray:
     """[1, cos 2πt, sin 2πt, …, cos 2πMt, sin 2πMt], shape (G, 2M+1)."""
     t = np.asarray(t, dtype=float)

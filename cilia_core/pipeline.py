@@ -22,6 +22,7 @@ from .errors import CiliaInputError
 from .forward import ForwardResult
 from .identify import ControlLaw, Identification
 from .inverse import InverseForces
+from .laws import check_c_harmonics_count
 from .problems import (
     K_REL_MAX,
     OVERSMOOTH_DEG,
@@ -65,7 +66,6 @@ __all__ = [
 
 MAX_INTERVALS = 2000
 MAX_HARMONICS = 50  # a smooth law's M: 2M + 1 harmonics stay far below the grid's 400 samples
-MAX_C_HARMONICS = 8  # c(t)'s own harmonics, as the diagnosis's law_c_harmonics
 #: L when none is given, unless the beat has fewer frames (then one interval per frame).
 DEFAULT_INTERVALS = 50
 _DEFAULT: Any = object()  # "build the verifier from verify, rtol and atol"
@@ -287,9 +287,7 @@ def check_harmonics(law: Law, effects: Sequence[str | Effect] = ()) -> None:
     if isinstance(m, bool) or not isinstance(m, int | np.integer) or not 1 <= m <= MAX_HARMONICS:
         raise CiliaInputError(f"harmonics M of the smooth law must be an integer in 1…{MAX_HARMONICS}, "
                               f"got {m!r}")
-    if isinstance(mc, bool) or not isinstance(mc, int | np.integer) or not 0 <= mc <= MAX_C_HARMONICS:
-        raise CiliaInputError(f"c(t)'s harmonics M_c must be an integer in 0…{MAX_C_HARMONICS}, "
-                              f"got {mc!r}")
+    check_c_harmonics_count(mc, "M_c")
     if mc and effects:
         raise CiliaInputError("the smooth law with c(t) varying (c_harmonics > 0) is fitted without "
                               "effects; fit the effects with a constant c (c_harmonics=0), or rank "

@@ -195,16 +195,21 @@ def bound_effects(fold: Fold, effects: Sequence[Effect], theta: np.ndarray | Non
     return out
 
 
+def check_functional(functional: str) -> TrajectoryFunctional:
+    """``functional``, one of :data:`FUNCTIONALS`, or a message naming them."""
+    if functional not in FUNCTIONALS:
+        raise CiliaInputError(f"unknown functional {functional!r}; choose "
+                              + ", ".join(repr(f) for f in FUNCTIONALS))
+    return functional  # type: ignore[return-value]
+
+
 def functional_for(spec: LawSpec, functional: TrajectoryFunctional) -> Literal["weak", "strong"]:
     """The functional ``spec`` is identified with: "per-family" fits a smooth law pointwise,
     where the weak form's windows cost it accuracy, and a free law weak, where the pointwise
     form is hurt by the switches' kinks (README, *A law with its stiffness varying*)."""
-    if functional == "per-family":
+    if check_functional(functional) == "per-family":
         return "strong" if spec.law == "smooth" else "weak"
-    if functional not in ("weak", "strong"):
-        raise CiliaInputError(f"unknown functional {functional!r}; choose "
-                              + ", ".join(repr(f) for f in FUNCTIONALS))
-    return functional
+    return functional  # type: ignore[return-value]
 
 
 def identify_control(
