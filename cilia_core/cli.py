@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CiliaInputError
+from .errors import CiliaInputError, CiliaSolverError
 
 _DEFAULTS = {"damping": 5000.0, "stiffness_max": float("inf")}
 _INTERVALS_HELP = "number of control intervals L (default: 50, capped at the frames per beat)"
@@ -400,6 +400,9 @@ def main(argv: list[str] | None = None) -> int:
     except CiliaInputError as exc:
         print(f"cilia: error: {exc}", file=sys.stderr)
         return 2
+    except CiliaSolverError as exc:  # the input was fine, but a solve failed: say which
+        print(f"cilia: solver failed: {exc}", file=sys.stderr)
+        return 1
     except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
         print(f"cilia: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2

@@ -151,6 +151,26 @@ def test_cli_errors_have_no_traceback(tmp_path, capsys):
     assert "damping" in capsys.readouterr().err
 
 
+def test_cli_solver_failure_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    """A solve that fails (CiliaSolverError) is reported by name, status 1, no traceback."""
+    import importlib
+
+    from cilia_core import pipeline
+    from cilia_core.errors import CiliaSolverError
+
+    def failing(*args, **kwargs):
+        raise CiliaSolverError("smooth law: bounded least squares failed: test")
+
+    diagnose_module = importlib.import_module("cilia_core.diagnose")  # the name is the function
+    src = _write(tmp_path, "time,phi_1\n0,0.1\n1,0.2\n2,0.3\n3,0.1\n")
+    for command, module, name in (("fit", pipeline, "fit"), ("diagnose", diagnose_module, "diagnose")):
+        monkeypatch.setattr(module, name, failing)
+        assert main([command, src]) == 1, command
+        err = capsys.readouterr().err
+        assert "cilia: solver failed: smooth law: bounded least squares failed: test" in err
+        assert "Traceback" not in err
+
+
 def test_cli_help_prints_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["fit", "--help"])
