@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cilia_core.errors import CiliaInputError
+from cilia_core.errors import CiliaInputError, CiliaSolverError
 from cilia_core.pipeline import check_params
 
 from . import validate
@@ -181,6 +181,8 @@ class Controller:
         if isinstance(exc, CiliaInputError):
             title = "Could not fit this trace" if rejected_upload else "Could not refit"
             body = str(exc)
+        elif isinstance(exc, CiliaSolverError):  # the settings were valid; the solve was not
+            title, body = "Fit failed: a solver did not succeed", str(exc)
         else:
             traceback.print_exception(exc)
             title, body = "Fit failed (internal error)", f"{type(exc).__name__}: {exc}"

@@ -28,7 +28,7 @@ from cilia_core.diagnose import (
     check_c_harmonics,
     diagnose,
 )
-from cilia_core.errors import CiliaCancelled, CiliaInputError
+from cilia_core.errors import CiliaCancelled, CiliaInputError, CiliaSolverError
 from cilia_core.trajectory import (
     CHORD_RUNS,
     FUNCTIONALS,
@@ -362,6 +362,8 @@ class RankingPanel:
         self._show_idle("")
         if isinstance(exc, CiliaInputError):
             self._notify("Could not rank effects", str(exc), color="red")
+        elif isinstance(exc, CiliaSolverError):
+            self._notify("Ranking failed: a solver did not succeed", str(exc), color="red")
         else:
             traceback.print_exception(exc)
             self._notify("Ranking failed (internal error)", f"{type(exc).__name__}: {exc}")

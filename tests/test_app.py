@@ -310,6 +310,33 @@ def test_invalid_setting_is_rejected_and_control_recovers(session):
     assert session.result.params["damping"] == 4321.0
 
 
+def test_solver_failure_is_named_and_the_fit_kept(session, monkeypatch):
+    """A CiliaSolverError is the solver's, not an internal error: said so, last fit kept."""
+    import app.fitting as fitting
+    import app.ranking as ranking
+    from cilia_core.errors import CiliaSolverError
+
+    def failing(*args, **kwargs):
+        raise CiliaSolverError("smooth law: bounded least squares failed: test")
+
+    before = session.result
+    monkeypatch.setattr(session.fit.service, "_fit_fn", None)
+    monkeypatch.setattr(fitting, "_core_fit", failing)
+    session.gui.damping.value = 4567.0
+    settle(session)
+    assert session.result is before
+    title, body = session.notifications[-1]
+    assert title == "Fit failed: a solver did not succeed", title
+    assert "bounded least squares failed: test" in body and "last valid settings are back" in body
+    assert session.gui.damping.value == before.params["damping"]
+    monkeypatch.setattr(ranking, "diagnose", failing)
+    session.ranking.rank()
+    wait_ranking(session)
+    title, body = session.notifications[-1]
+    assert title == "Ranking failed: a solver did not succeed" and "failed: test" in body, title
+    assert not session.ranking.rank_button.disabled
+
+
 def test_typed_values_obey_the_slider_range(session):
     before = session.result
     session.gui.n_intervals.value = 300
