@@ -14,13 +14,14 @@ The cluster path needs ``dask[distributed]`` (in the ``test`` extra), imported o
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import socket
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 import numpy as np
 from tqdm import tqdm
@@ -28,23 +29,61 @@ from tqdm import tqdm
 from .errors import CiliaInputError
 from .problems import problems_cell
 
+if TYPE_CHECKING:
+    from .stages import ControlLaw, FunctionalName
+
 SUMMARY_NAME = "summary.csv"
 STAGES = ("prepare", "smoothing", "inverse_dynamics", "identification", "verification", "total")
 
 
 @dataclass
 class BatchOptions:
-    """Fit options applied to every trace of a batch."""
+    """Load and fit options applied to every trace of a batch (as ``load_trace``/``fit``)."""
 
     n_rods: int | None = None  # None: each trace's own (20 for polylines)
     n_intervals: int | None = None  # None: 50, capped at each trace's frames per beat
     damping: float = 5000.0
     stiffness_max: float = float("inf")
     verify: bool = True
+    smoothing: float | None = None  # None: chosen by GCV, per trace
+    control: ControlLaw = "free"
+    effects: tuple[str, ...] = ()
+    n_harmonics: int = 2
+    c_harmonics: int = 0
+    functional: FunctionalName = "weak"
+    fps: float | None = None
+    time_unit: Literal["s", "ms", "frames"] | None = None
+    pixel_size: float | None = None
+    length_policy: Literal["scale", "truncate"] = "scale"
 
     def fit_kwargs(self) -> dict[str, Any]:
         return {"n_rods": self.n_rods, "n_intervals": self.n_intervals, "damping": self.damping,
-                "stiffness_max": self.stiffness_max, "verify": self.verify}
+                "stiffness_max": self.stiffness_max, "verify": self.verify,
+                "smoothing": self.smoothing, "control": self.control, "effects": self.effects,
+                "n_harmonics": self.n_harmonics, "c_harmonics": self.c_harmonics,
+                "functional": self.functional}
+
+    def load_kwargs(self) -> dict[str, Any]:
+        return {"n_rods": self.n_rods, "fps": self.fps, "time_unit": self.time_unit,
+                "pixel_size": self.pixel_size, "length_policy": self.length_policy}
+
+    def check(self) -> None:
+        """Refuse, by name, an option that would fail every trace alike, before any work."""
+        from .effects import make_effects
+        from .formats import check_load_options
+        from .pipeline import check_harmonics, check_params
+        from .stages import make_functional, make_law
+
+        check_load_options(**self.load_kwargs())
+        check_params(n_rods=20 if self.n_rods is None else self.n_rods,
+                     n_intervals=50 if self.n_intervals is None else self.n_intervals,
+                     damping=self.damping, stiffness_max=self.stiffness_max,
+                     smoothing=self.smoothing)
+        law = make_law(self.control, n_intervals=self.n_intervals, stiffness_max=self.stiffness_max,
+                       n_harmonics=self.n_harmonics, c_harmonics=self.c_harmonics)
+        check_harmonics(law, self.effects)
+        make_effects(self.effects)
+        make_functional(self.functional)
 
 
 @dataclass
@@ -58,6 +97,9 @@ class BatchRow:
     n_rods: int | None = None
     n_intervals: int | None = None
     damping: float | None = None
+    control: str = ""  # the law fitted: "free" or "smooth"
+    effects: str = ""  # effects fitted, ';'-separated
+    effect_coefficients: str = ""  # e.g. "fluid_drag.xi_t=9.8;fluid_drag.xi_n=20.1"
     period_s: float | None = None  # only when seconds are known
     period: float | None = None  # in time_unit
     K_mean: float | None = None
@@ -93,10 +135,10 @@ def _message(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}"
 
 
-def _load(path: str, n_rods: int | None):
+def _load(path: str, options: BatchOptions):
     from .formats import load_trace
 
-    return load_trace(path, n_rods=n_rods)
+    return load_trace(path, **options.load_kwargs())
 
 
 def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
@@ -119,6 +161,10 @@ def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
     row.n_frames = int(trace.n_frames)
     row.n_rods, row.n_intervals = res.n_rods, res.n_intervals
     row.damping = float(options.damping)
+    row.control = str(res.params.get("control", ""))
+    row.effects = ";".join(res.params.get("effects", ()))
+    row.effect_coefficients = ";".join(f"{name}.{k}={v:.6g}" for name, coefs in res.effects.items()
+                                       for k, v in coefs.items())
     row.period_s = float(res.period) if res.time_unit == "s" else None
     row.period = float(res.period)
     row.time_unit = res.time_unit
@@ -142,7 +188,7 @@ def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
 def _load_and_fit(path: str, options: BatchOptions) -> BatchRow:
     t0 = time.perf_counter()
     try:
-        trace = _load(path, options.n_rods)
+        trace = _load(path, options)
     except Exception as exc:
         return BatchRow(trace=path, status="error", error=_message(exc),
                         wall_s=time.perf_counter() - t0)
@@ -211,7 +257,7 @@ def _run_dask(
         for k, p in enumerate(paths):
             t0 = time.perf_counter()
             try:  # load here: the workers need not see the files
-                trace = _load(p, options.n_rods)
+                trace = _load(p, options)
             except Exception as exc:
                 rows[k] = BatchRow(trace=p, status="error", error=_message(exc),
                                    wall_s=time.perf_counter() - t0)
@@ -243,6 +289,16 @@ def run_batch(
     damping: float = 5000.0,
     stiffness_max: float = float("inf"),
     verify: bool = True,
+    smoothing: float | None = None,
+    control: ControlLaw = "free",
+    effects: Sequence[str] = (),
+    n_harmonics: int = 2,
+    c_harmonics: int = 0,
+    functional: FunctionalName = "weak",
+    fps: float | None = None,
+    time_unit: Literal["s", "ms", "frames"] | None = None,
+    pixel_size: float | None = None,
+    length_policy: Literal["scale", "truncate"] = "scale",
     progress: bool | TextIO = True,
     timeout: float = 30.0,
 ) -> list[BatchRow]:
@@ -251,23 +307,26 @@ def run_batch(
     ``scheduler`` is a Dask scheduler address (``tcp://host:8786``) or a
     ``dask.distributed.Client``; ``None`` fits in this process, one trace after another.
     ``progress`` is True for a bar on stderr, False for none, or a text stream.
-    Option errors (L, N, b, C out of range) are raised before any work starts, since they
-    would fail every trace alike.
+    The load and fit options are :func:`~cilia_core.load_trace`'s and
+    :func:`~cilia_core.fit`'s, the same for every trace. An option error (L, N, b, C, a
+    law, an effect, a unit out of range) is raised before any work starts, since it would
+    fail every trace alike.
     """
-    from .pipeline import check_params
-
     paths = [str(p) for p in traces]
     if not paths:
         raise CiliaInputError("no traces given")
-    check_params(n_rods=20 if n_rods is None else n_rods,
-                 n_intervals=50 if n_intervals is None else n_intervals, damping=damping,
-                 stiffness_max=stiffness_max, smoothing=None)
+    options = BatchOptions(
+        n_rods=n_rods, n_intervals=n_intervals, damping=damping, stiffness_max=stiffness_max,
+        verify=verify, smoothing=smoothing, control=control, effects=tuple(effects),
+        n_harmonics=n_harmonics, c_harmonics=c_harmonics, functional=functional, fps=fps,
+        time_unit=time_unit, pixel_size=pixel_size, length_policy=length_policy,
+    )
+    options.check()
+    options = dataclasses.replace(options, damping=float(damping), stiffness_max=float(stiffness_max))
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise CiliaInputError(f"{out}: --out must be a directory, and this is a file")
     out.mkdir(parents=True, exist_ok=True)
-    options = BatchOptions(n_rods=n_rods, n_intervals=n_intervals, damping=float(damping),
-                           stiffness_max=float(stiffness_max), verify=verify)
     bar = _progress_bar(len(paths), None if progress is True else progress) if progress else None
     failed = 0
 

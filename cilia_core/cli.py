@@ -15,6 +15,7 @@ import socket
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,6 +58,16 @@ def _add_trace_options(p: argparse.ArgumentParser) -> None:
                    help="number of rods N (default: the trace's own; 20 for polylines)")
     p.add_argument("--period", type=_number, default=None,
                    help="beat period in seconds (default: estimated by autocorrelation)")
+    p.add_argument("--wall-angle", type=_number, default=None,
+                   help="direction of the cell surface in radians (default: estimated)")
+    _add_load_options(p)
+    p.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"],
+                   help="damping b (default: %(default)g)")
+    p.add_argument("--json", type=Path, default=None, help="write the full result as JSON here")
+
+
+def _add_load_options(p: argparse.ArgumentParser) -> None:
+    """How a file's frames, pixels and odd lengths are read, shared by every command on files."""
     p.add_argument("--fps", type=_number, default=None,
                    help="frames per second, where the file has frames (default: from the file)")
     p.add_argument("--time-unit", choices=["s", "ms", "frames"], default=None,
@@ -64,13 +75,45 @@ def _add_trace_options(p: argparse.ArgumentParser) -> None:
                    "(default: whole numbers are frames, anything else seconds)")
     p.add_argument("--pixel-size", type=_number, default=None,
                    help="µm per pixel, where the file has pixels (default: units as in the file)")
-    p.add_argument("--wall-angle", type=_number, default=None,
-                   help="direction of the cell surface in radians (default: estimated)")
     p.add_argument("--length-policy", choices=["scale", "truncate"], default="scale",
                    help="what to do with frames whose traced length is off (default: %(default)s)")
-    p.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"],
-                   help="damping b (default: %(default)g)")
-    p.add_argument("--json", type=Path, default=None, help="write the full result as JSON here")
+
+
+def _add_fit_options(p: argparse.ArgumentParser) -> None:
+    """The options of the fit itself, shared by ``fit`` and ``batch``."""
+    p.add_argument("--intervals", "-L", type=int, default=None, help=_INTERVALS_HELP)
+    p.add_argument("--stiffness-max", "-C", type=_number, default=_DEFAULTS["stiffness_max"],
+                   help="upper bound C on the stiffness (default: %(default)s, i.e. it does not bind)")
+    p.add_argument("--smoothing", type=_number, default=None,
+                   help="spline smoothing strength λ (default: chosen by GCV)")
+    p.add_argument("--control", default="free",
+                   help="control law: free (paper eqs. 6-8) or smooth (default: %(default)s)")
+    p.add_argument("--effects", default="", help="comma-separated extra effects, e.g. fluid_drag (default: none)")
+    p.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law (default: 2)")
+    p.add_argument("--c-harmonics", type=int, default=0, metavar="M_C",
+                   help="with --control smooth: each stiffness c_i(t) varies with M_C harmonics of "
+                   "its own, kept in [0, C] (no --effects; default: constant c)")
+    p.add_argument("--functional", choices=["weak", "strong"], default="weak",
+                   help="least-squares criterion of the free law: weak form (needs φ, φ') or pointwise "
+                   "forces (needs φ'') (default: %(default)s)")
+    p.add_argument("--no-verify", action="store_true", help="skip the forward simulation")
+
+
+def _fit_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """``fit``'s keywords from the shared fit options (defaults left to ``fit``)."""
+    kw: dict[str, Any] = {
+        "n_intervals": args.intervals, "stiffness_max": args.stiffness_max,
+        "smoothing": args.smoothing, "control": args.control, "verify": not args.no_verify,
+        "functional": args.functional,
+    }
+    effects = _effects(args.effects)
+    if effects:
+        kw["effects"] = effects
+    if args.harmonics is not None:
+        kw["n_harmonics"] = args.harmonics
+    if args.c_harmonics:
+        kw["c_harmonics"] = args.c_harmonics
+    return kw
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -86,22 +129,7 @@ def _parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="fit c(t) and ψ⁰(t) and verify by forward simulation",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_trace_options(f)
-    f.add_argument("--intervals", "-L", type=int, default=None, help=_INTERVALS_HELP)
-    f.add_argument("--stiffness-max", "-C", type=_number, default=_DEFAULTS["stiffness_max"],
-                   help="upper bound C on the stiffness (default: %(default)s, i.e. it does not bind)")
-    f.add_argument("--smoothing", type=_number, default=None,
-                   help="spline smoothing strength λ (default: chosen by GCV)")
-    f.add_argument("--control", default="free",
-                   help="control law: free (paper eqs. 6-8) or smooth (default: %(default)s)")
-    f.add_argument("--effects", default="", help="comma-separated extra effects, e.g. fluid_drag (default: none)")
-    f.add_argument("--harmonics", type=int, default=None, help="harmonics M of the smooth law (default: 2)")
-    f.add_argument("--c-harmonics", type=int, default=0, metavar="M_C",
-                   help="with --control smooth: each stiffness c_i(t) varies with M_C harmonics of "
-                   "its own, kept in [0, C] (no --effects; default: constant c)")
-    f.add_argument("--functional", choices=["weak", "strong"], default="weak",
-                   help="least-squares criterion of the free law: weak form (needs φ, φ') or pointwise "
-                   "forces (needs φ'') (default: %(default)s)")
-    f.add_argument("--no-verify", action="store_true", help="skip the forward simulation")
+    _add_fit_options(f)
     f.add_argument("--fourier", type=Path, default=None, metavar="DIR",
                    help="write the smoothed beat as Fourier coefficient tables (Poon et al. "
                    "layout: beat_{x,y}_{cos,sin}_coeffs.dat) into DIR")
@@ -178,14 +206,17 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     bt = sub.add_parser("batch", help="fit many traces and write one summary table (CSV)",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     bt.add_argument("traces", nargs="+", help="trace files or ImageJ folders/zips")
     bt.add_argument("--out", type=Path, required=True, help="directory for summary.csv", metavar="DIR")
     bt.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                    help="Dask scheduler address, e.g. tcp://host:8786; none: fit in this process")
-    bt.add_argument("--rods", "-N", type=int, default=None, help="number of rods N; none: each trace's own")
-    bt.add_argument("--intervals", "-L", type=int, default=None, help=_INTERVALS_HELP)
-    bt.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"], help="damping b")
+                    help="Dask scheduler address, e.g. tcp://host:8786 (default: fit in this process)")
+    bt.add_argument("--rods", "-N", type=int, default=None,
+                    help="number of rods N (default: each trace's own; 20 for polylines)")
+    _add_load_options(bt)
+    bt.add_argument("--damping", "-b", type=_number, default=_DEFAULTS["damping"],
+                    help="damping b (default: %(default)g)")
+    _add_fit_options(bt)
 
     s = sub.add_parser("serve", help="start the browser app",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -238,19 +269,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from .pipeline import fit
 
     trace = _load(args)
-    kw = {}
-    effects = _effects(args.effects)
-    if effects:
-        kw["effects"] = effects
-    if args.harmonics is not None:
-        kw["n_harmonics"] = args.harmonics
-    if args.c_harmonics:
-        kw["c_harmonics"] = args.c_harmonics
-    res = fit(
-        trace, n_rods=args.rods, n_intervals=args.intervals, damping=args.damping,
-        stiffness_max=args.stiffness_max, smoothing=args.smoothing, period=args.period,
-        control=args.control, verify=not args.no_verify, functional=args.functional, **kw,
-    )
+    res = fit(trace, n_rods=args.rods, damping=args.damping, period=args.period, **_fit_kwargs(args))
     out = res.to_json()
     n = res.n_rods
     unit = "frames (units assumed: no fps)" if res.time_unit == "frames" else "s"
@@ -329,7 +348,9 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     from .batch import SUMMARY_NAME, run_batch
 
     rows = run_batch(args.traces, out_dir=args.out, scheduler=args.scheduler, n_rods=args.rods,
-                     n_intervals=args.intervals, damping=args.damping)
+                     damping=args.damping, fps=args.fps, time_unit=args.time_unit,
+                     pixel_size=args.pixel_size, length_policy=args.length_policy,
+                     **_fit_kwargs(args))
     failed = [r for r in rows if not r.ok]
     flagged = [r for r in rows if r.ok and r.problems]
     print(f"{len(rows) - len(failed)} of {len(rows)} traces fitted ({len(flagged)} with problems); "

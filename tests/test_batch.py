@@ -142,3 +142,63 @@ def test_batch_problems_are_columns(traces, tmp_path):
     assert float(table[1]["period"]) == pytest.approx(52, rel=0.05)
     assert "frames" in table[1]["problem_messages"]
     assert main(["batch", str(traces[0]), str(hand), "--out", str(tmp_path / "c")]) == 1
+
+
+def test_batch_takes_fit_and_load_options(traces, tmp_path):
+    """Batch fits with fit's own options (law, effects, λ, functional) and load's (fps),
+    and the table records the law, the effects and their coefficients."""
+    from cilia_core import fit, load_trace
+    from cilia_core.handtrace import hand_trace
+
+    kw = dict(n_intervals=10, control="smooth", effects=("fluid_drag",), n_harmonics=3, smoothing=1e-3)
+    rows = run_batch(traces[:1], out_dir=tmp_path / "s", progress=False, **kw)
+    res = fit(load_trace(traces[0]), **kw)
+    assert rows[0].ok and res.params["control"] == "smooth" and res.params["n_harmonics"] == 3
+    assert rows[0].K_mean == pytest.approx(res.K_mean, rel=1e-12)
+    table = read_summary(tmp_path / "s" / SUMMARY_NAME)[0]
+    assert table["control"] == "smooth" and table["effects"] == "fluid_drag"
+    cells = dict(c.split("=") for c in table["effect_coefficients"].split(";"))
+    assert set(cells) == {f"fluid_drag.{k}" for k in res.effects["fluid_drag"]}
+    for k, v in res.effects["fluid_drag"].items():
+        assert float(cells[f"fluid_drag.{k}"]) == pytest.approx(v, rel=1e-5)
+    weak = run_batch(traces[:1], out_dir=tmp_path / "w", n_intervals=10, progress=False)
+    strong = run_batch(traces[:1], out_dir=tmp_path / "f", n_intervals=10, functional="strong",
+                       progress=False)
+    assert weak[0].residual_rms_rel != strong[0].residual_rms_rel
+    assert read_summary(tmp_path / "w" / SUMMARY_NAME)[0]["effect_coefficients"] == ""
+
+    hand = tmp_path / "hand.csv"  # frame numbers: in seconds only with --fps
+    hand_trace(n_frames=20, seed=4).write(hand)
+    row = run_batch([hand], out_dir=tmp_path / "h", fps=1000.0, progress=False)[0]
+    assert row.time_unit == "s" and "units_assumed" not in row.problems
+    assert row.period_s == pytest.approx(0.052, rel=0.05)
+
+
+@pytest.mark.parametrize("bad, words", [
+    ({"control": "stiff"}, "unknown control law 'stiff'"),
+    ({"effects": ("nope",)}, "unknown effect 'nope'"),
+    ({"control": "smooth", "c_harmonics": 1, "effects": ("fluid_drag",)}, "without effects"),
+    ({"c_harmonics": 1}, "belong to the smooth law"),
+    ({"control": "smooth", "n_harmonics": 0}, "harmonics M"),
+    ({"functional": "both"}, "unknown functional 'both'"),
+    ({"fps": -1.0}, "fps"),
+    ({"time_unit": "h"}, "time_unit"),
+    ({"length_policy": "crop"}, "length_policy"),
+    ({"smoothing": -1.0}, "smoothing"),
+])
+def test_batch_refuses_a_bad_option_before_any_work(traces, tmp_path, bad, words):
+    with pytest.raises(CiliaInputError, match=words):
+        run_batch(traces, out_dir=tmp_path / "out", progress=False, **bad)
+    assert not (tmp_path / "out").exists(), "nothing was started"
+
+
+def test_cli_batch_fit_options(traces, tmp_path, capsys):
+    out = tmp_path / "cli"
+    rc = main(["batch", str(traces[0]), "--out", str(out), "-L", "10", "--control", "smooth",
+               "--harmonics", "3", "--effects", "fluid_drag", "--functional", "strong"])
+    assert rc == 0, capsys.readouterr()
+    table = read_summary(out / SUMMARY_NAME)[0]
+    assert table["control"] == "smooth" and "fluid_drag.xi_n=" in table["effect_coefficients"]
+    assert main(["batch", str(traces[0]), "--out", str(tmp_path / "x"), "--effects", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown effect 'nope'" in err and "Traceback" not in err

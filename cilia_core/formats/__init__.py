@@ -91,6 +91,7 @@ __all__ = [
     "MAX_ROWS",
     "OPEN_BEAT_GAP",
     "PeriodEstimate",
+    "check_load_options",
     "estimate_period",
     "fold_beats",
     "load_trace",
@@ -115,6 +116,21 @@ def _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, m
         )
     if not (isinstance(max_bytes, int) and max_bytes > 0):
         raise CiliaInputError(f"max_bytes must be a positive whole number, got {max_bytes!r}")
+
+
+def check_load_options(
+    *, n_rods: int | None = None, fps: float | None = None, pixel_size: float | None = None,
+    wall_angle: float | None = None, length_policy: str = "scale", period: float | None = None,
+    time_unit: str | None = None,
+) -> None:
+    """:func:`load_trace`'s options checked without a file, so a batch refuses them up front."""
+    _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, 1)
+    _check_time_unit(time_unit)
+
+
+def _check_time_unit(time_unit: object) -> None:
+    if time_unit not in (None, "s", "ms", "frames"):
+        raise CiliaInputError(f"time_unit must be 's', 'ms' or 'frames', got {time_unit!r}")
 
 
 def load_trace(
@@ -173,8 +189,7 @@ def _load_trace(
     time_unit: Literal["s", "ms", "frames"] | None,
 ) -> Trace:
     _check_options(n_rods, fps, pixel_size, wall_angle, length_policy, period, max_bytes)
-    if time_unit not in (None, "s", "ms", "frames"):
-        raise CiliaInputError(f"time_unit must be 's', 'ms' or 'frames', got {time_unit!r}")
+    _check_time_unit(time_unit)
     n_rods = None if n_rods is None else int(n_rods)
     path = Path(path)
     source = str(path)
