@@ -110,6 +110,9 @@ def _fit_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     if effects:
         kw["effects"] = effects
     if args.harmonics is not None:
+        if args.control == "free":  # fit would ignore it: say so rather than fit another model
+            raise CiliaInputError("--harmonics is the smooth law's M; the free law has intervals "
+                                  "(-L): add --control smooth, or drop --harmonics")
         kw["n_harmonics"] = args.harmonics
     if args.c_harmonics:
         kw["c_harmonics"] = args.c_harmonics

@@ -202,3 +202,8 @@ def test_cli_batch_fit_options(traces, tmp_path, capsys):
     assert main(["batch", str(traces[0]), "--out", str(tmp_path / "x"), "--effects", "nope"]) == 2
     err = capsys.readouterr().err
     assert "unknown effect 'nope'" in err and "Traceback" not in err
+    for command in ("fit", "batch"):  # the free law has no M: refused, not silently ignored
+        argv = [command, str(traces[0]), "--harmonics", "3"] + (["--out", str(tmp_path / "y")]
+                                                                  if command == "batch" else [])
+        assert main(argv) == 2
+        assert "--harmonics is the smooth law's M" in capsys.readouterr().err
