@@ -96,6 +96,7 @@ class Controller:
             smoothing_log=g.smoothing_log.value,
             control=g.control.value,
             effects={name: box.value for name, box in g.effect_boxes.items()},
+            n_harmonics=g.n_harmonics.value,
         )
 
     def check(self) -> str | None:
@@ -105,7 +106,8 @@ class Controller:
             p = self.settings()  # types and hard ranges (app/validate.py)
         except CiliaInputError as exc:
             return str(exc)
-        for handle, label in ((g.n_rods, "N rods"), (g.n_intervals, "L intervals"), (g.smoothing_log, "log10 λ")):
+        for handle, label in ((g.n_rods, "N rods"), (g.n_intervals, "L intervals"), (g.smoothing_log, "log10 λ"),
+                              (g.n_harmonics, "M harmonics")):
             problem = slider_error(label, float(handle.value), float(handle.min), float(handle.max),
                                    integer=handle is not g.smoothing_log)
             if problem:
@@ -130,6 +132,8 @@ class Controller:
             self._set_quietly(g.smoothing_log, float(np.log10(p.smoothing)))
         g.smoothing_log.disabled = p.smoothing is None
         self._set_quietly(g.control, p.control)
+        self._set_quietly(g.n_harmonics, p.n_harmonics)
+        g.n_harmonics.disabled = p.control != "smooth"
         for name, box in g.effect_boxes.items():
             self._set_quietly(box, name in p.effects)
 

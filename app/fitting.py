@@ -37,6 +37,7 @@ class FitParams:
     smoothing: float | None = None
     control: ControlLaw = "free"
     effects: tuple[str, ...] = ()
+    n_harmonics: int = 2  # M of the smooth law (the free law has none)
 
     def fit_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``cilia_core.pipeline.fit``."""
@@ -48,6 +49,7 @@ class FitParams:
             "smoothing": self.smoothing,
             "control": self.control,
             "effects": self.effects,
+            "n_harmonics": self.n_harmonics,
         }
         return kwargs
 
@@ -60,6 +62,7 @@ class FitParams:
             "stiffness_max": "C",
             "smoothing": "λ",
             "control": "law",
+            "n_harmonics": "M",
             "effects": "effects",
         }
         if before is None:

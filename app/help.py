@@ -23,6 +23,10 @@ CONTROLS: dict[str, str] = {
     "(paper eq. 7: c rises through the cycle and drops once, when ψ_i peaks). *smooth*: "
     "a constant c_i per rod and a ψ⁰_i(t) of a few harmonics — far fewer parameters, so "
     "missing physics shows in the error instead of being absorbed.",
+    "M": "**M harmonics.** The smooth law's size: each ψ⁰_i(t) is a Fourier series of M "
+    "harmonics (2 by default). More harmonics follow the beat more closely and can absorb "
+    "missing physics; the *Effects* tab's ranking chooses its own M. Only the smooth law "
+    "has it.",
     "effects": "**Effects.** Extra physics added to the force law; each adds a few "
     "global coefficients. See the *Effects* tab for what each one explains.",
     "colour": "**Colour rods.** Colour the simulated chain by its error K_i over the "

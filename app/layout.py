@@ -46,6 +46,7 @@ class Layout:
     smoothing_auto: viser.GuiCheckboxHandle
     smoothing_log: viser.GuiSliderHandle
     control: viser.GuiDropdownHandle
+    n_harmonics: viser.GuiSliderHandle
     effect_boxes: dict[str, viser.GuiCheckboxHandle]
     refit_button: viser.GuiButtonHandle
     # Containers filled by the session's parts
@@ -113,6 +114,9 @@ def build(gui: viser.GuiApi, params: FitParams, n_rods: int, effects: dict[str, 
         smoothing_log = gui.add_slider("log10 λ", min=-12.0, max=2.0, step=0.25, initial_value=-6.0,
                                        disabled=params.smoothing is None, hint=hint("smoothing"))
         control = gui.add_dropdown("Control law", control_laws(), initial_value=params.control, hint=hint("control"))
+        n_harmonics = gui.add_slider("M harmonics (smooth)", min=1, max=12, step=1,
+                                     initial_value=params.n_harmonics, disabled=params.control != "smooth",
+                                     hint=hint("M"))
         effect_boxes: dict[str, viser.GuiCheckboxHandle] = {}
         if effects:
             with gui.add_folder("Effects on/off"):
@@ -184,7 +188,8 @@ def build(gui: viser.GuiApi, params: FitParams, n_rods: int, effects: dict[str, 
         show_measured=show_measured, show_simulated=show_simulated, colour_by=colour_by, colour_key=colour_key,
         legend=legend, fullscreen=fullscreen, n_rods=n_rods_h, n_intervals=n_intervals, damping=damping,
         stiffness_max=stiffness_max, smoothing_auto=smoothing_auto, smoothing_log=smoothing_log, control=control,
-        effect_boxes=effect_boxes, refit_button=refit_button, effects_tab=effects_tab, teach_tab=teach_tab,
+        n_harmonics=n_harmonics, effect_boxes=effect_boxes, refit_button=refit_button, effects_tab=effects_tab,
+        teach_tab=teach_tab,
         trace_md=trace_md, warnings_folder=warnings_folder, warnings_md=warnings_md, fps=fps,
         time_unit=time_unit, pixel_size=pixel_size, upload=upload, upload_md=upload_md, download_json=download_json,
         download_csv=download_csv, export_html=export_html, download_fourier=download_fourier,

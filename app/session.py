@@ -115,7 +115,7 @@ class Session:
         for handle in (g.show_measured, g.show_simulated, g.colour_by):
             handle.on_update(lambda _: self._on_view_change())
         for handle in (g.n_rods, g.n_intervals, g.damping, g.stiffness_max, g.smoothing_log, g.control,
-                       *g.effect_boxes.values()):
+                       g.n_harmonics, *g.effect_boxes.values()):
             handle.on_update(lambda _: self._on_setting())
         g.smoothing_auto.on_update(lambda _: self._on_smoothing_auto())
         g.refit_button.on_click(lambda _: self.fit.request(label="refit", force=True))
@@ -145,7 +145,12 @@ class Session:
     # ------------------------------------------------------------ settings
     def _on_setting(self) -> None:
         if not self._quietly():
+            self._sync_law_controls()
             self.fit.request()
+
+    def _sync_law_controls(self) -> None:
+        """M belongs to the smooth law: its slider is live only under that law."""
+        self.gui.n_harmonics.disabled = self.gui.control.value != "smooth"
 
     def _on_smoothing_auto(self) -> None:
         if self._quietly():
@@ -169,6 +174,7 @@ class Session:
         """Set Model controls by name (``control="smooth"``) and refit once."""
         for key, value in values.items():
             self._set_quietly(getattr(self.gui, key), value)
+        self._sync_law_controls()
         self.fit.request()
 
     def set_view(self, *, colour: str, speed: float, play: bool) -> None:
@@ -233,8 +239,9 @@ class Session:
         timings = dict(getattr(r, "timings", {}))
         seconds = float(timings.get("total", sum(timings.values())))
         c = "∞" if not np.isfinite(p.stiffness_max) else f"{p.stiffness_max:g}"
+        law = f"law {p.control}" + (f" M={p.n_harmonics}" if p.control == "smooth" else "")
         head = [f"**{self.trace.source or 'trace'}**", f"N={r.n_rods} L={r.n_intervals} b={p.damping:g} C={c}",
-                f"law {p.control}", f"effects: {', '.join(p.effects) or 'none'}",
+                law, f"effects: {', '.join(p.effects) or 'none'}",
                 f"mean K = {float(r.K_mean):.3g}", f"rel. residual {float(r.residual_rms_rel):.3g}",
                 f"fit {seconds:.2f} s" + (" · **refitting…**" if refitting else "")
                 + problems_view.status_suffix(r)]

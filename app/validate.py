@@ -24,6 +24,7 @@ N_INTERVALS_RANGE = (2, 250)
 DAMPING_RANGE = (1e-12, 1e12)
 STIFFNESS_MAX_RANGE = (0.0, 1e15)  # 0 = no bound
 SMOOTHING_LOG_RANGE = (-12.0, 2.0)
+N_HARMONICS_RANGE = (1, 12)  # the smooth law's M; the core takes up to 50, the slider 12
 SPEED_RANGE = (0.05, 3.0)
 FPS_RANGE = (0.0, 1e7)  # 0 = from the file
 PIXEL_SIZE_RANGE = (0.0, 1e4)  # µm per pixel; 0 = none
@@ -76,6 +77,7 @@ def fit_settings(
     smoothing_log: Any,
     control: Any,
     effects: Mapping[str, Any],
+    n_harmonics: Any = 2,
 ) -> FitParams:
     """The raw values of the Model controls → checked :class:`FitParams`."""
     c = number("C bound", stiffness_max, *STIFFNESS_MAX_RANGE)
@@ -89,6 +91,7 @@ def fit_settings(
         smoothing=None if auto else 10.0**log_lam,
         control=choice("Control law", control, control_laws()),  # type: ignore[arg-type]
         effects=tuple(name for name, on in effects.items() if flag(f"effect {name}", on)),
+        n_harmonics=whole("M harmonics", n_harmonics, *N_HARMONICS_RANGE),
     )
 
 

@@ -337,6 +337,31 @@ def test_solver_failure_is_named_and_the_fit_kept(session, monkeypatch):
     assert not session.ranking.rank_button.disabled
 
 
+def test_smooth_law_harmonics_reach_the_fit(session):
+    """The Model tab's M is the smooth law's: live only under it, passed to fit, in the
+    status line and the history; out of range refused; the free law's fit ignores it."""
+    g = session.gui
+    assert session.params.control == "free" and g.n_harmonics.disabled
+    session.set_controls(control="smooth")
+    settle(session)
+    assert not g.n_harmonics.disabled and session.result.params["n_harmonics"] == 2
+    two = session.result
+    g.n_harmonics.value = 5
+    settle(session)
+    assert session.params.n_harmonics == 5 and session.result.params["n_harmonics"] == 5
+    assert session.result.identification.n_params > two.identification.n_params
+    assert "law smooth M=5" in g.status.content
+    assert session.fit.history[-1].label == "M 2→5", session.fit.history[-1].label
+    before = session.result
+    g.n_harmonics.value = 13  # past the slider's own max (a crafted message)
+    settle(session)
+    assert session.result is before and g.n_harmonics.value == 5
+    assert "M harmonics" in session.notifications[-1][1] and "1…12" in session.notifications[-1][1]
+    session.set_controls(control="free")
+    settle(session)
+    assert g.n_harmonics.disabled and "M=" not in g.status.content
+
+
 def test_typed_values_obey_the_slider_range(session):
     before = session.result
     session.gui.n_intervals.value = 300

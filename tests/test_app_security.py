@@ -242,6 +242,8 @@ def test_crafted_gui_values_cannot_break_a_tab(tab):
         (sess.gui.smoothing_auto, False),
         (sess.gui.smoothing_log, 1e308),
         (sess.gui.control, "nonsense"),
+        (sess.gui.n_harmonics, 0),
+        (sess.gui.n_harmonics, 10**6),
     ]
     for handle, value in crafted:
         good = handle.value
@@ -290,7 +292,9 @@ def test_validate_fit_settings_ranges():
                               ("n_intervals", 10**6, "L intervals"), ("damping", 0.0, "b damping"),
                               ("damping", "1", "b damping"), ("stiffness_max", -1.0, "C bound"),
                               ("smoothing_log", 1e308, "log10 λ"), ("smoothing_auto", "yes", "Smoothing auto"),
-                              ("control", "x", "Control law"), ("effects", {"fluid_drag": "on"}, "effect")]:
+                              ("control", "x", "Control law"), ("effects", {"fluid_drag": "on"}, "effect"),
+                              ("n_harmonics", 0, "M harmonics"), ("n_harmonics", 2.5, "M harmonics"),
+                              ("n_harmonics", True, "M harmonics")]:
         with pytest.raises(CiliaInputError, match=control):
             validate.fit_settings(**{**ok, key: bad})
     assert validate.phase(1.25) == pytest.approx(0.25)

@@ -333,7 +333,11 @@ def test_teacher_hidden_effect_preset_and_screenshots(app_page: AppPage):
     app_page.tab("Teach")
     page.get_by_role("button", name="4 · Hidden-effect exercise").click()
     app_page.wait_fit(contains="hidden_1.csv")
-    assert "law smooth" in app_page.status()
+    assert "law smooth M=2" in app_page.status()
+    app_page.tab("Model")  # the smooth law's M, typed as a user would
+    app_page.set_number("M harmonics (smooth)", 4)
+    assert "law smooth M=4" in app_page.wait_fit(contains="M=4")
+    app_page.tab("Teach")
     page.get_by_role("button", name="Reveal the answer").click()
     page.get_by_text(re.compile("hidden effect of hidden_1 is fluid_drag")).first.wait_for()
     page.get_by_role("checkbox", name="Large fonts").check()
