@@ -33,6 +33,9 @@ from cilia_core.trace import make_trace
 N_RODS = 20
 #: (frames per beat, noise in degrees, draws): the done-when quality, and hand-trace quality
 QUALITIES = ((100, 0.1, range(5)), (13, 1.0, range(2)))
+#: the third family (not one the issue names) at 100 frames: 3 of the matrix's 5 draws, for
+#: the CI budget (the other two took about 40 s; benchmarks/bench_diagnose.py runs all 5)
+VARYING_DRAWS_100 = range(3)
 
 
 def null_beat(family: str, fpb: int):
@@ -49,6 +52,8 @@ def null_beat(family: str, fpb: int):
 @pytest.mark.parametrize("family", ["smooth", "varying", "paper"])
 @pytest.mark.parametrize(("fpb", "noise_deg", "draws"), QUALITIES, ids=["100-frames", "13-frames"])
 def test_no_false_discovery_on_n20_nulls(family, fpb, noise_deg, draws):
+    if family == "varying" and fpb == 100:
+        draws = VARYING_DRAWS_100
     beat = null_beat(family, fpb)
     assert beat.phi_clean.shape == (3 * fpb, N_RODS)
     for draw in draws:
