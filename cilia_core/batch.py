@@ -18,6 +18,7 @@ import dataclasses
 import os
 import socket
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -109,6 +110,7 @@ class BatchRow:
     fit_ok: bool | None = None  # the fit ran and no problem was found
     problems: str = ""  # problem kinds, ';'-separated (cilia_core.problems)
     problem_messages: str = ""  # their messages, ' | '-separated
+    load_warnings: str = ""  # the loader's warnings (odd frame lengths, …), ' | '-separated
     time_unit: str = ""  # unit of period: "s", or "frames" when no fps was known
     t_prepare: float | None = None
     t_smoothing: float | None = None
@@ -136,9 +138,13 @@ def _message(exc: BaseException) -> str:
 
 
 def _load(path: str, options: BatchOptions):
+    """The trace; its loader warnings go to its row (``load_warnings``), not to stderr."""
+    from .errors import CiliaWarning
     from .formats import load_trace
 
-    return load_trace(path, **options.load_kwargs())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CiliaWarning)  # all of them are in trace.warnings
+        return load_trace(path, **options.load_kwargs())
 
 
 def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
@@ -150,7 +156,8 @@ def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
     from .pipeline import fit
 
     t0 = time.perf_counter()
-    row = BatchRow(trace=name, worker=f"{socket.gethostname()}:{os.getpid()}")
+    row = BatchRow(trace=name, worker=f"{socket.gethostname()}:{os.getpid()}",
+                   load_warnings=" | ".join(getattr(trace, "warnings", ())))
     try:
         res = fit(trace, **options.fit_kwargs())
     except Exception as exc:  # a bad trace is reported, never raised

@@ -127,14 +127,22 @@ def test_cli_batch(traces, tmp_path, capsys):
     assert main(["batch", str(traces[0]), "--out", str(tmp_path / "x"), "-L", "0"]) == 2
 
 
-def test_batch_problems_are_columns(traces, tmp_path):
+def test_batch_problems_are_columns(traces, tmp_path, capsys):
     """Issue 11: problems as columns; a frame-numbered trace has no period_s."""
     from cilia_core.handtrace import hand_trace
 
     hand = tmp_path / "hand.csv"
     hand_trace(n_frames=20, seed=4).write(hand)
-    rows = run_batch([traces[0], hand], out_dir=tmp_path / "p", progress=False)
+    import warnings
+
+    from cilia_core.errors import CiliaWarning
+
+    with warnings.catch_warnings():  # the loader's warnings go to the table, not to stderr
+        warnings.simplefilter("error", CiliaWarning)
+        rows = run_batch([traces[0], hand], out_dir=tmp_path / "p", progress=False)
     table = read_summary(tmp_path / "p" / SUMMARY_NAME)
+    assert table[0]["load_warnings"] == ""
+    assert "no fps given" in table[1]["load_warnings"] and "median length" in table[1]["load_warnings"]
     assert [r.status for r in rows] == ["ok", "ok"]
     assert table[0]["fit_ok"] == "True" and table[0]["problems"] == ""
     assert table[1]["fit_ok"] == "False" and "units_assumed" in table[1]["problems"].split(";")
@@ -142,6 +150,8 @@ def test_batch_problems_are_columns(traces, tmp_path):
     assert float(table[1]["period"]) == pytest.approx(52, rel=0.05)
     assert "frames" in table[1]["problem_messages"]
     assert main(["batch", str(traces[0]), str(hand), "--out", str(tmp_path / "c")]) == 1
+    n = table[1]["load_warnings"].count(" | ") + 1
+    assert f"hand.csv: {n} loader warnings (first: " in capsys.readouterr().out
 
 
 def test_batch_takes_fit_and_load_options(traces, tmp_path):
