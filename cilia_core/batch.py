@@ -98,7 +98,7 @@ class BatchRow:
     n_rods: int | None = None
     n_intervals: int | None = None
     damping: float | None = None
-    control: str = ""  # the law fitted: "free" or "smooth"
+    control: str = ""  # the law fitted: "free", "smooth M=2", "smooth M=4 M_c=1"
     effects: str = ""  # effects fitted, ';'-separated
     effect_coefficients: str = ""  # e.g. "fluid_drag.xi_t=9.8;fluid_drag.xi_n=20.1"
     period_s: float | None = None  # only when seconds are known
@@ -168,9 +168,9 @@ def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
     row.n_frames = int(trace.n_frames)
     row.n_rods, row.n_intervals = res.n_rods, res.n_intervals
     row.damping = float(options.damping)
-    row.control = str(res.params.get("control", ""))
+    row.control = _law_label(res.params)
     row.effects = ";".join(res.params.get("effects", ()))
-    row.effect_coefficients = ";".join(f"{name}.{k}={v:.6g}" for name, coefs in res.effects.items()
+    row.effect_coefficients = ";".join(f"{eff}.{k}={v:.6g}" for eff, coefs in res.effects.items()
                                        for k, v in coefs.items())
     row.period_s = float(res.period) if res.time_unit == "s" else None
     row.period = float(res.period)
@@ -190,6 +190,15 @@ def fit_trace(name: str, trace: Any, options: BatchOptions) -> BatchRow:
         row.error = f"verification failed: {res.solver_stats.get('message', '')}"
     row.wall_s = time.perf_counter() - t0
     return row
+
+
+def _law_label(params: dict[str, Any]) -> str:
+    """The fitted law as the table shows it: "free", "smooth M=2", "smooth M=4 M_c=1"."""
+    law = str(params.get("control", ""))
+    if law != "smooth":
+        return law
+    mc = int(params.get("c_harmonics", 0))
+    return f"smooth M={int(params.get('n_harmonics', 2))}" + (f" M_c={mc}" if mc else "")
 
 
 def _load_and_fit(path: str, options: BatchOptions) -> BatchRow:

@@ -166,7 +166,7 @@ def test_batch_takes_fit_and_load_options(traces, tmp_path):
     assert rows[0].ok and res.params["control"] == "smooth" and res.params["n_harmonics"] == 3
     assert rows[0].K_mean == pytest.approx(res.K_mean, rel=1e-12)
     table = read_summary(tmp_path / "s" / SUMMARY_NAME)[0]
-    assert table["control"] == "smooth" and table["effects"] == "fluid_drag"
+    assert table["control"] == "smooth M=3" and table["effects"] == "fluid_drag"
     cells = dict(c.split("=") for c in table["effect_coefficients"].split(";"))
     assert set(cells) == {f"fluid_drag.{k}" for k in res.effects["fluid_drag"]}
     for k, v in res.effects["fluid_drag"].items():
@@ -176,6 +176,10 @@ def test_batch_takes_fit_and_load_options(traces, tmp_path):
                        progress=False)
     assert weak[0].residual_rms_rel != strong[0].residual_rms_rel
     assert read_summary(tmp_path / "w" / SUMMARY_NAME)[0]["effect_coefficients"] == ""
+    assert read_summary(tmp_path / "w" / SUMMARY_NAME)[0]["control"] == "free"
+    wave = run_batch(traces[:1], out_dir=tmp_path / "c", n_intervals=10, control="smooth",
+                     c_harmonics=1, progress=False)
+    assert wave[0].control == "smooth M=2 M_c=1"
 
     hand = tmp_path / "hand.csv"  # frame numbers: in seconds only with --fps
     hand_trace(n_frames=20, seed=4).write(hand)
@@ -208,7 +212,7 @@ def test_cli_batch_fit_options(traces, tmp_path, capsys):
                "--harmonics", "3", "--effects", "fluid_drag", "--functional", "strong"])
     assert rc == 0, capsys.readouterr()
     table = read_summary(out / SUMMARY_NAME)[0]
-    assert table["control"] == "smooth" and "fluid_drag.xi_n=" in table["effect_coefficients"]
+    assert table["control"] == "smooth M=3" and "fluid_drag.xi_n=" in table["effect_coefficients"]
     assert main(["batch", str(traces[0]), "--out", str(tmp_path / "x"), "--effects", "nope"]) == 2
     err = capsys.readouterr().err
     assert "unknown effect 'nope'" in err and "Traceback" not in err
