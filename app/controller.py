@@ -133,9 +133,13 @@ class Controller:
         g.smoothing_log.disabled = p.smoothing is None
         self._set_quietly(g.control, p.control)
         self._set_quietly(g.n_harmonics, p.n_harmonics)
-        g.n_harmonics.disabled = p.control != "smooth"
+        self.sync_law_controls()
         for name, box in g.effect_boxes.items():
             self._set_quietly(box, name in p.effects)
+
+    def sync_law_controls(self) -> None:
+        """M belongs to the smooth law: its slider is live only under that law."""
+        self.gui.n_harmonics.disabled = self.gui.control.value != "smooth"
 
     # ------------------------------------------------------------- fitting
     def request(self, *, label: str | None = None, force: bool = False) -> int:

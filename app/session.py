@@ -145,12 +145,8 @@ class Session:
     # ------------------------------------------------------------ settings
     def _on_setting(self) -> None:
         if not self._quietly():
-            self._sync_law_controls()
+            self.fit.sync_law_controls()
             self.fit.request()
-
-    def _sync_law_controls(self) -> None:
-        """M belongs to the smooth law: its slider is live only under that law."""
-        self.gui.n_harmonics.disabled = self.gui.control.value != "smooth"
 
     def _on_smoothing_auto(self) -> None:
         if self._quietly():
@@ -174,7 +170,7 @@ class Session:
         """Set Model controls by name (``control="smooth"``) and refit once."""
         for key, value in values.items():
             self._set_quietly(getattr(self.gui, key), value)
-        self._sync_law_controls()
+        self.fit.sync_law_controls()
         self.fit.request()
 
     def set_view(self, *, colour: str, speed: float, play: bool) -> None:

@@ -364,8 +364,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         print(f"  {r.trace}: problems: {r.problems}")
     warned = [r for r in rows if r.load_warnings]
     for r in warned:
-        n = r.load_warnings.count(" | ") + 1
-        print(f"  {r.trace}: {n} loader warning{'s' * (n > 1)} (first: {r.load_warnings.split(' | ')[0]}); "
+        first, *rest = r.load_warnings.split(" | ")
+        print(f"  {r.trace}: {1 + len(rest)} loader warning{'s' * bool(rest)} (first: {first}); "
               "all in the load_warnings column")
     return 1 if failed or flagged else 0
 
